@@ -1,0 +1,29 @@
+# Two entry points: `make demo` (the main job) and `make test`. Both set everything up first.
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup test demo bench lint format
+
+$(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
+	VENV=$(VENV) bash scripts/bootstrap.sh
+	touch $@
+
+setup: $(VENV)/.installed
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
+	$(BIN)/python -m pytest
+
+demo: setup
+	$(BIN)/d2bc reproduce claw --preset quick --out outputs/claw-quick
+
+bench: setup
+	$(BIN)/python benchmarks/bench_inference.py --json
+	$(BIN)/python benchmarks/bench_train.py --json
+
+format: setup
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .

@@ -1,0 +1,192 @@
+"""The `d2bc` command: collect -> train -> evaluate -> report, `reproduce` for whole experiments."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from d2bc.errors import D2BCError
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a policy on an episode store",
+        description=(
+            "Train MSE-BC, Diffusion-BC or Diffusion-2BC on an episode store. Configuration comes "
+            "from a preset (EXPERIMENT/paper or EXPERIMENT/quick) plus --set overrides; the "
+            "resolved configuration is saved in the run folder. --resume continues a run from "
+            "its folder alone."
+        ),
+    )
+    p.add_argument("store", nargs="?", help="episode store (zarr folder); omit with --resume")
+    p.add_argument("--out", required=True, help="run folder (created; must be new unless --resume)")
+    p.add_argument("--policy", choices=["mse_bc", "diffusion_bc", "diffusion_2bc"])
+    p.add_argument("--preset", default="carla-route/paper", help="configuration preset")
+    p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
+    p.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")
+    p.add_argument("--device", help="shortcut for --set train.device=DEV (auto, cpu, cuda)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a configuration field, e.g. --set train.alpha.name=cosine (repeatable)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_train)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from d2bc.config import RunConfig, preset
+    from d2bc.train import train
+
+    out = Path(args.out)
+    if args.resume:
+        manifest = out / "config.json"
+        if not manifest.is_file():
+            raise D2BCError(f"{manifest}: cannot resume, the run folder has no config.json")
+        config = RunConfig.from_dict(json.loads(manifest.read_text())["run"], str(manifest))
+    else:
+        if not args.store:
+            raise D2BCError("train: give the episode store to train on (or --resume)")
+        config = preset(args.preset)
+        config.data.store = args.store
+    overrides = list(args.overrides)
+    for flag, key in (
+        ("policy", "policy.kind"),
+        ("epochs", "train.epochs"),
+        ("seed", "train.seed"),
+        ("device", "train.device"),
+    ):
+        value = getattr(args, flag)
+        if value is not None:
+            overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
+    config = config.with_overrides(overrides).validate()
+    final = train(config, out, resume=args.resume, progress=not args.no_progress)
+    print(f"trained {config.policy.kind} for {config.train.epochs} epochs -> {final}")
+    return 0
+
+
+def _add_info(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "info",
+        help="summarise an episode store, a saved policy or a run folder",
+        description="Print what a store, policy checkpoint or run folder holds.",
+    )
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_cmd_info)
+
+
+def describe_path(path: Path) -> dict[str, Any]:
+    """A summary of whatever d2bc artefact lies at `path`."""
+    from d2bc.data.store import EpisodeStore
+    from d2bc.policies.io import read_policy_config
+
+    if not path.exists():
+        raise D2BCError(f"{path}: no such file or folder")
+    if (path / "zarr.json").is_file():
+        return {"kind": "episode store", **EpisodeStore.open(path).summary()}
+    config_file = path / "config.json"
+    if config_file.is_file():
+        payload = json.loads(config_file.read_text())
+        if "run" in payload:
+            from d2bc.train.trainer import list_checkpoints
+
+            metrics = path / "metrics.jsonl"
+            rows = (
+                [json.loads(x) for x in metrics.read_text().splitlines() if x]
+                if metrics.is_file()
+                else []
+            )
+            return {
+                "kind": "training run",
+                "path": str(path),
+                "policy": payload["run"]["policy"]["kind"],
+                "epochs_done": rows[-1]["epoch"] if rows else 0,
+                "epochs_planned": payload["run"]["train"]["epochs"],
+                "checkpoints": [e for e, _ in list_checkpoints(path)],
+                "last_metrics": rows[-1] if rows else None,
+                "hardware": payload.get("hardware"),
+                "data": payload.get("data"),
+            }
+        policy = read_policy_config(path)
+        weights = path / "model.safetensors"
+        return {
+            "kind": "policy",
+            "path": str(path),
+            "policy": policy["kind"],
+            "observation": policy.get("observation"),
+            "action": policy.get("action"),
+            "diffusion": policy["policy"].get("diffusion") if policy["kind"] != "mse_bc" else None,
+            "weights_mb": round(weights.stat().st_size / 2**20, 2) if weights.is_file() else None,
+            "metadata": policy.get("metadata"),
+        }
+    raise D2BCError(
+        f"{path}: not an episode store, policy or run folder (no zarr.json or config.json)"
+    )
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    summary = describe_path(Path(args.path))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_tree(summary)
+    return 0
+
+
+def _print_tree(data: dict[str, Any], indent: int = 0) -> None:
+    for key, value in data.items():
+        if isinstance(value, dict) and value:
+            print(" " * indent + f"{key}:")
+            _print_tree(value, indent + 2)
+        else:
+            print(" " * indent + f"{key}: {value}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from d2bc import __version__
+    from d2bc.experiments import add_experiment_commands
+
+    parser = argparse.ArgumentParser(
+        prog="d2bc",
+        description=(
+            "Offline behaviour cloning with diffusion models: MSE-BC, Diffusion-BC and "
+            "Diffusion-2BC. Stages: collect -> train -> evaluate -> report; "
+            "`reproduce` runs a whole experiment of the paper."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"d2bc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_train(sub)
+    _add_info(sub)
+    add_experiment_commands(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except D2BCError as exc:
+        print(f"d2bc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            f"d2bc {args.command}: interrupted; finished work is kept (use --resume)",
+            file=sys.stderr,
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,50 @@
+"""Experiments of the paper: presets plus the wiring of collect -> train -> evaluate -> report.
+
+Each experiment is one module exposing `collect`, `evaluate`, `report` and `reproduce`
+functions; the command line finds them through `EXPERIMENTS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from types import ModuleType
+
+from d2bc.errors import D2BCError
+
+EXPERIMENTS: dict[str, str] = {}
+
+
+def load_experiment(name: str) -> ModuleType:
+    if name not in EXPERIMENTS:
+        raise D2BCError(
+            f"experiment {name!r} is unknown: expected one of {sorted(EXPERIMENTS) or '(none yet)'}"
+        )
+    return importlib.import_module(EXPERIMENTS[name])
+
+
+def _run(stage: str):
+    def run(args: argparse.Namespace) -> int:
+        return int(getattr(load_experiment(args.experiment), stage)(args) or 0)
+
+    return run
+
+
+def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
+    names = sorted(EXPERIMENTS)
+    stages = {
+        "collect": "collect an experiment's expert demonstrations into an episode store",
+        "evaluate": "evaluate checkpoints with an experiment's protocol",
+        "report": "write an experiment's tables and figures from its results",
+        "reproduce": "run an experiment end to end: collect, train, evaluate, report",
+    }
+    for stage, text in stages.items():
+        p = sub.add_parser(stage, help=text, description=text)
+        p.add_argument("experiment", help=f"one of: {', '.join(names) or '(none yet)'}")
+        p.add_argument("--out", required=True, help="output folder")
+        p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+        p.add_argument("--seed", type=int, default=0)
+        if stage == "evaluate":
+            p.add_argument("runs", nargs="+", help="training run folders or checkpoints")
+        p.add_argument("--no-progress", action="store_true", help="no progress bars")
+        p.set_defaults(func=_run(stage))

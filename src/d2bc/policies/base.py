@@ -1,0 +1,115 @@
+"""What every policy offers: `loss(batch, alpha)` for training, `act(obs, num_samples)` for control.
+
+Training and evaluation talk to policies only through these two methods, so a new policy is one
+new module. Networks work on actions normalised to [-1, 1]; `act` returns environment units,
+clipped to the environment's bounds.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import torch
+from torch import nn
+
+from d2bc.errors import D2BCError
+from d2bc.policies.config import PolicyConfig
+from d2bc.policies.encoder import VisualEncoder
+from d2bc.policies.normalizer import ActionNormalizer
+
+LossTerms = dict[str, torch.Tensor]
+
+
+class Policy(nn.Module):
+    """Shared visual encoder, action normaliser and observation handling."""
+
+    kind: str = ""
+
+    def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.encoder = VisualEncoder(
+            config.obs_shape[0], config.encoder_channels, config.encoder_pool
+        )
+        self.normalizer = normalizer or ActionNormalizer(config.action_low, config.action_high)
+        self.register_buffer("action_low", torch.tensor(config.action_low), persistent=False)
+        self.register_buffer("action_high", torch.tensor(config.action_high), persistent=False)
+        self.channels_last = False
+
+    @property
+    def device(self) -> torch.device:
+        return self.action_low.device
+
+    def use_channels_last(self) -> Policy:
+        """Store conv weights and inputs channels-last (faster convolutions on CPU and GPU)."""
+        self.channels_last = True
+        return self.to(memory_format=torch.channels_last)
+
+    def prepare_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8 frames in [0, 255] or floats in [0, 1], shape (B, C, H, W) -> float on device."""
+        if tuple(obs.shape[1:]) != tuple(self.config.obs_shape):
+            raise D2BCError(
+                f"observation shape {tuple(obs.shape)} does not match the policy's "
+                f"(batch, {', '.join(map(str, self.config.obs_shape))})"
+            )
+        obs = obs.to(self.device, non_blocking=True)
+        obs = obs.float().div_(255.0) if obs.dtype == torch.uint8 else obs.float()
+        if self.channels_last:
+            obs = obs.contiguous(memory_format=torch.channels_last)
+        return obs
+
+    def loss(self, batch: dict[str, torch.Tensor], alpha: float = 0.0) -> LossTerms:
+        """Training loss on a batch {"obs", "action"} (action in environment units).
+
+        Returns {"loss": total, ...named terms}; alpha weights the regression term where the
+        policy has one (Diffusion-2BC).
+        """
+        features = self.encoder(self.prepare_obs(batch["obs"]))
+        target = self.normalizer.normalize(batch["action"].to(self.device).float())
+        return self.loss_from_features(features, target, alpha)
+
+    def loss_from_features(
+        self, features: torch.Tensor, target: torch.Tensor, alpha: float
+    ) -> LossTerms:
+        raise NotImplementedError
+
+    def sample_from_features(
+        self, features: torch.Tensor, num_samples: int, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """Normalised actions, shape (B, num_samples, action_dim)."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def act(
+        self,
+        obs: torch.Tensor,
+        num_samples: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Actions in environment units, clipped to its bounds: shape (B, num_samples, action_dim).
+
+        The encoder runs once per call, however many samples or denoising steps follow.
+        """
+        if num_samples < 1:
+            raise D2BCError(f"num_samples = {num_samples} is invalid: expected >= 1")
+        with evaluation_mode(self):
+            features = self.encoder(self.prepare_obs(obs))
+            actions = self.sample_from_features(features, num_samples, generator)
+        actions = self.normalizer.unnormalize(actions.float())
+        return torch.maximum(torch.minimum(actions, self.action_high), self.action_low)
+
+    def inference_state_dict(self) -> dict[str, torch.Tensor]:
+        """Weights needed at inference (training-only parts excluded)."""
+        return self.state_dict()
+
+
+@contextmanager
+def evaluation_mode(module: nn.Module):
+    """Run in eval mode (BatchNorm running statistics, no dropout), then restore the mode."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)

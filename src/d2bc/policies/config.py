@@ -1,0 +1,165 @@
+"""Typed policy configuration: the numbers of SPEC sections 1-2, with the CARLA widths as defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from d2bc.errors import D2BCError
+
+POLICY_KINDS = ("mse_bc", "diffusion_bc", "diffusion_2bc")
+SAMPLERS = ("ddpm", "ddim")
+
+
+@dataclass
+class DiffusionConfig:
+    """Noise schedule and sampler. Defaults are the paper's CARLA values (Table S3)."""
+
+    num_steps: int = 20
+    beta_start: float = 1e-4
+    beta_end: float = 2e-2
+    sampler: str = "ddpm"
+    # DDIM only: number of reverse steps (<= num_steps); None means num_steps.
+    ddim_steps: int | None = None
+    # "Diffusion-X": M extra noise-free steps at t = 1 after the chain (authors' CARLA code: 16).
+    extra_steps: int = 0
+    # Classifier-free guidance; the paper's runs use 0 and 0.
+    context_dropout: float = 0.0
+    guidance_weight: float = 0.0
+    # Reference-code quirks, off by default (SPEC section 2).
+    double_count_beta1: bool = False
+    negate_context: bool = False
+
+    def validate(self) -> None:
+        _check(self.num_steps >= 1, "diffusion.num_steps", self.num_steps, "an integer >= 1")
+        _check(
+            0 < self.beta_start < self.beta_end < 1,
+            "diffusion.beta_start/beta_end",
+            (self.beta_start, self.beta_end),
+            "0 < beta_start < beta_end < 1",
+        )
+        _check(self.sampler in SAMPLERS, "diffusion.sampler", self.sampler, f"one of {SAMPLERS}")
+        if self.ddim_steps is not None:
+            _check(
+                1 <= self.ddim_steps <= self.num_steps,
+                "diffusion.ddim_steps",
+                self.ddim_steps,
+                f"between 1 and num_steps={self.num_steps}",
+            )
+        _check(self.extra_steps >= 0, "diffusion.extra_steps", self.extra_steps, ">= 0")
+        _check(
+            0.0 <= self.context_dropout < 1.0,
+            "diffusion.context_dropout",
+            self.context_dropout,
+            "a probability in [0, 1)",
+        )
+        _check(
+            self.guidance_weight >= 0.0, "diffusion.guidance_weight", self.guidance_weight, ">= 0"
+        )
+
+
+@dataclass
+class PolicyConfig:
+    """Architecture of one policy. Environments change shapes and widths here, never in code."""
+
+    kind: str = "diffusion_2bc"
+    obs_shape: tuple[int, int, int] = (4, 192, 192)  # channels, height, width
+    action_dim: int = 2
+    action_low: tuple[float, ...] = (-1.0, 0.0)
+    action_high: tuple[float, ...] = (1.0, 1.0)
+    action_names: tuple[str, ...] = ("steer", "throttle")
+    encoder_channels: tuple[int, int] = (64, 128)
+    encoder_pool: int = 8  # AvgPool2d kernel after the two residual blocks
+    mse_hidden: tuple[int, ...] = (2304, 1024, 64)
+    embed_dim: int = 128
+    token_dim: int = 64
+    num_blocks: int = 4
+    num_heads: int = 16
+    ff_dim: int = 256
+    aux_hidden: tuple[int, ...] = (2048, 512, 128, 32)
+    aux_dropout: float = 0.3
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+
+    @property
+    def feature_dim(self) -> int:
+        """Flattened encoder width: two 2x max-pools, then an average pool of `encoder_pool`."""
+        _, h, w = self.obs_shape
+        side_h = (h // 4) // self.encoder_pool
+        side_w = (w // 4) // self.encoder_pool
+        return self.encoder_channels[1] * side_h * side_w
+
+    def validate(self) -> None:
+        _check(self.kind in POLICY_KINDS, "policy.kind", self.kind, f"one of {POLICY_KINDS}")
+        _check(
+            len(self.obs_shape) == 3 and all(int(s) > 0 for s in self.obs_shape),
+            "policy.obs_shape",
+            self.obs_shape,
+            "three positive integers (channels, height, width)",
+        )
+        _check(self.action_dim >= 1, "policy.action_dim", self.action_dim, ">= 1")
+        for name in ("action_low", "action_high", "action_names"):
+            value = getattr(self, name)
+            _check(
+                len(value) == self.action_dim,
+                f"policy.{name}",
+                value,
+                f"{self.action_dim} entries (one per action dimension)",
+            )
+        _check(
+            all(lo < hi for lo, hi in zip(self.action_low, self.action_high, strict=True)),
+            "policy.action_low/action_high",
+            (self.action_low, self.action_high),
+            "low < high in every dimension",
+        )
+        _check(self.encoder_pool >= 1, "policy.encoder_pool", self.encoder_pool, ">= 1")
+        _check(
+            self.feature_dim > 0,
+            "policy.obs_shape",
+            self.obs_shape,
+            f"height and width of at least {4 * self.encoder_pool} for encoder_pool={self.encoder_pool}",
+        )
+        for name in ("embed_dim", "token_dim", "num_blocks", "num_heads", "ff_dim"):
+            _check(getattr(self, name) >= 1, f"policy.{name}", getattr(self, name), ">= 1")
+        _check(0.0 <= self.aux_dropout < 1.0, "policy.aux_dropout", self.aux_dropout, "in [0, 1)")
+        self.diffusion.validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "policy config") -> PolicyConfig:
+        return from_dict(cls, data, source)
+
+
+def _check(ok: bool, name: str, value: object, expected: str) -> None:
+    if not ok:
+        raise D2BCError(f"{name} = {value!r} is invalid: expected {expected}")
+
+
+def from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
+    """Build a (nested) dataclass from a plain dict, rejecting unknown keys by name."""
+    if not isinstance(data, dict):
+        raise D2BCError(
+            f"{source}: expected a mapping for {cls.__name__}, got {type(data).__name__}"
+        )
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise D2BCError(
+            f"{source}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(fields)}"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        default = getattr(cls(), name) if _has_default(fields[name]) else None
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            kwargs[name] = from_dict(type(default), value, f"{source}.{name}")
+        elif isinstance(default, tuple) and isinstance(value, list | tuple):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _has_default(f: dataclasses.Field) -> bool:
+    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING

@@ -1,0 +1,127 @@
+"""Diffusion-BC: encoder features condition a Transformer that predicts the action noise."""
+
+from __future__ import annotations
+
+import torch
+
+from d2bc.policies.base import LossTerms, Policy
+from d2bc.policies.config import PolicyConfig
+from d2bc.policies.denoiser import TransformerDenoiser
+from d2bc.policies.encoder import mlp
+from d2bc.policies.mse_bc import regression_loss
+from d2bc.policies.normalizer import ActionNormalizer
+from d2bc.policies.schedule import NoiseSchedule
+
+
+class DiffusionBCPolicy(Policy):
+    kind = "diffusion_bc"
+
+    def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
+        super().__init__(config, normalizer)
+        self.denoiser = TransformerDenoiser(config)
+        self.schedule = NoiseSchedule(config.diffusion)
+
+    def diffusion_loss(self, features: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """L_DBC: one timestep and one noise vector drawn independently per sample."""
+        batch = target.shape[0]
+        index = torch.randint(0, self.schedule.num_steps, (batch,), device=target.device)
+        noise = torch.randn_like(target)
+        noisy = self.schedule.add_noise(target, noise, index)
+        p_drop = self.config.diffusion.context_dropout
+        drop = torch.rand(batch, device=target.device) < p_drop if p_drop > 0 else None
+        predicted = self.denoiser(features, noisy, self.schedule.time_input(index), drop)
+        return regression_loss(predicted, noise)
+
+    def loss_from_features(
+        self, features: torch.Tensor, target: torch.Tensor, alpha: float
+    ) -> LossTerms:
+        dbc = self.diffusion_loss(features, target)
+        return {"loss": dbc, "dbc": dbc}
+
+    def sample_from_features(
+        self, features: torch.Tensor, num_samples: int, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """Reverse diffusion from a_T ~ N(0, I); DDPM (variance beta_t) or DDIM, then M extra
+        noise-free steps at t = 1 (Diffusion-X). Observation and time tokens are computed once.
+        """
+        cfg = self.config.diffusion
+        schedule, denoiser = self.schedule, self.denoiser
+        obs_token = denoiser.observation_token(features).repeat_interleave(num_samples, 0)
+        guided = cfg.guidance_weight > 0
+        if guided:
+            drop_all = torch.ones(features.shape[0], dtype=torch.bool, device=features.device)
+            unconditional = denoiser.observation_token(features, drop_all)
+            obs_token = torch.cat([obs_token, unconditional.repeat_interleave(num_samples, 0)])
+
+        def predict(sample: torch.Tensor, time_token: torch.Tensor) -> torch.Tensor:
+            if not guided:
+                return denoiser.predict_noise(sample, time_token, obs_token)
+            eps_c, eps_u = denoiser.predict_noise(
+                torch.cat([sample, sample]), time_token, obs_token
+            ).chunk(2)
+            return (1 + cfg.guidance_weight) * eps_c - cfg.guidance_weight * eps_u
+
+        if cfg.sampler == "ddim":
+            indices = schedule.ddim_timesteps(cfg.ddim_steps or schedule.num_steps)
+        else:
+            indices = list(reversed(range(schedule.num_steps)))
+        index_tensor = torch.tensor([*indices, 0], device=features.device)
+        time_tokens = denoiser.time_token(schedule.time_input(index_tensor))
+
+        shape = (features.shape[0] * num_samples, self.config.action_dim)
+        sample = torch.randn(shape, generator=generator, device=features.device)
+        for j, i in enumerate(indices):
+            eps = predict(sample, time_tokens[j])
+            if cfg.sampler == "ddim":
+                prev = indices[j + 1] if j + 1 < len(indices) else -1
+                sample = schedule.ddim_step(sample, eps, i, prev)
+            else:
+                noise = (
+                    torch.randn(shape, generator=generator, device=features.device)
+                    if i > 0
+                    else None
+                )
+                sample = schedule.ddpm_step(sample, eps, i, noise)
+        for _ in range(cfg.extra_steps):
+            sample = schedule.ddpm_step(sample, predict(sample, time_tokens[-1]), 0, None)
+        return sample.view(features.shape[0], num_samples, -1)
+
+
+class Diffusion2BCPolicy(DiffusionBCPolicy):
+    """Diffusion-BC plus an auxiliary regression head trained with weight alpha.
+
+    L = alpha L_MSE + (1 - alpha) L_DBC. The head shapes the shared encoder during training
+    only: it is never executed by `act` and is left out of the saved inference artefact.
+    """
+
+    kind = "diffusion_2bc"
+
+    def __init__(
+        self,
+        config: PolicyConfig,
+        normalizer: ActionNormalizer | None = None,
+        with_aux_head: bool = True,
+    ) -> None:
+        super().__init__(config, normalizer)
+        self.aux_head = (
+            mlp(
+                [config.feature_dim, *config.aux_hidden, config.action_dim],
+                batch_norm=True,
+                dropout=config.aux_dropout,
+            )
+            if with_aux_head
+            else None
+        )
+
+    def loss_from_features(
+        self, features: torch.Tensor, target: torch.Tensor, alpha: float
+    ) -> LossTerms:
+        if self.aux_head is None:
+            raise RuntimeError("this Diffusion-2BC policy was loaded for inference (no aux head)")
+        dbc = self.diffusion_loss(features, target)
+        mse = regression_loss(self.aux_head(features), target)
+        loss = alpha * mse + (1.0 - alpha) * dbc
+        return {"loss": loss, "mse": mse, "dbc": dbc}
+
+    def inference_state_dict(self) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("aux_head.")}

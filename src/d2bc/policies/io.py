@@ -1,0 +1,143 @@
+"""Save and load a policy as safetensors weights plus a readable JSON config (LeRobot-style).
+
+policy_dir/
+  config.json        kind, architecture, schedule, normaliser, observation spec
+  model.safetensors  inference weights (Diffusion-2BC's auxiliary head excluded)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+import d2bc
+from d2bc.errors import D2BCError
+from d2bc.policies.config import PolicyConfig
+from d2bc.policies.normalizer import ActionNormalizer
+
+FORMAT = "d2bc-policy"
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, payload: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
+
+
+def save_policy(policy, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
+    """Write the inference artefact of `policy` into directory `path`."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.inference_state_dict().items()}
+    tmp = path / f".{WEIGHTS_FILE}.tmp{os.getpid()}"
+    save_file(tensors, str(tmp), metadata={"format": FORMAT})
+    os.replace(tmp, path / WEIGHTS_FILE)
+    atomic_write_json(
+        path / CONFIG_FILE,
+        {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "d2bc_version": d2bc.__version__,
+            "kind": policy.config.kind,
+            "policy": policy.config.to_dict(),
+            "normalizer": policy.normalizer.to_dict(),
+            "observation": {
+                "shape_chw": list(policy.config.obs_shape),
+                "dtype": "uint8 in [0, 255] or float in [0, 1]",
+            },
+            "action": {
+                "names": list(policy.config.action_names),
+                "low": list(policy.config.action_low),
+                "high": list(policy.config.action_high),
+            },
+            "metadata": metadata or {},
+        },
+    )
+    return path
+
+
+def read_policy_config(path: str | Path) -> dict[str, Any]:
+    """The parsed config.json of a saved policy, validated for format and version."""
+    path = Path(path)
+    config_path = path / CONFIG_FILE if path.is_dir() else path
+    if not config_path.is_file():
+        raise D2BCError(f"{config_path}: no saved policy here (missing {CONFIG_FILE})")
+    try:
+        payload = json.loads(config_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise D2BCError(f"{config_path}: not valid JSON ({exc})") from exc
+    if payload.get("format") != FORMAT:
+        raise D2BCError(f"{config_path}: format is {payload.get('format')!r}, expected {FORMAT!r}")
+    if payload.get("format_version") != FORMAT_VERSION:
+        raise D2BCError(
+            f"{config_path}: format_version {payload.get('format_version')!r} is not supported "
+            f"(this d2bc reads {FORMAT_VERSION})"
+        )
+    for key in ("policy", "normalizer"):
+        if key not in payload:
+            raise D2BCError(f"{config_path}: missing field {key!r}")
+    return payload
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu"):
+    """Load a saved policy, ready for `act`, in eval mode."""
+    from d2bc.policies import build_policy  # the registry imports this module
+
+    path = Path(path)
+    directory = path if path.is_dir() else path.parent
+    payload = read_policy_config(directory)
+    config = PolicyConfig.from_dict(payload["policy"], f"{directory / CONFIG_FILE}: policy")
+    normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
+    policy = build_policy(config, normalizer, for_inference=True)
+    weights_path = directory / WEIGHTS_FILE
+    if not weights_path.is_file():
+        raise D2BCError(f"{weights_path}: missing weights file")
+    try:
+        state = load_file(str(weights_path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise D2BCError(
+            f"{weights_path}: unreadable or truncated safetensors file ({exc})"
+        ) from exc
+    load_state_checked(policy, state, weights_path)
+    return policy.to(device).eval()
+
+
+def load_state_checked(
+    module: torch.nn.Module, state: dict[str, torch.Tensor], source: Path
+) -> None:
+    """load_state_dict with an error that names the file and the mismatching tensors."""
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own.keys() & state.keys()
+        if own[k].shape != state[k].shape
+    ]
+    if missing or unexpected or shapes:
+        details = []
+        if missing:
+            details.append(f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        if unexpected:
+            details.append(f"unexpected {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+        if shapes:
+            details.append(f"shape mismatch {shapes[:5]}")
+        raise D2BCError(f"{source}: weights do not match the config: {'; '.join(details)}")
+    module.load_state_dict(state)

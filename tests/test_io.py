@@ -1,0 +1,86 @@
+"""Saving and loading policies: safetensors + readable JSON, clear errors on damaged files."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from conftest import tiny_policy_config
+from d2bc.errors import D2BCError
+from d2bc.policies import ActionNormalizer, build_policy, load_policy, save_policy
+
+
+def trained_like(kind: str):
+    """A policy with non-trivial BatchNorm statistics (as after training)."""
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config(kind), ActionNormalizer([-2.0], [0.5]))
+    policy.train()
+    for _ in range(3):
+        policy.loss(
+            {
+                "obs": torch.randint(0, 255, (8, 2, 16, 16), dtype=torch.uint8),
+                "action": torch.rand(8, 1) - 1.5,
+            },
+            0.3,
+        )
+    return policy.eval()
+
+
+@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc", "diffusion_2bc"])
+def test_round_trip_gives_identical_actions(tmp_path, kind):
+    policy = trained_like(kind)
+    save_policy(policy, tmp_path / "p", {"epoch": 3})
+    loaded = load_policy(tmp_path / "p")
+    assert not loaded.training
+    obs = torch.randint(0, 255, (2, 2, 16, 16), dtype=torch.uint8)
+    a = policy.act(obs, 5, torch.Generator().manual_seed(1))
+    b = loaded.act(obs, 5, torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+    config = json.loads((tmp_path / "p" / "config.json").read_text())
+    assert config["kind"] == kind and config["normalizer"] == {"low": [-2.0], "high": [0.5]}
+    assert config["metadata"] == {"epoch": 3}
+
+
+def test_inference_artefact_excludes_the_aux_head(tmp_path):
+    save_policy(trained_like("diffusion_2bc"), tmp_path / "p")
+    keys = load_file(str(tmp_path / "p" / "model.safetensors")).keys()
+    assert keys and not any(k.startswith("aux_head") for k in keys)
+    assert load_policy(tmp_path / "p").aux_head is None
+
+
+def test_missing_folder(tmp_path):
+    with pytest.raises(D2BCError, match=r"missing config\.json"):
+        load_policy(tmp_path / "nowhere")
+
+
+def test_truncated_weights(tmp_path):
+    save_policy(trained_like("mse_bc"), tmp_path / "p")
+    weights = tmp_path / "p" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(D2BCError, match=r"model\.safetensors: unreadable or truncated"):
+        load_policy(tmp_path / "p")
+
+
+def test_mismatched_weights_name_the_tensors(tmp_path):
+    save_policy(trained_like("mse_bc"), tmp_path / "p")
+    weights = tmp_path / "p" / "model.safetensors"
+    state = load_file(str(weights))
+    state["head.0.weight"] = torch.zeros(3, 3)
+    del state["head.2.bias"]
+    save_file(state, str(weights))
+    with pytest.raises(D2BCError, match=r"missing \['head\.2\.bias'\].*head\.0\.weight"):
+        load_policy(tmp_path / "p")
+
+
+def test_bad_config_json(tmp_path):
+    save_policy(trained_like("mse_bc"), tmp_path / "p")
+    cfg = tmp_path / "p" / "config.json"
+    cfg.write_text("{not json")
+    with pytest.raises(D2BCError, match="not valid JSON"):
+        load_policy(tmp_path / "p")
+    cfg.write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(D2BCError, match="expected 'd2bc-policy'"):
+        load_policy(tmp_path / "p")

@@ -1,0 +1,213 @@
+"""Architecture widths (SPEC section 1), losses (section 3), determinism and sampling paths."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from conftest import tiny_policy_config
+from d2bc.policies import PolicyConfig, build_policy
+
+
+def linear_shapes(module: torch.nn.Module) -> list[tuple[int, int]]:
+    """(in, out) of every Linear, in order."""
+    return [
+        (m.in_features, m.out_features) for m in module.modules() if isinstance(m, torch.nn.Linear)
+    ]
+
+
+@pytest.fixture(scope="module")
+def paper_policies():
+    return {
+        k: build_policy(PolicyConfig(kind=k)) for k in ("mse_bc", "diffusion_bc", "diffusion_2bc")
+    }
+
+
+def test_encoder_flattens_192x192x4_to_4608(paper_policies):
+    policy = paper_policies["mse_bc"]
+    assert policy.config.feature_dim == 4608
+    with torch.no_grad():
+        features = policy.eval().encoder(torch.zeros(2, 4, 192, 192))
+    assert features.shape == (2, 4608)
+    convs = [m for m in policy.encoder.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [tuple(c.weight.shape) for c in convs] == [
+        (64, 4, 3, 3),
+        (64, 64, 3, 3),
+        (128, 64, 3, 3),
+        (128, 128, 3, 3),
+    ]
+    assert all(c.stride == (1, 1) and c.padding == (1, 1) for c in convs)
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in policy.encoder.modules()) == 4
+
+
+def test_mse_head_widths(paper_policies):
+    assert linear_shapes(paper_policies["mse_bc"].head) == [
+        (4608, 2304),
+        (2304, 1024),
+        (1024, 64),
+        (64, 2),
+    ]
+
+
+def test_denoiser_widths(paper_policies):
+    d = paper_policies["diffusion_bc"].denoiser
+    assert linear_shapes(d.obs_embed) == [(4608, 128), (128, 128)]
+    assert linear_shapes(d.action_embed) == [(2, 128), (128, 128)]
+    assert d.time_embed.lin1.bias is None and tuple(d.time_embed.lin1.weight.shape) == (128, 1)
+    assert tuple(d.time_embed.lin2.weight.shape) == (128, 128)
+    for proj in (d.time_to_token, d.action_to_token, d.obs_to_token):
+        assert (proj.in_features, proj.out_features) == (128, 64)
+    assert tuple(d.pos_embed.lin1.weight.shape) == (64, 1)
+    assert len(d.blocks) == 4
+    for block in d.blocks:
+        assert (block.to_qkv.in_features, block.to_qkv.out_features) == (64, 3 * 1024)
+        assert block.attn.num_heads == 16 and block.attn.embed_dim == 1024
+        assert tuple(block.attn.in_proj_weight.shape) == (3072, 1024)
+        assert tuple(block.attn.out_proj.weight.shape) == (1024, 1024)
+        assert (block.attn_to_token.in_features, block.attn_to_token.out_features) == (1024, 64)
+        assert linear_shapes(block.ff) == [(64, 256), (256, 64)]
+        assert isinstance(block.ff[1], torch.nn.GELU)
+        assert block.norm1.num_features == block.norm2.num_features == 64
+        assert block.attn.dropout == 0.0
+    assert (d.head.in_features, d.head.out_features) == (192, 2)
+
+
+def test_aux_head_widths_and_layers(paper_policies):
+    aux = paper_policies["diffusion_2bc"].aux_head
+    assert linear_shapes(aux) == [(4608, 2048), (2048, 512), (512, 128), (128, 32), (32, 2)]
+    kinds = [type(m).__name__ for m in aux]
+    assert kinds[:4] == ["Linear", "BatchNorm1d", "ReLU", "Dropout"]
+    assert all(m.p == 0.3 for m in aux if isinstance(m, torch.nn.Dropout))
+    assert "aux_head" not in " ".join(paper_policies["diffusion_2bc"].inference_state_dict())
+
+
+def test_diffusion_2bc_shares_diffusion_bc_structure(paper_policies):
+    d1 = {k: v.shape for k, v in paper_policies["diffusion_bc"].state_dict().items()}
+    d2 = {k: v.shape for k, v in paper_policies["diffusion_2bc"].inference_state_dict().items()}
+    assert d1 == d2
+
+
+def _batch(config, n=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randint(0, 256, (n, *config.obs_shape), generator=g, dtype=torch.uint8)
+    action = torch.rand(n, config.action_dim, generator=g) * 2 - 1
+    return {"obs": obs, "action": action}
+
+
+def test_alpha_zero_is_exactly_the_diffusion_bc_loss():
+    torch.manual_seed(0)
+    d2 = build_policy(tiny_policy_config("diffusion_2bc"))
+    d1 = build_policy(tiny_policy_config("diffusion_bc"))
+    d1.load_state_dict(d2.inference_state_dict())
+    batch = _batch(d1.config)
+    torch.manual_seed(1)
+    l1 = d1.loss(batch)["loss"]
+    torch.manual_seed(1)
+    terms = d2.loss(batch, alpha=0.0)
+    assert torch.equal(terms["loss"], l1)
+    assert torch.equal(terms["dbc"], l1)
+
+
+def test_alpha_one_trains_only_the_regression_path():
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config("diffusion_2bc"))
+    terms = policy.loss(_batch(policy.config), alpha=1.0)
+    terms["loss"].backward()
+    assert torch.equal(terms["loss"], terms["mse"])
+    assert all(p.grad is None or not p.grad.any() for p in policy.denoiser.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.aux_head.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
+
+
+def test_alpha_mixes_terms():
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config("diffusion_2bc"))
+    terms = policy.loss(_batch(policy.config), alpha=0.3)
+    expected = 0.3 * terms["mse"] + 0.7 * terms["dbc"]
+    torch.testing.assert_close(terms["loss"], expected)
+
+
+@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc", "diffusion_2bc"])
+def test_same_seed_same_actions_and_bounds(kind):
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config(kind))
+    obs = _batch(policy.config, n=3)["obs"]
+    a1 = policy.act(obs, 7, torch.Generator().manual_seed(5))
+    a2 = policy.act(obs, 7, torch.Generator().manual_seed(5))
+    assert a1.shape == (3, 7, 1)
+    assert torch.equal(a1, a2)
+    assert a1.min() >= -1 and a1.max() <= 1
+    assert policy.training  # act restores the mode it found
+
+
+def test_act_clips_to_environment_bounds():
+    torch.manual_seed(0)
+    config = tiny_policy_config("mse_bc")
+    config.action_low, config.action_high = (0.0,), (0.5,)
+    policy = build_policy(config)
+    with torch.no_grad():
+        policy.head[-1].bias.fill_(50.0)
+    assert torch.all(policy.act(_batch(config, 2)["obs"]) == 0.5)
+
+
+def test_encoder_runs_once_per_act_call():
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config("diffusion_bc", num_steps=10, extra_steps=3))
+    calls = []
+    policy.encoder.register_forward_hook(lambda *_: calls.append(1))
+    policy.act(_batch(policy.config, 2)["obs"], num_samples=300)
+    assert len(calls) == 1
+
+
+def test_fused_inference_attention_matches_reference_layout():
+    torch.manual_seed(0)
+    policy = build_policy(PolicyConfig(kind="diffusion_bc")).eval()
+    block = policy.denoiser.blocks[0]
+    x = torch.randn(5, 3, 64)
+    reference = block(x)  # grad enabled -> reference layout
+    with torch.no_grad():
+        fused = block(x)
+    torch.testing.assert_close(fused, reference, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():  # a weight update must invalidate the fused cache
+        block.to_qkv.weight.mul_(2.0)
+        fused2 = block(x)
+    reference2 = block(x)
+    torch.testing.assert_close(fused2, reference2, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"sampler": "ddim", "ddim_steps": 5},
+        {"extra_steps": 4},
+        {"context_dropout": 0.2, "guidance_weight": 1.5},
+        {"double_count_beta1": True, "negate_context": True},
+    ],
+)
+def test_sampler_options_produce_bounded_finite_actions(options):
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config("diffusion_2bc", **options))
+    batch = _batch(policy.config)
+    assert torch.isfinite(policy.loss(batch, 0.3)["loss"])
+    actions = policy.act(batch["obs"][:2], 4, torch.Generator().manual_seed(0))
+    assert actions.shape == (2, 4, 1) and torch.isfinite(actions).all()
+
+
+def test_negate_context_flips_the_observation_embedding():
+    torch.manual_seed(0)
+    plain = build_policy(tiny_policy_config("diffusion_bc"))
+    torch.manual_seed(0)
+    quirk = build_policy(tiny_policy_config("diffusion_bc", negate_context=True))
+    features = torch.randn(3, plain.config.feature_dim)
+    pos = plain.denoiser._position(3, features)
+    a = plain.denoiser.observation_token(features) - plain.denoiser.obs_to_token.bias - pos
+    b = quirk.denoiser.observation_token(features) - quirk.denoiser.obs_to_token.bias - pos
+    torch.testing.assert_close(a, -b)
+
+
+def test_observation_shape_mismatch_is_a_clear_error():
+    from d2bc.errors import D2BCError
+
+    policy = build_policy(tiny_policy_config("mse_bc"))
+    with pytest.raises(D2BCError, match="does not match"):
+        policy.act(torch.zeros(1, 3, 16, 16, dtype=torch.uint8))

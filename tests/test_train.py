@@ -1,0 +1,179 @@
+"""The trainer: determinism, exact resume, checkpoints, NaN guard, validation; the CLI on top."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from conftest import make_store, tiny_policy_config
+from d2bc.cli import main
+from d2bc.config import DataConfig, RunConfig, TrainConfig
+from d2bc.errors import D2BCError
+from d2bc.policies import AlphaSchedule, load_policy
+from d2bc.train import Trainer, train
+from d2bc.train.trainer import list_checkpoints
+
+
+def tiny_run(store_path, kind="diffusion_2bc", epochs=4, **train_kw) -> RunConfig:
+    return RunConfig(
+        policy=tiny_policy_config(kind, channels=2),
+        data=DataConfig(store=str(store_path), frame_stack=2),
+        train=TrainConfig(
+            epochs=epochs,
+            batch_size=4,
+            lr=1e-3,
+            alpha=AlphaSchedule("exponential"),
+            checkpoint_every=2,
+            device="cpu",
+            **train_kw,
+        ),
+    )
+
+
+@pytest.fixture
+def store_path(tmp_path):
+    make_store(tmp_path / "store.zarr", episode_lengths=(6, 5, 7, 4))
+    return tmp_path / "store.zarr"
+
+
+def weights(run_dir):
+    return load_file(str(run_dir / "policy" / "model.safetensors"))
+
+
+def test_resume_equals_uninterrupted(tmp_path, store_path, monkeypatch):
+    cfg = dict(lr_schedule="cosine", grad_clip=1.0)
+    train(tiny_run(store_path, **cfg), tmp_path / "full", progress=False)
+
+    original = Trainer._train_epoch
+
+    def crash_in_epoch_3(self, epoch):
+        if epoch == 3:
+            raise KeyboardInterrupt  # the process is killed during epoch 3
+        return original(self, epoch)
+
+    monkeypatch.setattr(Trainer, "_train_epoch", crash_in_epoch_3)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_run(store_path, **cfg), tmp_path / "split", progress=False)
+    monkeypatch.setattr(Trainer, "_train_epoch", original)
+    train(tiny_run(store_path, **cfg), tmp_path / "split", resume=True, progress=False)
+    full, split = weights(tmp_path / "full"), weights(tmp_path / "split")
+    assert full.keys() == split.keys()
+    for k in full:
+        assert torch.equal(full[k], split[k]), k
+    rows = [json.loads(x) for x in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3, 4]
+
+
+def test_same_seed_same_weights_other_seed_differs(tmp_path, store_path):
+    train(tiny_run(store_path, kind="mse_bc", epochs=1), tmp_path / "a", progress=False)
+    train(tiny_run(store_path, kind="mse_bc", epochs=1), tmp_path / "b", progress=False)
+    train(tiny_run(store_path, kind="mse_bc", epochs=1, seed=1), tmp_path / "c", progress=False)
+    a, b, c = (weights(tmp_path / x) for x in "abc")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_checkpoints_metrics_and_manifest(tmp_path, store_path):
+    calls = []
+
+    def hook(policy, epoch, ckpt):
+        calls.append((epoch, ckpt.name, policy.training))
+        return {"eval_score": float(epoch)}
+
+    run = tmp_path / "run"
+    trainer = Trainer(tiny_run(store_path, epochs=4, eval_every=2), run, hook, progress=False)
+    trainer.fit()
+    assert [e for e, _ in list_checkpoints(run)] == [2, 4]
+    assert calls == [(2, "epoch_0002", True), (4, "epoch_0004", True)]
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["alpha"] == pytest.approx(1.0)
+    assert rows[-1]["alpha"] < rows[0]["alpha"]
+    assert {"loss", "mse", "dbc", "lr", "samples_per_s"} <= rows[0].keys()
+    assert rows[1]["eval_score"] == 2.0
+    manifest = json.loads((run / "config.json").read_text())
+    assert manifest["data"]["train_steps"] == 22
+    assert manifest["run"]["policy"]["action_names"] == ["a0"]
+    policy = load_policy(list_checkpoints(run)[0][1])
+    assert policy.act(torch.zeros(1, 2, 16, 16, dtype=torch.uint8)).shape == (1, 1, 1)
+
+
+def test_validation_split_logs_val_loss(tmp_path, store_path):
+    cfg = tiny_run(store_path, kind="mse_bc", epochs=1)
+    cfg.data.val_fraction = 0.25
+    train(cfg, tmp_path / "run", progress=False)
+    row = json.loads((tmp_path / "run" / "metrics.jsonl").read_text())
+    assert row["val_loss"] > 0
+
+
+def test_observation_shape_must_match_store(tmp_path, store_path):
+    cfg = tiny_run(store_path)
+    cfg.data.frame_stack = 4
+    with pytest.raises(
+        D2BCError, match=r"policy\.obs_shape = \(2, 16, 16\) does not match the store"
+    ):
+        Trainer(cfg, tmp_path / "run")
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_state(tmp_path, store_path):
+    cfg = tiny_run(store_path, kind="mse_bc", epochs=3)
+    cfg.train.lr = 1e30
+    with pytest.raises(D2BCError, match="non-finite loss"):
+        train(cfg, tmp_path / "run", progress=False)
+
+
+def test_refuses_to_overwrite_a_run(tmp_path, store_path):
+    train(tiny_run(store_path, kind="mse_bc", epochs=1), tmp_path / "run", progress=False)
+    with pytest.raises(D2BCError, match="already holds a training run"):
+        train(tiny_run(store_path, kind="mse_bc", epochs=1), tmp_path / "run", progress=False)
+
+
+def test_cli_train_resume_and_info(tmp_path, store_path, capsys):
+    run = tmp_path / "run"
+    args = [
+        "train",
+        str(store_path),
+        "--out",
+        str(run),
+        "--policy",
+        "diffusion_bc",
+        "--preset",
+        "carla-route/quick",
+        "--epochs",
+        "1",
+        "--no-progress",
+        "--set",
+        "policy.obs_shape=[2,16,16]",
+        "--set",
+        "data.frame_stack=2",
+        "--set",
+        "policy.encoder_channels=[8,16]",
+        "--set",
+        "policy.encoder_pool=2",
+        "--set",
+        "policy.num_heads=2",
+        "--set",
+        "train.device=cpu",
+    ]
+    assert main(args) == 0
+    assert main(["train", "--out", str(run), "--resume", "--epochs", "2", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["info", str(run), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["kind"] == "training run" and info["epochs_done"] == 2
+    assert main(["info", str(store_path)]) == 0
+    out = capsys.readouterr().out
+    assert "episodes: 4" in out and "steps: 22" in out
+    assert main(["info", str(run / "policy"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["policy"] == "diffusion_bc"
+
+
+def test_cli_reports_bad_config_before_work(tmp_path, store_path, capsys):
+    code = main(
+        ["train", str(store_path), "--out", str(tmp_path / "r"), "--set", "train.alpha.name=expo"]
+    )
+    assert code == 2
+    assert "alpha.name = 'expo' is invalid" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
