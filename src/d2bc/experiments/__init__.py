@@ -12,7 +12,7 @@ from types import ModuleType
 
 from d2bc.errors import D2BCError
 
-EXPERIMENTS: dict[str, str] = {}
+EXPERIMENTS: dict[str, str] = {"claw": "d2bc.experiments.claw"}
 
 
 def load_experiment(name: str) -> ModuleType:

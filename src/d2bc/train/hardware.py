@@ -41,6 +41,14 @@ def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
 
 
 def describe(device: torch.device) -> str:
+    """A human name for the device, e.g. "NVIDIA H100" or "Intel Xeon ... (2 threads)"."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        model = names[0] if names else model
+    except OSError:
+        pass
+    return f"{model} ({torch.get_num_threads()} threads)"

@@ -1,0 +1,97 @@
+"""Milliseconds per action at batch 1 (paper CARLA policy: 192x192x4 input, T = 20).
+
+Compares MSE-BC, Diffusion-BC as d2bc runs it (encoder once per action, observation and time
+tokens cached, fused attention weights), the reference implementation's way (encoder recomputed
+at every denoising step), and DDIM with 5 steps. Prints one JSON object.
+
+    python benchmarks/bench_inference.py --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from common import hardware, median_seconds
+from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
+
+
+def naive_act(policy, obs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """The reference loop: every denoising step runs the whole network, encoder included."""
+    schedule = policy.schedule
+    x = policy.prepare_obs(obs)
+    sample = torch.randn(
+        (obs.shape[0], policy.config.action_dim), generator=generator, device=x.device
+    )
+    for i in reversed(range(schedule.num_steps)):
+        features = policy.encoder(x)
+        index = torch.full((obs.shape[0],), i, device=x.device)
+        eps = policy.denoiser(features, sample, schedule.time_input(index))
+        noise = torch.randn(sample.shape, generator=generator, device=x.device) if i > 0 else None
+        sample = schedule.ddpm_step(sample, eps, i, noise)
+    return sample
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--json", action="store_true", help="print only the JSON object")
+    parser.add_argument("--size", type=int, default=192)
+    parser.add_argument("--steps", type=int, default=20, help="diffusion steps T")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    pool = max(1, args.size // 24)
+    obs = torch.randint(0, 256, (1, 4, args.size, args.size), dtype=torch.uint8, device=device)
+
+    def make(kind: str, **diffusion) -> torch.nn.Module:
+        config = PolicyConfig(
+            kind=kind,
+            obs_shape=(4, args.size, args.size),
+            encoder_pool=pool,
+            diffusion=DiffusionConfig(num_steps=args.steps, **diffusion),
+        )
+        return build_policy(config, for_inference=True).to(device).use_channels_last().eval()
+
+    mse, dbc, ddim = (
+        make("mse_bc"),
+        make("diffusion_bc"),
+        make("diffusion_bc", sampler="ddim", ddim_steps=5),
+    )
+    ddim.load_state_dict(dbc.state_dict())
+    gen = torch.Generator(device=device).manual_seed(0)
+    ms = {}
+    with torch.no_grad():
+        ms["mse_bc"] = median_seconds(lambda: mse.act(obs), device, args.repeats, 3) * 1e3
+        ms["diffusion_bc_cached"] = (
+            median_seconds(lambda: dbc.act(obs, 1, gen), device, args.repeats, 3) * 1e3
+        )
+        ms["diffusion_bc_naive"] = (
+            median_seconds(lambda: naive_act(dbc, obs, gen), device, max(3, args.repeats // 5), 1)
+            * 1e3
+        )
+        ms["diffusion_bc_ddim5"] = (
+            median_seconds(lambda: ddim.act(obs, 1, gen), device, args.repeats, 3) * 1e3
+        )
+    result = {
+        "ms_per_action": {k: round(v, 3) for k, v in ms.items()},
+        "ratios": {
+            "diffusion_bc_cached / mse_bc": round(ms["diffusion_bc_cached"] / ms["mse_bc"], 3),
+            "diffusion_bc_naive / diffusion_bc_cached": round(
+                ms["diffusion_bc_naive"] / ms["diffusion_bc_cached"], 2
+            ),
+            "diffusion_bc_ddim5 / mse_bc": round(ms["diffusion_bc_ddim5"] / ms["mse_bc"], 3),
+        },
+        "config": {"input": [4, args.size, args.size], "T": args.steps, "batch": 1},
+        "hardware": hardware(device),
+    }
+    print(json.dumps(result, indent=None if args.json else 2))
+
+
+if __name__ == "__main__":
+    main()

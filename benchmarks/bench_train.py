@@ -1,0 +1,122 @@
+"""Training throughput (samples/s) of the three policies and of the data loader.
+
+One optimiser step per measurement at the paper's CARLA input (192x192x4, batch 32) by
+default, in fp32 and in bf16 autocast with channels-last, plus the stacked-frame loader alone
+on an in-memory store of the same frames. Prints one JSON object.
+
+    python benchmarks/bench_train.py --json [--size 96] [--batch 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import hardware, median_seconds
+from d2bc.data.dataset import StackedFrameDataset
+from d2bc.data.store import EpisodeStore, StoreSpec
+from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
+
+
+def step_fn(
+    kind: str, size: int, batch: dict, device: torch.device, bf16: bool, channels_last: bool
+):
+    torch.manual_seed(0)
+    config = PolicyConfig(
+        kind=kind,
+        obs_shape=(4, size, size),
+        encoder_pool=max(1, size // 24),
+        diffusion=DiffusionConfig(num_steps=20),
+    )
+    policy = build_policy(config).to(device)
+    if channels_last:
+        policy.use_channels_last()
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else nullcontext()
+
+    def step() -> None:
+        with autocast:
+            loss = policy.loss(batch, 0.3)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--json", action="store_true", help="print only the JSON object")
+    parser.add_argument("--size", type=int, default=192)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    rng = np.random.default_rng(0)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = StoreSpec(
+            "bench-v0", (args.size, args.size), ("steer", "throttle"), (-1.0, 0.0), (1.0, 1.0)
+        )
+        store = EpisodeStore.create(Path(tmp) / "bench.zarr", spec)
+        lengths = [200] * 10
+        frames = (rng.integers(0, 4, (sum(lengths), args.size, args.size)) * 60).astype(np.uint8)
+        store.append_episodes(lengths, frames, rng.uniform(0, 1, (sum(lengths), 2)))
+        dataset = StackedFrameDataset(store, frame_stack=4)
+        gen = torch.Generator().manual_seed(0)
+
+        def load() -> dict:
+            out = dataset.get_batch(
+                torch.randint(0, len(dataset), (args.batch,), generator=gen).numpy()
+            )
+            out["obs"] = out["obs"].to(device, non_blocking=True)
+            return out
+
+        samples_per_s = {"loader": args.batch / median_seconds(load, device, 50, 5)}
+        batch = load()
+
+    for precision, bf16, channels_last in (
+        ("fp32", False, False),
+        ("bf16_channels_last", True, True),
+    ):
+        for kind in ("mse_bc", "diffusion_bc", "diffusion_2bc"):
+            step = step_fn(kind, args.size, batch, device, bf16, channels_last)
+            samples_per_s[f"{kind}/{precision}"] = args.batch / median_seconds(
+                step, device, args.repeats, 2
+            )
+
+    fastest = max(v for k, v in samples_per_s.items() if k != "loader")
+    result = {
+        "samples_per_s": {k: round(v, 1) for k, v in samples_per_s.items()},
+        "ratios": {
+            **{
+                f"diffusion_2bc_step_time / mse_bc_step_time ({p})": round(
+                    samples_per_s[f"mse_bc/{p}"] / samples_per_s[f"diffusion_2bc/{p}"], 3
+                )
+                for p in ("fp32", "bf16_channels_last")
+            },
+            **{
+                f"bf16_channels_last speed-up ({k})": round(
+                    samples_per_s[f"{k}/bf16_channels_last"] / samples_per_s[f"{k}/fp32"], 2
+                )
+                for k in ("mse_bc", "diffusion_bc", "diffusion_2bc")
+            },
+            "loader / fastest training step": round(samples_per_s["loader"] / fastest, 1),
+        },
+        "config": {"input": [4, args.size, args.size], "batch": args.batch, "T": 20},
+        "hardware": hardware(device),
+    }
+    print(json.dumps(result, indent=None if args.json else 2))
+
+
+if __name__ == "__main__":
+    main()

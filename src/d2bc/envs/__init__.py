@@ -1,0 +1,1 @@
+"""Environments with expert demonstrations (the task side: data sources and their metrics)."""

@@ -1,0 +1,295 @@
+"""Claw (paper Sec. 5.2, Table 4): four methods x two data fractions, scored on 7 held-out scenes.
+
+d2bc reproduce claw --preset quick|paper --out DIR
+
+DIR/data/train.zarr          the (image, valid point) pairs
+DIR/data/eval_scenes.npz     the 7 held-out scenes with their masks
+DIR/runs/<method>-<pct>/     one training run per method and data fraction
+DIR/samples/<run>.npz        the 300 sampled actions per evaluation scene
+DIR/results.csv              method, data_fraction, mean_distance, mode_coverage, ...
+DIR/results_per_scene.csv    the same per evaluation scene
+DIR/results.md               the table beside the paper's, and the figures
+DIR/figures/samples_<run>.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from d2bc.config import RunConfig, preset
+from d2bc.data.store import EpisodeStore
+from d2bc.envs.claw import ClawScores
+from d2bc.envs.claw.dataset import collect_claw, eval_scenes, load_scenes, save_scenes
+from d2bc.errors import D2BCError
+from d2bc.policies import AlphaSchedule, Policy, load_policy
+from d2bc.policies.io import atomic_write_bytes, atomic_write_json
+from d2bc.report.claw import plot_samples
+from d2bc.report.tables import markdown_table, read_csv, write_csv
+from d2bc.train import train
+from d2bc.train.trainer import STATE_FILE
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    slug: str
+    kind: str
+    alpha: AlphaSchedule | None = None
+
+
+METHODS = (
+    Method("MSE-BC", "mse-bc", "mse_bc"),
+    Method("Diffusion-BC", "diffusion-bc", "diffusion_bc"),
+    Method(
+        "Diffusion-2BC (exponential)",
+        "diffusion-2bc-exp",
+        "diffusion_2bc",
+        AlphaSchedule("exponential"),
+    ),
+    Method(
+        "Diffusion-2BC (fixed 0.3)",
+        "diffusion-2bc-fixed",
+        "diffusion_2bc",
+        AlphaSchedule("fixed", 0.3),
+    ),
+)
+
+# Paper Table 4: mean distance, full data / 90% data.
+PAPER = {
+    "MSE-BC": (4.02, 4.25),
+    "Diffusion-BC": (0.68, 0.70),
+    "Diffusion-2BC (exponential)": (0.63, 0.69),
+    "Diffusion-2BC (fixed 0.3)": (0.61, 0.63),
+}
+
+
+@dataclass
+class ClawPreset:
+    """Experiment-level settings; model and optimiser settings live in the run preset."""
+
+    num_pairs: int
+    run_preset: str
+    fractions: tuple[float, ...] = (1.0, 0.9)
+    samples_per_scene: int = 300
+    overrides: tuple[str, ...] = field(default_factory=tuple)
+
+
+PRESETS = {
+    "paper": ClawPreset(num_pairs=20_000, run_preset="claw/paper"),
+    "quick": ClawPreset(num_pairs=6_000, run_preset="claw/quick"),
+}
+
+
+def method_of(config: RunConfig) -> str:
+    """The table name of the method a run configuration trains."""
+    kind = config.policy.kind
+    if kind == "diffusion_2bc":
+        a = config.train.alpha
+        return f"Diffusion-2BC ({'fixed ' + format(a.value, 'g') if a.name == 'fixed' else a.name})"
+    return {"mse_bc": "MSE-BC", "diffusion_bc": "Diffusion-BC"}[kind]
+
+
+def run_config(
+    exp: ClawPreset, method: Method, fraction: float, store: Path, seed: int
+) -> RunConfig:
+    config = preset(exp.run_preset).with_overrides(list(exp.overrides))
+    config.policy.kind = method.kind
+    if method.alpha is not None:
+        config.train.alpha = method.alpha
+    config.data.store = str(store)
+    config.data.fraction = fraction
+    config.train.seed = seed
+    return config.validate()
+
+
+# ---------------------------------------------------------------------- stages
+def collect_stage(out: Path, exp: ClawPreset, seed: int, progress: bool) -> tuple[Path, Path]:
+    data = out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    store_path, scenes_path = data / "train.zarr", data / "eval_scenes.npz"
+    store = collect_claw(store_path, exp.num_pairs, seed, progress)
+    if store.num_episodes < exp.num_pairs:
+        raise D2BCError(f"{store_path}: holds {store.num_episodes} pairs, expected {exp.num_pairs}")
+    scenes = eval_scenes(seed)
+    train_hashes = {hashlib.sha1(img.tobytes()).digest() for img in store.read("obs")}
+    leaked = [
+        i for i, s in enumerate(scenes) if hashlib.sha1(s.image.tobytes()).digest() in train_hashes
+    ]
+    if leaked:
+        raise D2BCError(f"evaluation scenes {leaked} also occur in the training data")
+    tmp = scenes_path.with_name(".eval_scenes.tmp.npz")
+    save_scenes(tmp, scenes)
+    tmp.replace(scenes_path)
+    return store_path, scenes_path
+
+
+def train_stage(out: Path, exp: ClawPreset, store: Path, seed: int, progress: bool) -> list[Path]:
+    """Train every method on every fraction; finished runs are kept, interrupted ones resumed."""
+    runs = []
+    for fraction in exp.fractions:
+        for method in METHODS:
+            run_dir = out / "runs" / f"{method.slug}-{round(fraction * 100)}"
+            runs.append(run_dir)
+            if (run_dir / "policy" / "model.safetensors").is_file():
+                continue
+            config = run_config(exp, method, fraction, store, seed)
+            start = time.perf_counter()
+            print(
+                f"[claw] training {method.name} on {fraction:.0%} of the data -> {run_dir}",
+                flush=True,
+            )
+            train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)
+            print(f"[claw]   done in {time.perf_counter() - start:.0f} s", flush=True)
+    return runs
+
+
+def sample_actions(policy: Policy, scenes, samples: int, seed: int) -> np.ndarray:
+    """(scenes, samples, 2) actions; all samples of all scenes in one batched call."""
+    obs = torch.from_numpy(np.stack([s.image for s in scenes])).permute(0, 3, 1, 2).contiguous()
+    generator = torch.Generator(device=policy.device).manual_seed(seed)
+    return policy.act(obs, samples, generator).cpu().numpy()
+
+
+def resolve_policy_dir(path: Path) -> Path:
+    if (path / "model.safetensors").is_file():
+        return path
+    if (path / "policy" / "model.safetensors").is_file():
+        return path / "policy"
+    raise D2BCError(f"{path}: neither a saved policy nor a finished training run")
+
+
+def evaluate_stage(
+    out: Path, runs: list[Path], scenes_path: Path, samples: int, seed: int
+) -> list[dict]:
+    scenes = load_scenes(scenes_path)
+    rows, scene_rows = [], []
+    (out / "samples").mkdir(parents=True, exist_ok=True)
+    for run in runs:
+        policy_dir = resolve_policy_dir(run)
+        run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir.parent.parent
+        manifest = json.loads((run_dir / "config.json").read_text())
+        config = RunConfig.from_dict(manifest["run"], str(run_dir / "config.json"))
+        policy = load_policy(policy_dir, "cuda" if torch.cuda.is_available() else "cpu")
+        actions = sample_actions(policy, scenes, samples, seed)
+        np.savez_compressed(out / "samples" / f"{run_dir.name}.npz", actions=actions)
+        per_scene = [ClawScores.of(a, s) for a, s in zip(actions, scenes, strict=True)]
+        base = {
+            "method": method_of(config),
+            "data_fraction": config.data.fraction,
+            "run": run_dir.name,
+            "epochs": config.train.epochs,
+        }
+        for i, (score, scene) in enumerate(zip(per_scene, scenes, strict=True)):
+            scene_rows.append(
+                {**base, "scene": i, "num_objects": scene.num_objects, **asdict(score)}
+            )
+        rows.append(
+            {
+                **base,
+                "mean_distance": float(np.mean([s.mean_distance for s in per_scene])),
+                "mode_coverage": float(np.mean([s.mode_coverage for s in per_scene])),
+                "inside_rate": float(np.mean([s.inside_rate for s in per_scene])),
+                "samples_per_scene": samples,
+                "distance_unit": "mask pixels (1/64 image width)",
+            }
+        )
+    write_csv(out / "results.csv", rows)
+    write_csv(out / "results_per_scene.csv", scene_rows)
+    return rows
+
+
+def report_stage(out: Path, scenes_path: Path) -> Path:
+    results = out / "results.csv"
+    if not results.is_file():
+        raise D2BCError(f"{results}: no results yet; run `d2bc evaluate claw` first")
+    rows = read_csv(results)
+    scenes = load_scenes(scenes_path)
+    per_scene = read_csv(out / "results_per_scene.csv")
+    lines = [
+        "# Claw (paper Table 4)",
+        "",
+        "Mean Euclidean distance from each sampled action to the nearest valid point, in mask "
+        "pixels (1/64 of the image width; 0 inside an object), over 7 held-out scenes x "
+        f"{rows[0]['samples_per_scene']} samples. Mode coverage (ours): fraction of a scene's "
+        "objects that receive at least 5% of the samples. Paper values for reference; their "
+        "scenes, unit conversion and data differ from ours.",
+        "",
+    ]
+    table = []
+    for row in rows:
+        paper = PAPER.get(row["method"])
+        frac = float(row["data_fraction"])
+        paper_value = None if paper is None else paper[0 if frac == 1.0 else 1]
+        table.append(
+            [row["method"], f"{frac:.0%}", float(row["mean_distance"]), paper_value,
+             float(row["mode_coverage"]), float(row["inside_rate"])]
+        )  # fmt: skip
+    header = ["method", "data", "mean distance (px)", "paper", "mode coverage", "inside rate"]
+    lines += [markdown_table(header, table), "", "## Samples", ""]
+    for row in rows:
+        actions = np.load(out / "samples" / f"{row['run']}.npz")["actions"]
+        scores = [r for r in per_scene if r["run"] == row["run"]]
+        scores = [{k: float(r[k]) for k in ("mean_distance", "mode_coverage")} for r in scores]
+        figure = out / "figures" / f"samples_{row['run']}.png"
+        title = f"{row['method']}, {float(row['data_fraction']):.0%} data"
+        plot_samples(figure, title, scenes, actions, scores)
+        lines += [f"![{title}](figures/{figure.name})", ""]
+    page = out / "results.md"
+    atomic_write_bytes(page, "\n".join(lines).encode())
+    return page
+
+
+# ---------------------------------------------------------------------- command-line stages
+def _preset(args: argparse.Namespace) -> ClawPreset:
+    return PRESETS[args.preset]
+
+
+def collect(args: argparse.Namespace) -> int:
+    store, scenes = collect_stage(Path(args.out), _preset(args), args.seed, not args.no_progress)
+    print(f"claw data: {store} ({EpisodeStore.open(store).num_episodes} pairs), {scenes}")
+    return 0
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    scenes_path = out / "data" / "eval_scenes.npz"
+    if not scenes_path.is_file():
+        raise D2BCError(f"{scenes_path}: missing; run `d2bc collect claw --out {out}` first")
+    rows = evaluate_stage(
+        out, [Path(r) for r in args.runs], scenes_path, _preset(args).samples_per_scene, args.seed
+    )
+    for row in rows:
+        print(f"{row['method']:<30} {row['data_fraction']:.0%}  distance {row['mean_distance']:.3f} px  "
+              f"coverage {row['mode_coverage']:.3f}")  # fmt: skip
+    return 0
+
+
+def report(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    print(f"report: {report_stage(out, out / 'data' / 'eval_scenes.npz')}")
+    return 0
+
+
+def reproduce(args: argparse.Namespace) -> int:
+    out, exp, progress = Path(args.out), _preset(args), not args.no_progress
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(
+        out / "experiment.json",
+        {"experiment": "claw", "preset": args.preset, "seed": args.seed, "settings": asdict(exp)},
+    )
+    start = time.perf_counter()
+    store, scenes_path = collect_stage(out, exp, args.seed, progress)
+    runs = train_stage(out, exp, store, args.seed, progress)
+    evaluate_stage(out, runs, scenes_path, exp.samples_per_scene, args.seed)
+    page = report_stage(out, scenes_path)
+    print(page.read_text().split("## Samples")[0])
+    print(f"[claw] finished in {time.perf_counter() - start:.0f} s; report: {page}")
+    return 0

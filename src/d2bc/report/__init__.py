@@ -1,0 +1,1 @@
+"""Reports: tables beside the paper's numbers, and figures."""
