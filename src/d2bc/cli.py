@@ -152,6 +152,47 @@ def _print_tree(data: dict[str, Any], indent: int = 0) -> None:
             print(" " * indent + f"{key}: {value}")
 
 
+def _add_drive(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "drive",
+        help="drive one rollout in the embedded CARLA-map simulator, save a GIF and a summary",
+        description=(
+            "Drive the PID expert or a trained policy on Town01 / Town02 and write "
+            "OUT/rollout.gif (the BEV beside a map inset with the trajectory) and "
+            "OUT/summary.json (distance, completion, ending, trajectory)."
+        ),
+    )
+    p.add_argument("--policy", default="expert", help="'expert' or a saved policy folder")
+    p.add_argument("--town", default="Town01", choices=["Town01", "Town02"])
+    p.add_argument("--route", default="leaderboard:0", help="'leaderboard:N' or 'random'")
+    p.add_argument("--route-free", action="store_true", help="no route channel, relaxed rules")
+    p.add_argument("--max-steps", type=int, default=3000, help="horizon (0.1 s steps)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data-dir", help="folder with maps/ and routes/ (default: $D2BC_DATA_DIR)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_cmd_drive)
+
+
+def _cmd_drive(args: argparse.Namespace) -> int:
+    from d2bc.envs.driving.drive import drive
+
+    summary = drive(
+        args.policy,
+        args.town,
+        args.route,
+        Path(args.out),
+        seed=args.seed,
+        route_free=args.route_free,
+        max_steps=args.max_steps,
+        data_dir=args.data_dir,
+        progress=not args.no_progress,
+    )
+    summary.pop("trajectory")
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from d2bc import __version__
     from d2bc.experiments import add_experiment_commands
@@ -168,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_train(sub)
     _add_info(sub)
+    _add_drive(sub)
     add_experiment_commands(sub)
     return parser
 

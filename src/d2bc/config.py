@@ -199,6 +199,22 @@ def _claw(epochs: int, precision: str) -> RunConfig:
     )
 
 
+def _claw_quick() -> RunConfig:
+    """CPU-sized Claw (about 17 minutes for all 8 runs on 2 cores), documented deviations:
+    half-width encoder and 4 attention heads (cheaper steps), batch 128 at lr 1e-3 (fewer,
+    larger steps), 4 noise draws per image (ours: more denoiser signal per encoder pass) and
+    16 Diffusion-X steps at sampling (the authors' CARLA sampler).
+    """
+    config = _claw(12, "auto")
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.policy.diffusion.noise_draws = 4
+    config.policy.diffusion.extra_steps = 16
+    config.train.batch_size = 128
+    config.train.lr = 1e-3
+    return config
+
+
 def _carracing(epochs: int, precision: str) -> RunConfig:
     return RunConfig(
         policy=PolicyConfig(
@@ -229,7 +245,7 @@ PRESETS: dict[str, Callable[[], RunConfig]] = {
     "carla-free/paper": lambda: _carla(192, 700, 10, AlphaSchedule("exponential"), route=False),
     "carla-free/quick": lambda: _carla(64, 40, 10, AlphaSchedule("exponential"), route=False),
     "claw/paper": lambda: _claw(150, "fp32"),
-    "claw/quick": lambda: _claw(15, "auto"),
+    "claw/quick": _claw_quick,
     "carracing/paper": lambda: _carracing(80, "fp32"),
     "carracing/quick": lambda: _carracing(10, "auto"),
 }

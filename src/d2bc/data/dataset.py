@@ -139,3 +139,33 @@ def load_frames(store: EpisodeStore, grayscale: bool) -> np.ndarray:
 def action_range(actions: np.ndarray) -> tuple[list[float], list[float]]:
     """Per-dimension min and max of a dataset's actions (for normalising from statistics)."""
     return actions.min(axis=0).tolist(), actions.max(axis=0).tolist()
+
+
+class FrameStack:
+    """The online twin of `stack_indices`: builds the policy input step by step in a rollout.
+
+    Frames are converted exactly as in training (luma if `grayscale`, channels first); at an
+    episode's start the first frame fills the whole stack.
+    """
+
+    def __init__(self, frame_stack: int, grayscale: bool) -> None:
+        self.frame_stack = frame_stack
+        self.grayscale = grayscale
+        self.frames: list[np.ndarray] = []
+
+    def _convert(self, frame: np.ndarray) -> np.ndarray:
+        if frame.ndim == 3 and self.grayscale:
+            frame = to_grayscale(frame)
+        return frame[None] if frame.ndim == 2 else frame.transpose(2, 0, 1)
+
+    def reset(self, frame: np.ndarray) -> np.ndarray:
+        self.frames = [self._convert(frame)] * self.frame_stack
+        return self.observation()
+
+    def push(self, frame: np.ndarray) -> np.ndarray:
+        self.frames = [*self.frames[1:], self._convert(frame)]
+        return self.observation()
+
+    def observation(self) -> np.ndarray:
+        """(frame_stack x channels, H, W) uint8, oldest frame first."""
+        return np.concatenate(self.frames, axis=0)

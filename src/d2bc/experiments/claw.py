@@ -84,7 +84,7 @@ class ClawPreset:
 
 PRESETS = {
     "paper": ClawPreset(num_pairs=20_000, run_preset="claw/paper"),
-    "quick": ClawPreset(num_pairs=6_000, run_preset="claw/quick"),
+    "quick": ClawPreset(num_pairs=8_000, run_preset="claw/quick"),
 }
 
 

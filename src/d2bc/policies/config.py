@@ -24,6 +24,9 @@ class DiffusionConfig:
     ddim_steps: int | None = None
     # "Diffusion-X": M extra noise-free steps at t = 1 after the chain (authors' CARLA code: 16).
     extra_steps: int = 0
+    # Noise draws per observation in training (ours; the paper draws 1). The encoder runs once
+    # per observation; each draw adds a cheap denoiser pass, lowering the gradient's variance.
+    noise_draws: int = 1
     # Classifier-free guidance; the paper's runs use 0 and 0.
     context_dropout: float = 0.0
     guidance_weight: float = 0.0
@@ -47,6 +50,7 @@ class DiffusionConfig:
                 self.ddim_steps,
                 f"between 1 and num_steps={self.num_steps}",
             )
+        _check(self.noise_draws >= 1, "diffusion.noise_draws", self.noise_draws, ">= 1")
         _check(self.extra_steps >= 0, "diffusion.extra_steps", self.extra_steps, ">= 0")
         _check(
             0.0 <= self.context_dropout < 1.0,

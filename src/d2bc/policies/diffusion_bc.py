@@ -22,7 +22,13 @@ class DiffusionBCPolicy(Policy):
         self.schedule = NoiseSchedule(config.diffusion)
 
     def diffusion_loss(self, features: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """L_DBC: one timestep and one noise vector drawn independently per sample."""
+        """L_DBC: a timestep and a noise vector drawn independently per sample (and per draw,
+        with `noise_draws` > 1: the mean over draws, an unbiased estimate of the same loss).
+        """
+        draws = self.config.diffusion.noise_draws
+        if draws > 1:
+            features = features.repeat(draws, 1)
+            target = target.repeat(draws, 1)
         batch = target.shape[0]
         index = torch.randint(0, self.schedule.num_steps, (batch,), device=target.device)
         noise = torch.randn_like(target)

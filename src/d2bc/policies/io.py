@@ -41,8 +41,17 @@ def atomic_write_json(path: Path, payload: Any) -> None:
     atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
 
 
-def save_policy(policy, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
-    """Write the inference artefact of `policy` into directory `path`."""
+def save_policy(
+    policy,
+    path: str | Path,
+    metadata: dict[str, Any] | None = None,
+    observation: dict[str, Any] | None = None,
+) -> Path:
+    """Write the inference artefact of `policy` into directory `path`.
+
+    `observation` records how frames become the policy input (frame_stack, grayscale, env_id),
+    so that a rollout can build the same input from the environment.
+    """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.inference_state_dict().items()}
@@ -61,6 +70,7 @@ def save_policy(policy, path: str | Path, metadata: dict[str, Any] | None = None
             "observation": {
                 "shape_chw": list(policy.config.obs_shape),
                 "dtype": "uint8 in [0, 255] or float in [0, 1]",
+                **(observation or {}),
             },
             "action": {
                 "names": list(policy.config.action_names),

@@ -13,6 +13,7 @@ exactly as an uninterrupted one would.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -83,7 +84,7 @@ class Trainer:
         evaluate: EvaluateHook | None = None,
         progress: bool = True,
     ) -> None:
-        config.validate()
+        config = copy.deepcopy(config).validate()
         if not config.data.store:
             raise D2BCError("data.store is empty: pass the episode store to train on")
         self.run_dir = Path(run_dir)
@@ -230,7 +231,10 @@ class Trainer:
                 row["val_loss"] = self._validation_loss(epoch)
             if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
                 ckpt = save_policy(
-                    self.policy, checkpoint_dir(self.run_dir, epoch), {"epoch": epoch, **row}
+                    self.policy,
+                    checkpoint_dir(self.run_dir, epoch),
+                    {"epoch": epoch, **row},
+                    self._observation_spec(),
                 )
                 if self.evaluate and cfg.eval_every and epoch % cfg.eval_every == 0:
                     row.update(self.evaluate(self.policy, epoch, ckpt))
@@ -239,7 +243,17 @@ class Trainer:
             self._log(row)
         if self._tensorboard is not None:
             self._tensorboard.close()
-        return save_policy(self.policy, self.run_dir / "policy", {"epoch": self.epoch})
+        return save_policy(
+            self.policy, self.run_dir / "policy", {"epoch": self.epoch}, self._observation_spec()
+        )
+
+    def _observation_spec(self) -> dict[str, Any]:
+        data = self.config.data
+        return {
+            "frame_stack": data.frame_stack,
+            "grayscale": data.grayscale,
+            "env_id": self.store.spec.env_id,
+        }
 
     def _train_epoch(self, epoch: int) -> dict[str, Any]:
         cfg = self.config.train

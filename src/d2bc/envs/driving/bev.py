@@ -1,0 +1,151 @@
+"""Bird's-eye view: a pre-rendered town raster and ego-centred, heading-up crops (SPEC 4).
+
+The raster holds one label per pixel (background, road, lane boundary) at `ppm` pixels per
+metre; a crop is one affine warp of it (nearest neighbour, so colours stay exact), then a
+colour lookup; the route, when shown, is drawn per step on top. Colours are the paper's: blue
+road, magenta lane boundaries, black background, yellow planned route.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from d2bc.envs.driving.town import Town
+
+BACKGROUND, ROAD, BOUNDARY = 0, 1, 2
+COLOURS = np.array([[0, 0, 0], [0, 0, 255], [255, 0, 255]], dtype=np.uint8)
+ROUTE_COLOUR = (255, 255, 0)
+
+
+@dataclass(frozen=True)
+class BEVConfig:
+    size: int = 192  # output is size x size pixels
+    ppm: float = 5.0  # pixels per metre
+    ego_from_bottom: int = 40  # ego position, pixels above the bottom edge
+    boundary_width_m: float = 0.3
+    route_width_m: float = 1.2
+
+    def scaled(self, size: int) -> BEVConfig:
+        """The same field of view (38.4 m at the paper's settings) at another resolution."""
+        f = size / self.size
+        return BEVConfig(
+            size,
+            self.ppm * f,
+            round(self.ego_from_bottom * f),
+            self.boundary_width_m,
+            self.route_width_m,
+        )
+
+
+class TownRaster:
+    """Labels of a whole town at `ppm` pixels per metre, drawn once from its lane samples."""
+
+    def __init__(self, town: Town, ppm: float = 5.0, margin_m: float = 40.0) -> None:
+        xmin, ymin, xmax, ymax = town.extent()
+        self.ppm = ppm
+        self.origin = np.array([xmin - margin_m, ymin - margin_m])
+        width = int(np.ceil((xmax - xmin + 2 * margin_m) * ppm))
+        height = int(np.ceil((ymax - ymin + 2 * margin_m) * ppm))
+        labels = np.zeros((height, width), np.uint8)
+        lanes = town.lanes
+        normal = np.stack([-np.sin(lanes.yaw), np.cos(lanes.yaw)], 1)  # vehicle's right
+        half = (lanes.width / 2)[:, None]
+        right, left = lanes.xy + normal * half, lanes.xy - normal * half
+        shift = 4  # sub-pixel precision for OpenCV drawing
+        scale = ppm * (1 << shift)
+        border_px = max(1, round(0.3 * ppm))
+        boundaries = []
+        for a, b in town.graph.edges:
+            quad = np.array([left[a], right[a], right[b], left[b]])
+            cv2.fillConvexPoly(labels, self._fixed(quad, scale), ROAD, cv2.LINE_8, shift)
+            same_lane = np.all(lanes.road_lane[a] == lanes.road_lane[b])
+            if same_lane and not (lanes.junction[a] or lanes.junction[b]):
+                boundaries += [self._fixed(np.array([left[a], left[b]]), scale),
+                               self._fixed(np.array([right[a], right[b]]), scale)]  # fmt: skip
+        cv2.polylines(labels, boundaries, False, BOUNDARY, border_px, cv2.LINE_8, shift)
+        self.labels = labels
+        # Metres from each background pixel to the nearest road pixel (0 on the road).
+        self.outside_m = (distance_transform_edt(labels == BACKGROUND) / ppm).astype(np.float32)
+
+    def _fixed(self, xy: np.ndarray, scale: float) -> np.ndarray:
+        return np.round((xy - self.origin) * scale).astype(np.int32)
+
+    def to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """Metres (CARLA frame) -> raster (col, row) floats."""
+        return (np.asarray(xy) - self.origin) * self.ppm
+
+    def label_at(self, xy: np.ndarray) -> np.ndarray:
+        """Labels under world points (N, 2); outside the raster counts as background."""
+        px = np.floor(self.to_pixels(np.atleast_2d(xy))).astype(int)
+        h, w = self.labels.shape
+        ok = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        out = np.zeros(len(px), np.uint8)
+        out[ok] = self.labels[px[ok, 1], px[ok, 0]]
+        return out
+
+    def distance_outside(self, xy: np.ndarray) -> np.ndarray:
+        """How far world points (N, 2) lie outside the driving lanes, metres (0 on them)."""
+        px = np.floor(self.to_pixels(np.atleast_2d(xy))).astype(int)
+        h, w = self.labels.shape
+        ok = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        out = np.full(len(px), np.inf, np.float32)
+        out[ok] = self.outside_m[px[ok, 1], px[ok, 0]]
+        return out
+
+    def rgb(self) -> np.ndarray:
+        return COLOURS[self.labels]
+
+
+class BEVRenderer:
+    """Ego-centred, heading-up crops of a town raster."""
+
+    def __init__(self, raster: TownRaster, config: BEVConfig = BEVConfig()) -> None:
+        self.raster = raster
+        self.config = config
+
+    def crop_matrix(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """2x3 affine map from output pixel (u, v) to raster pixel, for cv2.WARP_INVERSE_MAP."""
+        c = self.config
+        ratio = self.raster.ppm / c.ppm  # raster pixels per output pixel
+        fwd = np.array([np.cos(yaw), np.sin(yaw)])
+        right = np.array([-np.sin(yaw), np.cos(yaw)])
+        ego = self.raster.to_pixels((x, y))
+        # output u -> lateral (right) offset, v -> backward offset from the ego row.
+        col_u, col_v = right * ratio, -fwd * ratio
+        u0, v0 = c.size / 2, c.size - c.ego_from_bottom
+        offset = ego - col_u * u0 - col_v * v0
+        return np.array([[col_u[0], col_v[0], offset[0]], [col_u[1], col_v[1], offset[1]]])
+
+    def world_to_crop(self, xy: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+        """World points (N, 2) -> output pixel (u, v)."""
+        c = self.config
+        d = np.asarray(xy) - (x, y)
+        forward = d @ np.array([np.cos(yaw), np.sin(yaw)])
+        lateral = d @ np.array([-np.sin(yaw), np.cos(yaw)])
+        return np.stack(
+            [c.size / 2 + lateral * c.ppm, c.size - c.ego_from_bottom - forward * c.ppm], 1
+        )
+
+    def render(
+        self, x: float, y: float, yaw: float, route_xy: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(size, size, 3) uint8 RGB view; `route_xy` (N, 2) draws the planned route in yellow."""
+        c = self.config
+        labels = cv2.warpAffine(
+            self.raster.labels,
+            self.crop_matrix(x, y, yaw),
+            (c.size, c.size),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=BACKGROUND,
+        )
+        image = COLOURS[labels]
+        if route_xy is not None and len(route_xy) > 1:
+            pts = np.round(self.world_to_crop(route_xy, x, y, yaw) * 16).astype(np.int32)
+            width = max(1, round(c.route_width_m * c.ppm))
+            cv2.polylines(image, [pts], False, ROUTE_COLOUR, width, cv2.LINE_8, 4)
+        return image

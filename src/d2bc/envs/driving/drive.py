@@ -1,0 +1,147 @@
+"""One rollout of the expert or a trained policy, saved as a GIF and a JSON summary.
+
+    d2bc drive --policy expert|CHECKPOINT --town Town02 --route leaderboard:0 --out DIR
+
+The GIF shows the BEV the policy sees beside a map inset with the trajectory so far.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image
+from tqdm.auto import tqdm
+
+from d2bc.data.dataset import FrameStack
+from d2bc.envs.driving.assets import resolve_asset
+from d2bc.envs.driving.bev import BEVConfig
+from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
+from d2bc.envs.driving.expert import PIDExpert
+from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
+from d2bc.errors import D2BCError
+from d2bc.policies import load_policy
+from d2bc.policies.io import atomic_write_json, read_policy_config
+
+ROUTE_FILES = {"Town01": "routes_training", "Town02": "routes_testing"}
+
+
+def pick_route(env: DrivingEnv, spec: str, seed: int, data_dir: str | None) -> Route:
+    """ "leaderboard:N" (the N-th route of the town in its Leaderboard file) or "random"."""
+    if spec == "random":
+        return random_route(env.town, np.random.default_rng(seed), 300.0, 1500.0)
+    kind, _, index = spec.partition(":")
+    if kind != "leaderboard" or not index.isdigit():
+        raise D2BCError(f"--route {spec!r} is invalid: expected 'random' or 'leaderboard:N'")
+    routes = leaderboard_routes(
+        env.town, resolve_asset(ROUTE_FILES[env.town.name], data_dir=data_dir)
+    )
+    if int(index) >= len(routes):
+        raise D2BCError(f"--route {spec!r}: {env.town.name} has {len(routes)} Leaderboard routes")
+    return routes[int(index)]
+
+
+class MapInset:
+    """The town map, scaled to `height` pixels, with a trajectory drawn on it."""
+
+    def __init__(self, env: DrivingEnv, height: int) -> None:
+        rgb = env.raster.rgb()
+        self.scale = height / rgb.shape[0]
+        self.base = cv2.resize(
+            rgb, (round(rgb.shape[1] * self.scale), height), interpolation=cv2.INTER_AREA
+        )
+        self.raster = env.raster
+
+    def draw(self, trajectory: np.ndarray, route: np.ndarray | None) -> np.ndarray:
+        image = self.base.copy()
+        for xy, colour in ((route, (255, 255, 0)), (trajectory, (0, 255, 0))):
+            if xy is not None and len(xy) > 1:
+                pts = np.round(self.raster.to_pixels(xy) * self.scale).astype(np.int32)
+                cv2.polylines(image, [pts], False, colour, 1)
+        tip = np.round(self.raster.to_pixels(trajectory[-1]) * self.scale).astype(int)
+        cv2.circle(image, tuple(int(v) for v in tip), 3, (255, 64, 64), -1)
+        return image
+
+
+def drive(
+    policy: str,
+    town: str,
+    route: str,
+    out: Path,
+    seed: int = 0,
+    route_free: bool = False,
+    max_steps: int = 3000,
+    gif_stride: int = 2,
+    data_dir: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    size, frame_stack, grayscale, model = 192, 4, True, None
+    if policy != "expert":
+        spec = read_policy_config(policy).get("observation", {})
+        shape = spec.get("shape_chw")
+        frame_stack, grayscale = int(spec.get("frame_stack", 4)), bool(spec.get("grayscale", True))
+        size = int(shape[-1]) if shape else 192
+        model = load_policy(policy, "cuda" if torch.cuda.is_available() else "cpu")
+    config = DrivingConfig(
+        town=town, bev=BEVConfig().scaled(size), horizon=max_steps, data_dir=data_dir
+    )
+    if route_free:
+        config = config.for_route_free()
+    env = DrivingEnv(config)
+    chosen = pick_route(env, route, seed, data_dir)
+    obs, info = env.reset(seed=seed, options={"route": chosen})
+    expert = PIDExpert(chosen.xy)
+    stack = FrameStack(frame_stack, grayscale)
+    policy_obs = stack.reset(obs)
+    generator = torch.Generator(device=model.device if model else "cpu").manual_seed(seed)
+    zoom = max(1, 384 // env.config.bev.size)  # GIF frames at least 384 px high
+    inset = MapInset(env, env.config.bev.size * zoom)
+    frames = []
+    bar = tqdm(total=max_steps, desc=f"drive {town}", disable=not progress, unit="step")
+    while True:
+        if model is None:
+            action = expert.act(env.state)
+        else:
+            action = model.act(torch.from_numpy(policy_obs)[None], 1, generator)[0, 0].cpu().numpy()
+        obs, _, terminated, truncated, info = env.step(action)
+        policy_obs = stack.push(obs)
+        if env.steps % gif_stride == 0 or terminated or truncated:
+            trajectory = np.array(env.trajectory)
+            view = np.repeat(np.repeat(obs, zoom, 0), zoom, 1)
+            frames.append(np.concatenate([view, inset.draw(trajectory, chosen.xy)], axis=1))
+        bar.update(1)
+        if terminated or truncated:
+            break
+    bar.close()
+    out.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(f) for f in frames]
+    gif = out / "rollout.gif"
+    images[0].save(
+        gif,
+        save_all=True,
+        append_images=images[1:],
+        duration=100 * gif_stride,
+        loop=0,
+        optimize=True,
+    )
+    summary = {
+        "policy": policy,
+        "town": town,
+        "route": chosen.name,
+        "route_length_m": chosen.length,
+        "route_conditioned": not route_free,
+        "seed": seed,
+        "distance_m": info["distance"],
+        "route_completion": info["route_completion"],
+        "horizon_completion": info["horizon_completion"],
+        "ending": info["ending"],
+        "infraction": info["infraction"],
+        "steps": info["steps"],
+        "gif": str(gif),
+        "trajectory": np.round(np.array(env.trajectory), 3).tolist(),
+    }
+    atomic_write_json(out / "summary.json", summary)
+    return summary

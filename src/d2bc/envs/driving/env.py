@@ -1,0 +1,191 @@
+"""The embedded driving environment: a gymnasium Env over a CARLA town's real road network.
+
+Observation: the ego BEV image (H, W, 3) uint8. Action: (steer in [-1, 1], throttle in [0, 1]),
+applied for 0.1 s. Episodes end at an infraction (terminated), at route completion
+(terminated, not an infraction) or at the horizon (truncated). `info` reports the distance
+travelled (m, sum of planar displacements), route completion, the ending and the pose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from functools import cache
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from d2bc.envs.driving.bev import BEVConfig, BEVRenderer, TownRaster
+from d2bc.envs.driving.routes import Route, random_route
+from d2bc.envs.driving.town import Town
+from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, footprint, step_vehicle
+
+CONTROL_HZ = 10.0
+
+
+@dataclass(frozen=True)
+class InfractionConfig:
+    """Which infractions end an episode (per protocol)."""
+
+    off_road: bool = True
+    # A wheel may lie this far outside the lanes (one raster pixel at 5 px/m, plus rounding).
+    off_road_tolerance_m: float = 0.25
+    wrong_lane: bool = True
+    wrong_lane_relaxed: bool = False  # tolerate short excursions in wide turns
+    relaxed_steps: int = 20  # 2 s against the lane before it counts, when relaxed
+    route_deviation_m: float | None = 3.5  # None: not checked (route-free)
+    blocked_seconds: float = 90.0
+    blocked_speed: float = 0.1
+
+
+@dataclass(frozen=True)
+class DrivingConfig:
+    town: str = "Town01"
+    route_conditioned: bool = True
+    bev: BEVConfig = field(default_factory=BEVConfig)
+    horizon: int = 3000
+    infractions: InfractionConfig = field(default_factory=InfractionConfig)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    random_route_length: tuple[float, float] = (300.0, 1500.0)
+    route_ahead_m: float = 60.0  # how much of the route is drawn
+    data_dir: str | None = None
+
+    def for_route_free(self) -> DrivingConfig:
+        return replace(
+            self,
+            route_conditioned=False,
+            infractions=replace(self.infractions, route_deviation_m=None, wrong_lane_relaxed=True),
+        )
+
+
+@cache
+def load_town(name: str, data_dir: str | None = None) -> tuple[Town, TownRaster]:
+    """Towns and rasters are immutable: build each once per process."""
+    town = Town(name, data_dir=data_dir)
+    return town, TownRaster(town)
+
+
+class DrivingEnv(gym.Env):
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(
+        self, config: DrivingConfig = DrivingConfig(), render_mode: str | None = None
+    ) -> None:
+        self.config = config
+        self.render_mode = render_mode
+        self.town, self.raster = load_town(config.town, config.data_dir)
+        self.renderer = BEVRenderer(self.raster, config.bev)
+        s = config.bev.size
+        self.observation_space = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
+        self.action_space = gym.spaces.Box(
+            np.array([-1.0, 0.0], np.float32), np.array([1.0, 1.0], np.float32), dtype=np.float32
+        )
+        self.route: Route | None = None
+        self.state = VehicleState(0.0, 0.0, 0.0)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """options: {"route": Route} to drive a given route, or {"start": (x, y, yaw)} for a
+        route-free start; otherwise a seeded random route.
+        """
+        super().reset(seed=seed)
+        options = options or {}
+        self.route = options.get("route")
+        start = options.get("start")
+        if self.route is None and start is None:
+            lo, hi = self.config.random_route_length
+            self.route = random_route(self.town, self.np_random, lo, hi)
+        if start is None:
+            assert self.route is not None
+            start = (*self.route.xy[0], self.route.yaw[0])
+        self.state = VehicleState(float(start[0]), float(start[1]), float(start[2]), 0.0)
+        self.steps = 0
+        self.distance = 0.0
+        self.slow_steps = 0
+        self.wrong_lane_steps = 0
+        self.route_index = 0
+        self.trajectory = [(self.state.x, self.state.y)]
+        return self._observation(), self._info(None)
+
+    def step(self, action):
+        steer, throttle = (float(a) for a in np.asarray(action, np.float64).reshape(-1)[:2])
+        previous = self.state
+        self.state = step_vehicle(previous, steer, throttle, 0.0, self.config.vehicle)
+        self.steps += 1
+        moved = math.hypot(self.state.x - previous.x, self.state.y - previous.y)
+        self.distance += moved
+        self.trajectory.append((self.state.x, self.state.y))
+        ending = self._check_ending()
+        terminated = ending not in (None, "horizon")
+        truncated = ending == "horizon"
+        return self._observation(), moved, terminated, truncated, self._info(ending)
+
+    # ------------------------------------------------------------------ checks
+    def _check_ending(self) -> str | None:
+        cfg, inf = self.config, self.config.infractions
+        st = self.state
+        wheels = np.array(footprint(st, cfg.vehicle))
+        if inf.off_road and self.raster.distance_outside(wheels).max() > inf.off_road_tolerance_m:
+            return "off_road"
+        if inf.wrong_lane and self._against_lane():
+            self.wrong_lane_steps += 1
+            if not inf.wrong_lane_relaxed or self.wrong_lane_steps > inf.relaxed_steps:
+                return "wrong_lane"
+        else:
+            self.wrong_lane_steps = 0
+        if self.route is not None:
+            window = self.route.xy[self.route_index : self.route_index + 50]
+            d = np.hypot(*(window - (st.x, st.y)).T)
+            self.route_index += int(np.argmin(d))
+            if inf.route_deviation_m is not None and d.min() > inf.route_deviation_m:
+                return "route_deviation"
+            if self.route_index >= len(self.route.xy) - 2:
+                return "route_completed"
+        self.slow_steps = self.slow_steps + 1 if st.speed < inf.blocked_speed else 0
+        if self.slow_steps >= inf.blocked_seconds * CONTROL_HZ:
+            return "blocked"
+        if self.steps >= cfg.horizon:
+            return "horizon"
+        return None
+
+    def _against_lane(self) -> bool:
+        """Outside junctions, driving against the direction of the lane under the vehicle."""
+        st = self.state
+        node = self.town._tree.query((st.x, st.y))[1]
+        if self.town.lanes.junction[node]:
+            return False
+        return math.cos(self.town.lanes.yaw[node] - st.yaw) < 0.0
+
+    # ------------------------------------------------------------------ outputs
+    def _route_ahead(self) -> np.ndarray | None:
+        if not self.config.route_conditioned or self.route is None:
+            return None
+        cum = self.route.cumulative
+        end = int(np.searchsorted(cum, cum[self.route_index] + self.config.route_ahead_m))
+        return self.route.xy[self.route_index : end + 1]
+
+    def _observation(self) -> np.ndarray:
+        st = self.state
+        return self.renderer.render(st.x, st.y, st.yaw, self._route_ahead())
+
+    def _info(self, ending: str | None) -> dict:
+        st = self.state
+        completion = 0.0
+        if self.route is not None and self.route.length > 0:
+            completion = float(self.route.cumulative[self.route_index] / self.route.length)
+        return {
+            "distance": self.distance,
+            "route_completion": completion,
+            "horizon_completion": self.steps / self.config.horizon,
+            "ending": ending,
+            "infraction": ending if ending not in (None, "horizon", "route_completed") else None,
+            "x": st.x,
+            "y": st.y,
+            "yaw": st.yaw,
+            "speed": st.speed,
+            "steps": self.steps,
+        }
+
+    def render(self):
+        return self._observation()

@@ -1,0 +1,134 @@
+"""A CARLA town from its OpenDRIVE file, with a lane-level routing graph.
+
+`carla.Map` (from the `carla` wheel, no server needed) provides waypoints, topology, lane
+types and junctions. On top of it, every driving lane is sampled densely (about 1 m); each
+sample is a node of a directed networkx graph whose edges follow the lanes and their
+successors through junctions. Routes are shortest paths in that graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+from scipy.spatial import cKDTree
+
+from d2bc.envs.driving.assets import resolve_asset
+from d2bc.errors import D2BCError
+
+TOWNS = ("Town01", "Town02")
+
+
+def _carla():
+    try:
+        import carla
+    except ImportError as exc:  # pragma: no cover - carla is a dependency
+        raise D2BCError(
+            "the driving simulator needs the `carla` wheel (Python 3.10-3.12): pip install carla==0.9.16"
+        ) from exc
+    return carla
+
+
+@dataclass
+class LaneSamples:
+    """Dense samples of every driving lane: position, heading, lane identity, junction flag."""
+
+    xy: np.ndarray  # (N, 2) metres, CARLA frame (x east, y south; yaw clockwise from x)
+    yaw: np.ndarray  # (N,) radians
+    width: np.ndarray  # (N,) lane width, metres
+    road_lane: np.ndarray  # (N, 2) int: road_id, lane_id
+    junction: np.ndarray  # (N,) bool
+
+
+class Town:
+    """One CARLA map: the carla.Map, its dense lane samples and the routing graph."""
+
+    def __init__(
+        self,
+        name: str,
+        xodr: str | Path | None = None,
+        data_dir: str | Path | None = None,
+        resolution: float = 1.0,
+    ) -> None:
+        if xodr is None and name not in TOWNS:
+            raise D2BCError(f"town {name!r} is unknown: expected one of {TOWNS} (or pass xodr)")
+        carla = _carla()
+        self.name = name
+        self.path = (
+            resolve_asset(name, explicit=xodr, data_dir=data_dir)
+            if xodr is None or name in TOWNS
+            else Path(xodr)
+        )
+        self.map = carla.Map(name, self.path.read_text())
+        self.resolution = resolution
+        self.lanes, self.graph = self._build_graph(resolution)
+        self._tree = cKDTree(self.lanes.xy)
+
+    # ------------------------------------------------------------------ graph
+    def _build_graph(self, resolution: float) -> tuple[LaneSamples, nx.DiGraph]:
+        xy, yaw, width, road_lane, junction = [], [], [], [], []
+        segments: list[tuple[int, int, tuple[float, float]]] = []  # first, last node, exit xy
+        graph = nx.DiGraph()
+        for entry, exit_ in self.map.get_topology():
+            points = [entry, *entry.next_until_lane_end(resolution)]
+            start = len(xy)
+            for wp in points:
+                t = wp.transform
+                xy.append((t.location.x, t.location.y))
+                yaw.append(np.deg2rad(t.rotation.yaw))
+                width.append(wp.lane_width)
+                road_lane.append((wp.road_id, wp.lane_id))
+                junction.append(wp.is_junction)
+            stop = len(xy) - 1
+            for i in range(start, stop):
+                graph.add_edge(i, i + 1, length=float(np.hypot(*np.subtract(xy[i + 1], xy[i]))))
+            exit_loc = exit_.transform.location
+            segments.append((start, stop, (exit_loc.x, exit_loc.y)))
+        # A segment continues into every segment that starts where it ends.
+        firsts = np.array([xy[first] for first, _, _ in segments])
+        starts_tree = cKDTree(firsts)
+        for first, last, exit_xy in segments:
+            for j in starts_tree.query_ball_point(exit_xy, 0.5):
+                successor = segments[j][0]
+                if successor != first:
+                    d = float(np.hypot(*np.subtract(xy[successor], xy[last])))
+                    graph.add_edge(last, successor, length=d)
+        lanes = LaneSamples(
+            np.asarray(xy, np.float64),
+            np.asarray(yaw, np.float64),
+            np.asarray(width, np.float64),
+            np.asarray(road_lane, np.int64),
+            np.asarray(junction, bool),
+        )
+        for n in range(len(lanes.xy)):
+            graph.add_node(n)
+        return lanes, graph
+
+    # ------------------------------------------------------------------ queries
+    def nearest_node(
+        self, x: float, y: float, yaw: float | None = None, radius: float = 4.0
+    ) -> int:
+        """The lane sample nearest to (x, y), among those heading within 90 degrees of `yaw`."""
+        candidates = self._tree.query_ball_point((x, y), radius)
+        if yaw is not None:
+            candidates = [c for c in candidates if np.cos(self.lanes.yaw[c] - yaw) > 0]
+        if not candidates:
+            dist, index = self._tree.query((x, y))
+            if yaw is None and dist <= 3 * radius:
+                return int(index)
+            raise D2BCError(f"{self.name}: no driving lane near ({x:.1f}, {y:.1f}) heading {yaw}")
+        d = np.hypot(*(self.lanes.xy[candidates] - (x, y)).T)
+        return int(candidates[int(np.argmin(d))])
+
+    def shortest_path(self, start: int, goal: int) -> list[int]:
+        try:
+            return nx.shortest_path(self.graph, start, goal, weight="length")
+        except nx.NetworkXNoPath as exc:
+            raise D2BCError(f"{self.name}: no route from node {start} to node {goal}") from exc
+
+    def extent(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of all lanes, metres."""
+        lo, hi = self.lanes.xy.min(0), self.lanes.xy.max(0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])

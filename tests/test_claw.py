@@ -1,0 +1,142 @@
+"""Claw: generator determinism and masks, the metric on hand-built cases, a tiny end-to-end run."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_dilation, distance_transform_edt
+
+from d2bc.data.store import EpisodeStore
+from d2bc.envs.claw import ClawGenerator, ClawScene, mode_coverage, nearest_valid_distance
+from d2bc.envs.claw.dataset import collect_claw, eval_scenes
+from d2bc.envs.claw.generator import COLOURS, MASK_SIZE, fixed_background
+
+
+def test_generator_is_deterministic_for_a_seed():
+    a, b = ClawGenerator(7).scene(), ClawGenerator(7).scene()
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.mask, b.mask)
+    c = ClawGenerator(8).scene()
+    assert not np.array_equal(a.image, c.image)
+
+
+def test_scenes_have_one_to_three_distinct_non_touching_objects():
+    gen = ClawGenerator(0)
+    counts = set()
+    for _ in range(60):
+        scene = gen.scene()
+        counts.add(scene.num_objects)
+        assert 1 <= scene.num_objects <= 3 and len(set(scene.shapes)) == scene.num_objects
+        assert set(np.unique(scene.labels)) == {-1, *range(scene.num_objects)}
+        assert np.array_equal(scene.mask, scene.labels >= 0)
+    assert counts == {1, 2, 3}
+
+
+def test_mask_matches_rendered_objects():
+    scene = ClawGenerator(3).scene(3)
+    background = (fixed_background() * 255).reshape(32, 2, 32, 2, 3).mean(axis=(1, 3))
+    changed = np.abs(scene.image.astype(float) - background).sum(-1) > 30  # 32x32
+    mask32 = scene.mask.reshape(32, 2, 32, 2).any(axis=(1, 3))
+    core32 = scene.mask.reshape(32, 2, 32, 2).all(axis=(1, 3))
+    assert np.all(changed[core32])  # fully covered pixels show an object colour
+    near_mask = binary_dilation(mask32, iterations=1)  # anti-aliased edges bleed by < 1 px
+    assert not np.any(changed & ~near_mask)  # nothing drawn away from the objects
+    for k, shape in enumerate(scene.shapes):
+        rows, cols = np.nonzero(scene.labels.reshape(32, 2, 32, 2).min(axis=(1, 3)) == k)
+        if len(rows):
+            colour = scene.image[rows[0], cols[0]] / 255
+            assert np.allclose(colour, COLOURS[shape], atol=0.02)
+
+
+def test_sampled_training_actions_lie_inside_their_mask():
+    gen = ClawGenerator(5)
+    for _ in range(50):
+        scene = gen.scene()
+        action = gen.valid_action(scene)
+        assert nearest_valid_distance(action[None], scene.mask)[0] == 0.0
+
+
+def _scene_with_squares(*boxes) -> ClawScene:
+    labels = np.full((MASK_SIZE, MASK_SIZE), -1, np.int8)
+    for k, (r0, r1, c0, c1) in enumerate(boxes):
+        labels[r0:r1, c0:c1] = k
+    return ClawScene(np.zeros((32, 32, 3), np.uint8), labels >= 0, labels, ("block",) * len(boxes))
+
+
+def test_metric_on_hand_built_cases():
+    scene = _scene_with_squares((10, 20, 10, 20), (40, 50, 40, 50))
+    inside = np.array([[15 / 64, 15 / 64], [45.2 / 64, 41.9 / 64]])
+    assert np.all(nearest_valid_distance(inside, scene.mask) == 0)
+    # Straight right of the first square: nearest centre is column 19.5 at the same row.
+    assert nearest_valid_distance(np.array([[25.5 / 64, 15.5 / 64]]), scene.mask)[
+        0
+    ] == pytest.approx(6.0)
+    # Diagonal from the second square's corner (pixel centre 49.5, 49.5).
+    d = nearest_valid_distance(np.array([[52.5 / 64, 53.5 / 64]]), scene.mask)[0]
+    assert d == pytest.approx(5.0)
+
+
+def test_metric_agrees_with_a_distance_transform_at_pixel_centres():
+    scene = ClawGenerator(11).scene(3)
+    edt = distance_transform_edt(~scene.mask)
+    rows, cols = np.meshgrid(np.arange(MASK_SIZE), np.arange(MASK_SIZE), indexing="ij")
+    points = np.stack([(cols.ravel() + 0.5) / 64, (rows.ravel() + 0.5) / 64], 1)
+    ours = nearest_valid_distance(points, scene.mask).reshape(MASK_SIZE, MASK_SIZE)
+    np.testing.assert_allclose(ours, edt, atol=1e-9)
+
+
+def test_mode_coverage():
+    scene = _scene_with_squares((10, 20, 10, 20), (40, 50, 40, 50))
+    on_first = np.tile([[15 / 64, 15 / 64]], (100, 1))
+    assert mode_coverage(on_first, scene) == 0.5
+    both = np.concatenate([on_first[:90], np.tile([[45 / 64, 45 / 64]], (10, 1))])
+    assert mode_coverage(both, scene) == 1.0
+    between = np.tile([[32 / 64, 32 / 64]], (100, 1))  # the mean of the two modes
+    assert mode_coverage(between, scene) == 0.0
+
+
+def test_collection_resumes_to_the_same_data(tmp_path):
+    full = collect_claw(tmp_path / "full.zarr", 1200, seed=1, progress=False)
+    collect_claw(tmp_path / "part.zarr", 500, seed=1, progress=False)
+    part = collect_claw(tmp_path / "part.zarr", 1200, seed=1, progress=False)
+    assert part.num_episodes == full.num_episodes == 1200
+    assert np.array_equal(part.read("obs"), full.read("obs"))
+    assert np.array_equal(part.read("action"), full.read("action"))
+
+
+def test_eval_scenes_cover_one_two_three_objects():
+    scenes = eval_scenes(0)
+    assert [s.num_objects for s in scenes] == [1, 1, 2, 2, 3, 3, 3]
+
+
+def test_tiny_end_to_end_run_writes_results(tmp_path, monkeypatch):
+    from d2bc.experiments import claw
+
+    tiny = claw.ClawPreset(
+        num_pairs=200,
+        run_preset="claw/quick",
+        samples_per_scene=20,
+        overrides=(
+            "train.epochs=1",
+            "train.batch_size=50",
+            "policy.encoder_channels=[8,16]",
+            "policy.num_heads=2",
+            "policy.diffusion.num_steps=5",
+        ),
+    )
+    monkeypatch.setitem(claw.PRESETS, "tiny", tiny)
+    args = argparse.Namespace(out=str(tmp_path / "claw"), preset="tiny", seed=0, no_progress=True)
+    assert claw.reproduce(args) == 0
+    with open(tmp_path / "claw" / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 8
+    assert {"method", "data_fraction", "mean_distance", "mode_coverage"} <= rows[0].keys()
+    assert {r["method"] for r in rows} == set(claw.PAPER)
+    assert {float(r["data_fraction"]) for r in rows} == {1.0, 0.9}
+    assert all(float(r["mean_distance"]) >= 0 for r in rows)
+    assert (tmp_path / "claw" / "figures" / "samples_mse-bc-100.png").is_file()
+    assert "| MSE-BC | 100% |" in (tmp_path / "claw" / "results.md").read_text()
+    store = EpisodeStore.open(tmp_path / "claw" / "data" / "train.zarr")
+    assert store.num_episodes == 200

@@ -1,0 +1,296 @@
+"""The embedded driving simulator on CARLA's Town01 / Town02 (maps read from ../shared)."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from d2bc.envs.driving import ENV_IDS, DrivingConfig, DrivingEnv, InfractionConfig
+from d2bc.envs.driving.assets import resolve_asset
+from d2bc.envs.driving.bev import BEVConfig, BEVRenderer
+from d2bc.envs.driving.env import load_town
+from d2bc.envs.driving.expert import PIDExpert
+from d2bc.envs.driving.routes import (
+    Route,
+    leaderboard_routes,
+    parse_leaderboard_routes,
+    random_route,
+    route_through,
+)
+from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, step_vehicle
+from d2bc.errors import D2BCError
+
+SHARED = Path(os.environ.get("D2BC_DATA_DIR", Path(__file__).resolve().parents[2] / "shared"))
+if not (SHARED / "maps" / "Town01.xodr").is_file():
+    pytest.skip(f"CARLA maps not found under {SHARED}", allow_module_level=True)
+DATA = str(SHARED)
+ROUTE_FILES = {"Town01": "routes_training", "Town02": "routes_testing"}
+BLUE, MAGENTA, YELLOW, BLACK = (0, 0, 255), (255, 0, 255), (255, 255, 0), (0, 0, 0)
+
+
+@pytest.fixture(scope="module")
+def town01():
+    return load_town("Town01", DATA)
+
+
+def make_env(**kw) -> DrivingEnv:
+    return DrivingEnv(DrivingConfig(data_dir=DATA, **kw))
+
+
+def straight_route(town, length: float = 60.0) -> Route:
+    """A route along a straight, junction-free stretch of lane."""
+    rng = np.random.default_rng(0)
+    while True:
+        route = random_route(town, rng, length, length + 1)
+        if not town.lanes.junction[route.nodes].any() and np.ptp(np.unwrap(route.yaw)) < 0.05:
+            return route
+
+
+# ------------------------------------------------------------------ maps and routes
+def test_maps_load_from_the_data_dir():
+    for name in ("Town01", "Town02"):
+        path = resolve_asset(name, data_dir=DATA, download=False)
+        assert path == SHARED / "maps" / f"{name}.xodr"
+
+
+def test_sha256_mismatch_is_refused(tmp_path):
+    bad = tmp_path / "maps" / "Town01.xodr"
+    bad.parent.mkdir()
+    shutil.copy(SHARED / "maps" / "Town01.xodr", bad)
+    with open(bad, "ab") as f:
+        f.write(b" ")
+    with pytest.raises(D2BCError, match=r"sha256 .* does not match"):
+        resolve_asset("Town01", data_dir=tmp_path, download=False)
+
+
+def test_missing_map_says_where_to_put_it(tmp_path, monkeypatch):
+    monkeypatch.delenv("D2BC_DATA_DIR", raising=False)
+    monkeypatch.setenv("D2BC_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.raises(D2BCError, match=r"Town02 not found.*maps/Town02\.xodr"):
+        resolve_asset("Town02", data_dir=tmp_path, download=False)
+
+
+def test_lane_graph_is_strongly_connected(town01):
+    import networkx as nx
+
+    town, _ = town01
+    assert nx.is_strongly_connected(town.graph)
+    steps = [d["length"] for *_, d in town.graph.edges(data=True)]
+    assert max(steps) < 1.5  # dense, about 1 m
+
+
+def test_leaderboard_routes_parse_and_connect(town01):
+    town, _ = town01
+    parsed = parse_leaderboard_routes(resolve_asset("routes_training", data_dir=DATA), "Town01")
+    assert len(parsed) == 10
+    routes = leaderboard_routes(town, resolve_asset("routes_training", data_dir=DATA))
+    for spec, route in zip(parsed, routes, strict=True):
+        start, goal = spec["waypoints"][0], spec["waypoints"][-1]
+        assert np.hypot(*(route.xy[0] - start[:2])) < 3.0
+        assert np.hypot(*(route.xy[-1] - goal[:2])) < 3.0
+        assert np.hypot(*np.diff(route.xy, axis=0).T).max() < 1.5
+        assert route.length > np.hypot(*np.subtract(goal[:2], start[:2]))
+
+
+def test_shortest_route_between_two_points(town01):
+    town, _ = town01
+    route = straight_route(town)
+    direct = route_through(town, [(*route.xy[0], route.yaw[0]), (*route.xy[-1], route.yaw[-1])])
+    assert direct.length == pytest.approx(route.length, rel=0.05)
+
+
+def test_random_routes_are_seeded_and_constrained(town01):
+    town, _ = town01
+    a = random_route(town, np.random.default_rng(3), 200, 400, min_turns=1)
+    b = random_route(town, np.random.default_rng(3), 200, 400, min_turns=1)
+    assert a.nodes == b.nodes and a.length >= 200
+
+
+# ------------------------------------------------------------------ rendering
+def test_bev_colours_and_heading_up_orientation(town01):
+    town, raster = town01
+    renderer = BEVRenderer(raster, BEVConfig())
+    route = straight_route(town)
+    north = np.nonzero(np.cos(town.lanes.yaw + math.pi / 2) > 0.999)[0]  # heading -y (north)
+    node = next(n for n in north if not town.lanes.junction[n])
+    x, y = town.lanes.xy[node]
+    image = renderer.render(x, y, town.lanes.yaw[node])
+    assert image.shape == (192, 192, 3)
+    colours = {tuple(c) for c in image.reshape(-1, 3)}
+    assert colours <= {BLACK, BLUE, MAGENTA}
+    ego_row = 192 - 40
+    assert tuple(image[ego_row, 96]) in (BLUE, MAGENTA)  # the ego stands on its lane
+    ahead = image[ego_row - 60 : ego_row - 10, 96]
+    assert np.all(np.any(ahead != 0, axis=1))  # the lane continues straight up
+    with_route = renderer.render(*route.xy[0], route.yaw[0], route.xy)
+    assert YELLOW in {tuple(c) for c in with_route.reshape(-1, 3)}
+    column = np.nonzero(np.all(with_route == YELLOW, axis=-1).any(axis=0))[0]
+    assert abs(column.mean() - 96) < 6  # the route runs up through the ego
+    rows = np.nonzero(np.all(with_route == YELLOW, axis=-1).any(axis=1))[0]
+    assert rows.max() <= ego_row + 4  # and starts at the ego: nothing drawn behind it
+
+
+def test_scaled_bev_keeps_the_field_of_view():
+    cfg = BEVConfig().scaled(64)
+    assert cfg.size / cfg.ppm == pytest.approx(192 / 5.0)
+    assert cfg.ego_from_bottom == round(40 / 3)
+
+
+# ------------------------------------------------------------------ vehicle
+def test_bicycle_straight_line():
+    state, travelled = VehicleState(0.0, 0.0, 0.0, 5.0), 0.0
+    for _ in range(10):
+        state = step_vehicle(state, 0.0, 0.3)
+        travelled += state.speed * VehicleParams().dt
+    assert state.y == pytest.approx(0.0) and state.yaw == 0.0
+    assert state.x == pytest.approx(travelled)
+    assert state.speed < 5.0  # 0.3 throttle (1.05 m/s^2) is below the resistance at 5 m/s
+
+
+def test_bicycle_circle_radius_matches_the_steering_geometry():
+    p = VehicleParams()
+    steer = 0.2
+    radius = p.wheelbase / math.tan(math.radians(p.max_steer_deg) * steer)
+    state = VehicleState(0.0, 0.0, 0.0, 4.0)
+    points = []
+    for _ in range(400):
+        # hold speed: throttle that balances resistance at 4 m/s
+        state = VehicleState(state.x, state.y, state.yaw, 4.0)
+        state = step_vehicle(state, steer, 0.5, 0.0, p)
+        points.append((state.x, state.y))
+    xy = np.array(points)
+    centre = (0.0, radius)  # positive steer turns right: clockwise, towards +y
+    r = np.hypot(*(xy - centre).T)
+    assert r.mean() == pytest.approx(radius, rel=0.03) and r.std() < 0.05 * radius
+
+
+def test_bicycle_is_deterministic_and_never_reverses():
+    a = b = VehicleState(1.0, 2.0, 0.3, 2.0)
+    for _ in range(50):
+        a, b = step_vehicle(a, 0.5, 0.0), step_vehicle(b, 0.5, 0.0)
+    assert a == b and a.speed == 0.0
+
+
+# ------------------------------------------------------------------ infractions
+def drive_until_end(env, policy, max_steps=5000):
+    for _ in range(max_steps):
+        *_, terminated, truncated, info = env.step(policy(env))
+        if terminated or truncated:
+            return info
+    raise AssertionError("episode did not end")
+
+
+def test_off_road_when_steering_off_the_lane(town01):
+    env = make_env(infractions=InfractionConfig(wrong_lane=False, route_deviation_m=None))
+    env.reset(options={"route": straight_route(town01[0])})
+    info = drive_until_end(env, lambda e: [1.0, 0.5])
+    assert info["ending"] == "off_road" and info["infraction"] == "off_road"
+
+
+def test_wrong_lane_when_driving_against_the_lane(town01):
+    town, _ = town01
+    route = straight_route(town)
+    env = make_env(infractions=InfractionConfig(off_road=False, route_deviation_m=None))
+    x, y = route.xy[10]
+    env.reset(options={"start": (x, y, route.yaw[10] + math.pi)})
+    info = drive_until_end(env, lambda e: [0.0, 0.3])
+    assert info["ending"] == "wrong_lane" and info["steps"] == 1
+
+
+def test_relaxed_wrong_lane_tolerates_short_excursions(town01):
+    town, _ = town01
+    route = straight_route(town)
+    relaxed = InfractionConfig(off_road=False, route_deviation_m=None, wrong_lane_relaxed=True)
+    env = make_env(infractions=relaxed)
+    env.reset(options={"start": (*route.xy[10], route.yaw[10] + math.pi)})
+    info = drive_until_end(env, lambda e: [0.0, 0.3])
+    assert info["ending"] == "wrong_lane" and info["steps"] == relaxed.relaxed_steps + 1
+
+
+def test_route_deviation(town01):
+    env = make_env(infractions=InfractionConfig(off_road=False, wrong_lane=False))
+    env.reset(options={"route": straight_route(town01[0])})
+    info = drive_until_end(env, lambda e: [0.15, 0.4])
+    assert info["ending"] == "route_deviation"
+
+
+def test_blocked_after_90_seconds_standing_still(town01):
+    env = make_env()
+    env.reset(options={"route": straight_route(town01[0])})
+    info = drive_until_end(env, lambda e: [0.0, 0.0])
+    assert info["ending"] == "blocked" and info["steps"] == 900
+
+
+def test_horizon_truncates(town01):
+    env = make_env(horizon=30)
+    env.reset(options={"route": straight_route(town01[0], 200)})
+    expert = PIDExpert(env.route.xy)
+    info = drive_until_end(env, lambda e: expert.act(e.state))
+    assert info["ending"] == "horizon" and info["infraction"] is None and info["steps"] == 30
+    assert info["distance"] > 0
+
+
+# ------------------------------------------------------------------ expert and interfaces
+@pytest.mark.parametrize("town", ["Town01", "Town02"])
+def test_expert_completes_every_leaderboard_route_without_infraction(town):
+    env = make_env(town=town, horizon=100_000)
+    routes = leaderboard_routes(env.town, resolve_asset(ROUTE_FILES[town], data_dir=DATA))
+    assert len(routes) == (10 if town == "Town01" else 6)
+    for route in routes:
+        env.reset(options={"route": route})
+        expert = PIDExpert(route.xy)
+        info = drive_until_end(env, lambda e, ex=expert: ex.act(e.state), max_steps=100_000)
+        assert info["ending"] == "route_completed", (route.name, info)
+        assert info["distance"] == pytest.approx(route.length, rel=0.03)
+
+
+def test_gymnasium_env_checker_and_registry():
+    from gymnasium.utils.env_checker import check_env
+
+    assert len(ENV_IDS) == 4
+    env = gym.make("d2bc/BEVDriving-Town02-Route-v0", data_dir=DATA, bev=BEVConfig().scaled(64))
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and obs.dtype == np.uint8
+    free = gym.make("d2bc/BEVDriving-Town01-RouteFree-v0", data_dir=DATA).unwrapped
+    assert not free.config.route_conditioned and free.config.infractions.route_deviation_m is None
+
+
+def test_vector_env_steps_all_vehicles_with_one_call(town01):
+    from d2bc.envs.driving.vector import DrivingVectorEnv
+
+    town, _ = town01
+    routes = [random_route(town, np.random.default_rng(i), 50, 80) for i in range(3)]
+    venv = DrivingVectorEnv(3, DrivingConfig(data_dir=DATA, horizon=40, bev=BEVConfig().scaled(64)))
+    experts = [PIDExpert(r.xy) for r in routes]
+    calls = []
+
+    def policy(obs, running):
+        calls.append(obs.shape)
+        return np.stack([ex.act(env.state) for ex, env in zip(experts, venv.envs, strict=True)])
+
+    infos = venv.run(policy, [{"route": r} for r in routes])
+    assert all(shape == (3, 64, 64, 3) for shape in calls) and len(calls) == 40
+    assert [i["ending"] for i in infos] == ["horizon"] * 3
+
+
+def test_drive_command_writes_gif_and_summary(tmp_path):
+    from d2bc.cli import main
+
+    code = main(["drive", "--town", "Town02", "--route", "leaderboard:2", "--max-steps", "60",
+                 "--data-dir", DATA, "--out", str(tmp_path), "--no-progress"])  # fmt: skip
+    assert code == 0
+    import json
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["ending"] == "horizon" and summary["steps"] == 60 and summary["distance_m"] > 0
+    from PIL import Image
+
+    gif = Image.open(tmp_path / "rollout.gif")
+    assert gif.n_frames == 30 and gif.size == (384 + gif.size[1], 384)
