@@ -8,7 +8,6 @@ Steps per second include the vehicle update, the infraction checks and rendering
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
@@ -17,21 +16,15 @@ import cv2
 import numpy as np
 import torch
 
-from d2bc.envs.driving.assets import resolve_asset
+from common import benchmark_parser
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.routes import leaderboard_routes
 
-ROUTE_FILES = {"Town01": "routes_training", "Town02": "routes_testing"}
-
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--json", action="store_true", help="print only the JSON object")
-    parser.add_argument("--size", type=int, default=192)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--data-dir", default=os.environ.get("D2BC_DATA_DIR"))
     args = parser.parse_args()
     cv2.setNumThreads(1)
@@ -42,9 +35,7 @@ def main() -> None:
             town=town, bev=BEVConfig().scaled(args.size), horizon=100_000, data_dir=args.data_dir
         )
         env = DrivingEnv(config)
-        for route in leaderboard_routes(
-            env.town, resolve_asset(ROUTE_FILES[town], data_dir=args.data_dir)
-        ):
+        for route in leaderboard_routes(env.town, data_dir=args.data_dir):
             expert = PIDExpert(route.xy)
             env.reset(options={"route": route})
             start = time.perf_counter()

@@ -9,12 +9,11 @@ at every denoising step), and DDIM with 5 steps. Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import torch
 
-from common import hardware, median_seconds
+from common import benchmark_parser, hardware, median_seconds
 from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
 
 
@@ -35,14 +34,9 @@ def naive_act(policy, obs: torch.Tensor, generator: torch.Generator) -> torch.Te
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--json", action="store_true", help="print only the JSON object")
-    parser.add_argument("--size", type=int, default=192)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--steps", type=int, default=20, help="diffusion steps T")
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     device = torch.device(args.device)
     torch.manual_seed(0)

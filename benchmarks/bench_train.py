@@ -9,7 +9,6 @@ on an in-memory store of the same frames. Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import json
 import tempfile
 from contextlib import nullcontext
@@ -18,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import hardware, median_seconds
+from common import benchmark_parser, hardware, median_seconds
 from d2bc.data.dataset import StackedFrameDataset
 from d2bc.data.store import EpisodeStore, StoreSpec
 from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
@@ -51,14 +50,9 @@ def step_fn(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--json", action="store_true", help="print only the JSON object")
-    parser.add_argument("--size", type=int, default=192)
+    parser = benchmark_parser(__doc__)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     device = torch.device(args.device)
     rng = np.random.default_rng(0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import statistics
 import time
 from collections.abc import Callable
@@ -33,3 +34,14 @@ def median_seconds(
 
 def hardware(device: torch.device) -> dict[str, object]:
     return {"device": str(device), "name": describe(device), "torch": torch.__version__}
+
+
+def benchmark_parser(doc: str | None, size: int = 192) -> argparse.ArgumentParser:
+    """The flags every benchmark shares: --json, --size, --device."""
+    parser = argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--json", action="store_true", help="print only the JSON object")
+    parser.add_argument("--size", type=int, default=size, help="input / BEV side in pixels")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    return parser

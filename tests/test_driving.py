@@ -30,7 +30,6 @@ SHARED = Path(os.environ.get("D2BC_DATA_DIR", Path(__file__).resolve().parents[2
 if not (SHARED / "maps" / "Town01.xodr").is_file():
     pytest.skip(f"CARLA maps not found under {SHARED}", allow_module_level=True)
 DATA = str(SHARED)
-ROUTE_FILES = {"Town01": "routes_training", "Town02": "routes_testing"}
 BLUE, MAGENTA, YELLOW, BLACK = (0, 0, 255), (255, 0, 255), (255, 255, 0), (0, 0, 0)
 
 
@@ -240,7 +239,7 @@ def test_horizon_truncates(town01):
 @pytest.mark.parametrize("town", ["Town01", "Town02"])
 def test_expert_completes_every_leaderboard_route_without_infraction(town):
     env = make_env(town=town, horizon=100_000)
-    routes = leaderboard_routes(env.town, resolve_asset(ROUTE_FILES[town], data_dir=DATA))
+    routes = leaderboard_routes(env.town, data_dir=DATA)
     assert len(routes) == (10 if town == "Town01" else 6)
     for route in routes:
         env.reset(options={"route": route})
@@ -294,3 +293,24 @@ def test_drive_command_writes_gif_and_summary(tmp_path):
 
     gif = Image.open(tmp_path / "rollout.gif")
     assert gif.n_frames == 30 and gif.size == (384 + gif.size[1], 384)
+
+
+def test_drive_with_a_saved_policy_builds_its_stacked_input(tmp_path):
+    import json
+
+    import torch
+
+    from d2bc.cli import main
+    from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy, save_policy
+
+    torch.manual_seed(0)
+    config = PolicyConfig(kind="diffusion_bc", obs_shape=(4, 48, 48), encoder_channels=(8, 16), encoder_pool=2,
+                          num_heads=2, diffusion=DiffusionConfig(num_steps=4))  # fmt: skip
+    save_policy(
+        build_policy(config), tmp_path / "policy", observation={"frame_stack": 4, "grayscale": True}
+    )
+    code = main(["drive", "--policy", str(tmp_path / "policy"), "--town", "Town01", "--max-steps", "12",
+                 "--data-dir", DATA, "--out", str(tmp_path / "out"), "--no-progress"])  # fmt: skip
+    assert code == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert 1 <= summary["steps"] <= 12 and summary["policy"].endswith("policy")

@@ -17,7 +17,6 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from d2bc.data.dataset import FrameStack
-from d2bc.envs.driving.assets import resolve_asset
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
@@ -25,8 +24,6 @@ from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.policies import load_policy
 from d2bc.policies.io import atomic_write_json, read_policy_config
-
-ROUTE_FILES = {"Town01": "routes_training", "Town02": "routes_testing"}
 
 
 def pick_route(env: DrivingEnv, spec: str, seed: int, data_dir: str | None) -> Route:
@@ -36,9 +33,7 @@ def pick_route(env: DrivingEnv, spec: str, seed: int, data_dir: str | None) -> R
     kind, _, index = spec.partition(":")
     if kind != "leaderboard" or not index.isdigit():
         raise D2BCError(f"--route {spec!r} is invalid: expected 'random' or 'leaderboard:N'")
-    routes = leaderboard_routes(
-        env.town, resolve_asset(ROUTE_FILES[env.town.name], data_dir=data_dir)
-    )
+    routes = leaderboard_routes(env.town, data_dir=data_dir)
     if int(index) >= len(routes):
         raise D2BCError(f"--route {spec!r}: {env.town.name} has {len(routes)} Leaderboard routes")
     return routes[int(index)]

@@ -152,7 +152,7 @@ class DrivingEnv(gym.Env):
     def _against_lane(self) -> bool:
         """Outside junctions, driving against the direction of the lane under the vehicle."""
         st = self.state
-        node = self.town._tree.query((st.x, st.y))[1]
+        node = self.town.nearest_sample(st.x, st.y)
         if self.town.lanes.junction[node]:
             return False
         return math.cos(self.town.lanes.yaw[node] - st.yaw) < 0.0

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from d2bc.envs.driving.assets import resolve_asset
 from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
 
@@ -80,7 +81,18 @@ def parse_leaderboard_routes(path: str | Path, town: str | None = None) -> list[
     return routes
 
 
-def leaderboard_routes(town: Town, path: str | Path) -> list[Route]:
+# The Leaderboard 1.0 file that holds each town's routes.
+ROUTE_FILES = {"Town01": "routes_training", "Town02": "routes_testing"}
+
+
+def leaderboard_routes(
+    town: Town, path: str | Path | None = None, data_dir: str | Path | None = None
+) -> list[Route]:
+    """The town's Leaderboard routes, from `path` or from the town's file in the data directory."""
+    if path is None:
+        if town.name not in ROUTE_FILES:
+            raise D2BCError(f"{town.name}: no Leaderboard route file is known; pass its path")
+        path = resolve_asset(ROUTE_FILES[town.name], data_dir=data_dir)
     return [
         route_through(town, r["waypoints"], name=f"leaderboard-{r['id']}")
         for r in parse_leaderboard_routes(path, town.name)

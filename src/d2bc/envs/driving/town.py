@@ -56,11 +56,9 @@ class Town:
             raise D2BCError(f"town {name!r} is unknown: expected one of {TOWNS} (or pass xodr)")
         carla = _carla()
         self.name = name
-        self.path = (
-            resolve_asset(name, explicit=xodr, data_dir=data_dir)
-            if xodr is None or name in TOWNS
-            else Path(xodr)
-        )
+        # Known towns are checked against their sha256; another map is taken as given.
+        known = name in TOWNS
+        self.path = resolve_asset(name, xodr, data_dir) if known else Path(xodr)
         self.map = carla.Map(name, self.path.read_text())
         self.resolution = resolution
         self.lanes, self.graph = self._build_graph(resolution)
@@ -121,6 +119,10 @@ class Town:
             raise D2BCError(f"{self.name}: no driving lane near ({x:.1f}, {y:.1f}) heading {yaw}")
         d = np.hypot(*(self.lanes.xy[candidates] - (x, y)).T)
         return int(candidates[int(np.argmin(d))])
+
+    def nearest_sample(self, x: float, y: float) -> int:
+        """The lane sample closest to (x, y), whatever its heading."""
+        return int(self._tree.query((x, y))[1])
 
     def shortest_path(self, start: int, goal: int) -> list[int]:
         try:
