@@ -79,6 +79,7 @@ class ClawPreset:
     run_preset: str
     fractions: tuple[float, ...] = (1.0, 0.9)
     samples_per_scene: int = 300
+    objects_per_scene: tuple[int, int] = (1, 3)  # min and max toys in a training scene
     overrides: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -115,7 +116,7 @@ def collect_stage(out: Path, exp: ClawPreset, seed: int, progress: bool) -> tupl
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
     store_path, scenes_path = data / "train.zarr", data / "eval_scenes.npz"
-    store = collect_claw(store_path, exp.num_pairs, seed, progress)
+    store = collect_claw(store_path, exp.num_pairs, seed, progress, exp.objects_per_scene)
     if store.num_episodes < exp.num_pairs:
         raise D2BCError(f"{store_path}: holds {store.num_episodes} pairs, expected {exp.num_pairs}")
     scenes = eval_scenes(seed)

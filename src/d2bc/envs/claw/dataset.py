@@ -28,7 +28,11 @@ def claw_spec() -> StoreSpec:
 
 
 def collect_claw(
-    path: str | Path, num_pairs: int, seed: int, progress: bool = True
+    path: str | Path,
+    num_pairs: int,
+    seed: int,
+    progress: bool = True,
+    objects: tuple[int, int] = (1, 3),
 ) -> EpisodeStore:
     """Write `num_pairs` (image, valid point) pairs, one episode each; resumes a partial store.
 
@@ -48,6 +52,7 @@ def collect_claw(
                 "seed": seed,
                 "expert": "uniform valid point per image",
                 "mask_size": MASK_SIZE,
+                "objects_per_scene": list(objects),
                 "shapes": list(SHAPES),
                 "action_units": "image fraction; metrics in mask pixels (1/64 image width)",
             },
@@ -59,7 +64,7 @@ def collect_claw(
         if start < done:  # a partial chunk can only come from a different num_pairs
             continue
         n = min(CHUNK, num_pairs - start)
-        gen = ClawGenerator(np.random.SeedSequence([seed, chunk]).generate_state(1)[0])
+        gen = ClawGenerator(np.random.SeedSequence([seed, chunk]).generate_state(1)[0], *objects)
         scenes = [gen.scene() for _ in range(n)]
         actions = np.stack([gen.valid_action(s) for s in scenes])
         store.append_episodes(
