@@ -255,24 +255,30 @@ class Trainer:
             "env_id": self.store.spec.env_id,
         }
 
+    def _alpha(self, epoch: int) -> float:
+        """Diffusion-2BC's loss weight for 1-based `epoch` (alpha_e with e = epoch - 1)."""
+        cfg = self.config.train
+        return cfg.alpha(epoch - 1, cfg.epochs) if self.policy.kind == "diffusion_2bc" else 0.0
+
     def _train_epoch(self, epoch: int) -> dict[str, Any]:
         cfg = self.config.train
-        alpha = cfg.alpha(epoch - 1, cfg.epochs) if self.policy.kind == "diffusion_2bc" else 0.0
+        alpha = self._alpha(epoch)
         seed = cfg.seed * 1_000_003 + epoch
         torch.manual_seed(seed)
         order = torch.Generator().manual_seed(seed)
         self.policy.train()
         sums: dict[str, float] = {}
         count, start = 0, time.perf_counter()
-        batches = tqdm(
-            self.train_set.batches(cfg.batch_size, order),
-            total=self.train_set.num_batches(cfg.batch_size),
+        bar = tqdm(
+            total=len(self.train_set),
             desc=f"{self.policy.kind} epoch {epoch}/{cfg.epochs}",
             disable=not self.progress,
             leave=False,
-            unit="batch",
+            unit="sample",
+            unit_scale=True,
         )
-        for step, batch in enumerate(batches):
+        shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.kind == "diffusion_2bc" else {}
+        for step, batch in enumerate(self.train_set.batches(cfg.batch_size, order)):
             with self._autocast():
                 terms = self.loss_fn(batch, alpha)
             loss = terms["loss"]
@@ -292,9 +298,9 @@ class Trainer:
             count += n
             for key, value in terms.items():
                 sums[key] = sums.get(key, 0.0) + value.item() * n
-            batches.set_postfix(
-                {k: f"{v / count:.4f}" for k, v in sums.items()} | {"alpha": f"{alpha:.3f}"}
-            )
+            bar.update(n)
+            bar.set_postfix({k: f"{v / count:.4f}" for k, v in sums.items()} | shown_alpha)
+        bar.close()
         lr = self.optimizer.param_groups[0]["lr"]
         if self.scheduler:
             self.scheduler.step()
@@ -313,7 +319,7 @@ class Trainer:
         """Loss on held-out episodes, eval mode, fixed noise per epoch (comparable across epochs)."""
         assert self.val_set is not None
         cfg = self.config.train
-        alpha = cfg.alpha(epoch - 1, cfg.epochs) if self.policy.kind == "diffusion_2bc" else 0.0
+        alpha = self._alpha(epoch)
         devices = [self.device] if self.device.type == "cuda" else []
         total, count = 0.0, 0
         with torch.random.fork_rng(devices=devices), evaluation_mode(self.policy):
