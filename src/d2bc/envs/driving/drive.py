@@ -25,6 +25,8 @@ from d2bc.errors import D2BCError
 from d2bc.policies import load_policy
 from d2bc.policies.io import atomic_write_json, read_policy_config
 
+MAX_GIF_FRAMES = 300
+
 
 def pick_route(env: DrivingEnv, spec: str, seed: int, data_dir: str | None) -> Route:
     """ "leaderboard:N" (the N-th route of the town in its Leaderboard file) or "random"."""
@@ -76,6 +78,8 @@ def drive(
     size, frame_stack, grayscale, model = 192, 4, True, None
     if policy != "expert":
         spec = read_policy_config(policy).get("observation", {})
+        if not str(spec.get("env_id", "d2bc/BEVDriving")).startswith("d2bc/BEVDriving"):
+            raise D2BCError(f"{policy}: trained on {spec['env_id']!r}, not on the driving BEV")
         shape = spec.get("shape_chw")
         frame_stack, grayscale = int(spec.get("frame_stack", 4)), bool(spec.get("grayscale", True))
         size = int(shape[-1]) if shape else 192
@@ -94,7 +98,9 @@ def drive(
     generator = torch.Generator(device=model.device if model else "cpu").manual_seed(seed)
     zoom = max(1, 384 // env.config.bev.size)  # GIF frames at least 384 px high
     inset = MapInset(env, env.config.bev.size * zoom)
-    frames = []
+    # At most MAX_GIF_FRAMES frames, each kept palettised (1 byte per pixel) until saved.
+    gif_stride = max(gif_stride, -(-max_steps // MAX_GIF_FRAMES))
+    frames: list[Image.Image] = []
     bar = tqdm(total=max_steps, desc=f"drive {town}", disable=not progress, unit="step")
     while True:
         if model is None:
@@ -106,18 +112,18 @@ def drive(
         if env.steps % gif_stride == 0 or terminated or truncated:
             trajectory = np.array(env.trajectory)
             view = np.repeat(np.repeat(obs, zoom, 0), zoom, 1)
-            frames.append(np.concatenate([view, inset.draw(trajectory, chosen.xy)], axis=1))
+            frame = np.concatenate([view, inset.draw(trajectory, chosen.xy)], axis=1)
+            frames.append(Image.fromarray(frame).quantize(64, method=Image.Quantize.FASTOCTREE))
         bar.update(1)
         if terminated or truncated:
             break
     bar.close()
     out.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in frames]
     gif = out / "rollout.gif"
-    images[0].save(
+    frames[0].save(
         gif,
         save_all=True,
-        append_images=images[1:],
+        append_images=frames[1:],
         duration=100 * gif_stride,
         loop=0,
         optimize=True,

@@ -2,7 +2,7 @@
 
 Observation: the ego BEV image (H, W, 3) uint8. Action: (steer in [-1, 1], throttle in [0, 1]),
 applied for 0.1 s. Episodes end at an infraction (terminated), at route completion
-(terminated, not an infraction) or at the horizon (truncated). `info` reports the distance
+(terminated, not an infraction; route-conditioned only) or at the horizon (truncated). `info` reports the distance
 travelled (m, sum of planar displacements), route completion, the ending and the pose.
 """
 
@@ -140,7 +140,8 @@ class DrivingEnv(gym.Env):
             self.route_index += int(np.argmin(d))
             if inf.route_deviation_m is not None and d.min() > inf.route_deviation_m:
                 return "route_deviation"
-            if self.route_index >= len(self.route.xy) - 2:
+            # Route-free driving goes on past the end of the route it was started on.
+            if cfg.route_conditioned and self.route_index >= len(self.route.xy) - 2:
                 return "route_completed"
         self.slow_steps = self.slow_steps + 1 if st.speed < inf.blocked_speed else 0
         if self.slow_steps >= inf.blocked_seconds * CONTROL_HZ:
