@@ -111,26 +111,35 @@ def test_eval_scenes_cover_one_two_three_objects():
     assert [s.num_objects for s in scenes] == [1, 1, 2, 2, 3, 3, 3]
 
 
+TINY = dict(
+    num_pairs=200,
+    run_preset="claw/quick",
+    samples_per_scene=20,
+    overrides=(
+        "train.epochs=1",
+        "train.batch_size=50",
+        "policy.encoder_channels=[8,16]",
+        "policy.num_heads=2",
+        "policy.diffusion.num_steps=5",
+        "policy.diffusion.extra_steps=2",
+    ),
+)
+
+
+def run_tiny(out, monkeypatch, seed=0):
+    from d2bc.experiments import claw
+
+    monkeypatch.setitem(claw.PRESETS, "tiny", claw.ClawPreset(**TINY))
+    args = argparse.Namespace(out=str(out), preset="tiny", seed=seed, no_progress=True)
+    assert claw.reproduce(args) == 0
+    with open(out / "results.csv") as f:
+        return list(csv.DictReader(f))
+
+
 def test_tiny_end_to_end_run_writes_results(tmp_path, monkeypatch):
     from d2bc.experiments import claw
 
-    tiny = claw.ClawPreset(
-        num_pairs=200,
-        run_preset="claw/quick",
-        samples_per_scene=20,
-        overrides=(
-            "train.epochs=1",
-            "train.batch_size=50",
-            "policy.encoder_channels=[8,16]",
-            "policy.num_heads=2",
-            "policy.diffusion.num_steps=5",
-        ),
-    )
-    monkeypatch.setitem(claw.PRESETS, "tiny", tiny)
-    args = argparse.Namespace(out=str(tmp_path / "claw"), preset="tiny", seed=0, no_progress=True)
-    assert claw.reproduce(args) == 0
-    with open(tmp_path / "claw" / "results.csv") as f:
-        rows = list(csv.DictReader(f))
+    rows = run_tiny(tmp_path / "claw", monkeypatch)
     assert len(rows) == 8
     assert {"method", "data_fraction", "mean_distance", "mode_coverage"} <= rows[0].keys()
     assert {r["method"] for r in rows} == set(claw.PAPER)
@@ -140,3 +149,14 @@ def test_tiny_end_to_end_run_writes_results(tmp_path, monkeypatch):
     assert "| MSE-BC | 100% |" in (tmp_path / "claw" / "results.md").read_text()
     store = EpisodeStore.open(tmp_path / "claw" / "data" / "train.zarr")
     assert store.num_episodes == 200
+    # Rerunning the finished experiment reuses every stage's output and reports the same.
+    assert run_tiny(tmp_path / "claw", monkeypatch) == rows
+
+
+def test_same_seed_same_data_and_metrics(tmp_path, monkeypatch):
+    a = run_tiny(tmp_path / "a", monkeypatch)
+    b = run_tiny(tmp_path / "b", monkeypatch)
+    assert a == b
+    da = EpisodeStore.open(tmp_path / "a" / "data" / "train.zarr").read("obs")
+    db = EpisodeStore.open(tmp_path / "b" / "data" / "train.zarr").read("obs")
+    assert np.array_equal(da, db)
