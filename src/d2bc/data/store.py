@@ -202,10 +202,6 @@ class EpisodeStore:
         ends = self.episode_ends
         return int(ends[-1]) if ends.size else 0
 
-    @property
-    def extra_names(self) -> list[str]:
-        return list(self.spec.extras)
-
     def read(self, name: str) -> np.ndarray:
         """All committed steps of `data/<name>` (obs, action or an extra) as one array."""
         return self._array(f"data/{name}")[: self.num_steps]
@@ -298,11 +294,6 @@ class EpisodeStore:
             arr.append(values, axis=0)
         ends = committed + np.cumsum(lengths, dtype=np.int64)
         self._array("meta/episode_ends").append(ends)
-
-    def update_metadata(self, **entries: Any) -> None:
-        attrs = dict(self.group.attrs)
-        attrs["metadata"] = {**attrs.get("metadata", {}), **entries}
-        self.group.attrs.update(attrs)
 
 
 class EpisodeWriter:

@@ -78,15 +78,6 @@ class TownRaster:
         """Metres (CARLA frame) -> raster (col, row) floats."""
         return (np.asarray(xy) - self.origin) * self.ppm
 
-    def label_at(self, xy: np.ndarray) -> np.ndarray:
-        """Labels under world points (N, 2); outside the raster counts as background."""
-        px = np.floor(self.to_pixels(np.atleast_2d(xy))).astype(int)
-        h, w = self.labels.shape
-        ok = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
-        out = np.zeros(len(px), np.uint8)
-        out[ok] = self.labels[px[ok, 1], px[ok, 0]]
-        return out
-
     def distance_outside(self, xy: np.ndarray) -> np.ndarray:
         """How far world points (N, 2) lie outside the driving lanes, metres (0 on them)."""
         px = np.floor(self.to_pixels(np.atleast_2d(xy))).astype(int)

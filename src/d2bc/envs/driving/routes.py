@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,6 @@ class Route:
     xy: np.ndarray  # (N, 2)
     yaw: np.ndarray  # (N,)
     name: str = ""
-    meta: dict = field(default_factory=dict)
 
     @property
     def length(self) -> float:
@@ -40,12 +39,12 @@ class Route:
         return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def route_from_nodes(town: Town, nodes: list[int], name: str = "", **meta) -> Route:
+def route_from_nodes(town: Town, nodes: list[int], name: str = "") -> Route:
     nodes = [n for i, n in enumerate(nodes) if i == 0 or n != nodes[i - 1]]
     xy = town.lanes.xy[nodes]
     keep = np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-3])
     nodes = [n for n, k in zip(nodes, keep, strict=True) if k]
-    return Route(town.name, nodes, town.lanes.xy[nodes], town.lanes.yaw[nodes], name, dict(meta))
+    return Route(town.name, nodes, town.lanes.xy[nodes], town.lanes.yaw[nodes], name)
 
 
 def route_through(town: Town, waypoints: list[tuple[float, float, float]], name: str = "") -> Route:
