@@ -160,3 +160,19 @@ def test_same_seed_same_data_and_metrics(tmp_path, monkeypatch):
     da = EpisodeStore.open(tmp_path / "a" / "data" / "train.zarr").read("obs")
     db = EpisodeStore.open(tmp_path / "b" / "data" / "train.zarr").read("obs")
     assert np.array_equal(da, db)
+
+
+def test_evaluate_a_checkpoint(tmp_path, monkeypatch):
+    from d2bc.cli import main
+
+    run_tiny(tmp_path / "c", monkeypatch)
+    checkpoint = tmp_path / "c" / "runs" / "mse-bc-100" / "checkpoints" / "epoch_0001"
+    assert (
+        main(
+            ["evaluate", "claw", str(checkpoint), "--out", str(tmp_path / "c"), "--preset", "tiny"]
+        )
+        == 0
+    )
+    with open(tmp_path / "c" / "results.csv") as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["run"] == "mse-bc-100-epoch_0001" and row["epoch"] == "1"

@@ -42,7 +42,7 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         p = sub.add_parser(stage, help=text, description=text)
         p.add_argument("experiment", help=f"one of: {', '.join(names) or '(none yet)'}")
         p.add_argument("--out", required=True, help="output folder")
-        p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+        p.add_argument("--preset", default="quick", help="quick (CPU-sized) or paper")
         p.add_argument("--seed", type=int, default=0)
         if stage == "evaluate":
             p.add_argument("runs", nargs="+", help="training run folders or checkpoints")

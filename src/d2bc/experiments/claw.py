@@ -30,7 +30,7 @@ from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import collect_claw, eval_scenes, load_scenes, save_scenes
 from d2bc.errors import D2BCError
 from d2bc.policies import AlphaSchedule, Policy, load_policy
-from d2bc.policies.io import atomic_write_bytes, atomic_write_json
+from d2bc.policies.io import atomic_write_bytes, atomic_write_json, read_policy_config
 from d2bc.report.claw import plot_samples
 from d2bc.report.tables import markdown_table, read_csv, write_csv
 from d2bc.train import train
@@ -180,13 +180,15 @@ def evaluate_stage(
         config = RunConfig.from_dict(manifest["run"], str(run_dir / "config.json"))
         policy = load_policy(policy_dir, "cuda" if torch.cuda.is_available() else "cpu")
         actions = sample_actions(policy, scenes, samples, seed)
-        np.savez_compressed(out / "samples" / f"{run_dir.name}.npz", actions=actions)
+        # A run's final policy is named after the run; a checkpoint also after its epoch.
+        label = run_dir.name if policy_dir.name == "policy" else f"{run_dir.name}-{policy_dir.name}"
+        np.savez_compressed(out / "samples" / f"{label}.npz", actions=actions)
         per_scene = [ClawScores.of(a, s) for a, s in zip(actions, scenes, strict=True)]
         base = {
             "method": method_of(config),
             "data_fraction": config.data.fraction,
-            "run": run_dir.name,
-            "epochs": config.train.epochs,
+            "run": label,
+            "epoch": read_policy_config(policy_dir)["metadata"].get("epoch"),
         }
         for i, (score, scene) in enumerate(zip(per_scene, scenes, strict=True)):
             scene_rows.append(
@@ -250,6 +252,10 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
 
 # ---------------------------------------------------------------------- command-line stages
 def _preset(args: argparse.Namespace) -> ClawPreset:
+    if args.preset not in PRESETS:
+        raise D2BCError(
+            f"claw preset {args.preset!r} is unknown: expected one of {sorted(PRESETS)}"
+        )
     return PRESETS[args.preset]
 
 
