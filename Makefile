@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup test demo bench lint format
+.PHONY: setup test demo demo-driving demo-carracing bench lint format
 
 $(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
 	VENV=$(VENV) bash scripts/bootstrap.sh
@@ -19,6 +19,13 @@ test: lint
 
 demo: setup
 	$(BIN)/d2bc reproduce claw --preset quick --out outputs/claw-quick
+
+# The quick CARLA route-free experiment (Table 6, Figs. 3-6) and the quick CarRacing one (Table S1).
+demo-driving: setup
+	$(BIN)/d2bc reproduce carla-free --preset quick --out outputs/carla-free-quick
+
+demo-carracing: setup
+	$(BIN)/d2bc reproduce carracing --preset quick --out outputs/carracing-quick
 
 bench: setup
 	$(BIN)/python benchmarks/bench_inference.py --json

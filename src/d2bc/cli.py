@@ -193,6 +193,28 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_teleop(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "teleop",
+        help="record your own CarRacing demonstrations with the keyboard",
+        description="Drive CarRacing-v3 with the arrow keys; each finished episode is appended "
+        "to the store (Backspace discards the episode, Esc stops). Train on it with `d2bc train`.",
+    )
+    p.add_argument("--out", required=True, help="episode store to create or extend (.zarr)")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0, help="track seed of the first episode")
+    p.add_argument("--min-score", type=float, help="keep only episodes above this score")
+    p.set_defaults(func=_cmd_teleop)
+
+
+def _cmd_teleop(args: argparse.Namespace) -> int:
+    from d2bc.envs.carracing.record import teleop
+
+    store = teleop(args.out, args.episodes, args.seed, args.min_score)
+    print(f"{args.out}: {store.num_episodes} episodes, {store.num_steps} steps")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from d2bc import __version__
     from d2bc.experiments import add_experiment_commands
@@ -210,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_info(sub)
     _add_drive(sub)
+    _add_teleop(sub)
     add_experiment_commands(sub)
     return parser
 

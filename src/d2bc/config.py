@@ -173,6 +173,21 @@ def _carla(
     )
 
 
+QUICK_FREE_EPOCHS = 8
+
+
+def _carla_quick(epochs: int, every: int, alpha: AlphaSchedule) -> RunConfig:
+    """CPU-sized driving, documented deviations: 64x64 BEV (same 38.4 m view), half-width
+    encoder and 4 attention heads, lr 3e-4 (fewer epochs), bf16 where the CPU has it.
+    """
+    config = _carla(64, epochs, every, alpha, route=False)
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.train.lr = 3e-4
+    config.train.precision = "auto"
+    return config
+
+
 def _claw(epochs: int, precision: str) -> RunConfig:
     return RunConfig(
         policy=PolicyConfig(
@@ -239,15 +254,25 @@ def _carracing(epochs: int, precision: str) -> RunConfig:
     )
 
 
+def _carracing_quick() -> RunConfig:
+    """CPU-sized CarRacing, documented deviations: 10 epochs, half-width encoder and 4 attention
+    heads, lr 3e-4, bf16 where the CPU has it."""
+    config = _carracing(10, "auto")
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.train.lr = 3e-4
+    return config
+
+
 PRESETS: dict[str, Callable[[], RunConfig]] = {
     "carla-route/paper": lambda: _carla(192, 300, 50, AlphaSchedule("fixed", 0.3), route=True),
-    "carla-route/quick": lambda: _carla(64, 30, 10, AlphaSchedule("fixed", 0.3), route=True),
+    "carla-route/quick": lambda: _carla_quick(30, 10, AlphaSchedule("fixed", 0.3)),
     "carla-free/paper": lambda: _carla(192, 700, 10, AlphaSchedule("exponential"), route=False),
-    "carla-free/quick": lambda: _carla(64, 40, 10, AlphaSchedule("exponential"), route=False),
+    "carla-free/quick": lambda: _carla_quick(QUICK_FREE_EPOCHS, 1, AlphaSchedule("exponential")),
     "claw/paper": lambda: _claw(150, "fp32"),
     "claw/quick": _claw_quick,
     "carracing/paper": lambda: _carracing(80, "fp32"),
-    "carracing/quick": lambda: _carracing(10, "auto"),
+    "carracing/quick": _carracing_quick,
 }
 
 

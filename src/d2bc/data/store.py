@@ -189,6 +189,10 @@ class EpisodeStore:
     def metadata(self) -> dict[str, Any]:
         return dict(self.group.attrs.get("metadata", {}))
 
+    def update_metadata(self, values: Mapping[str, Any]) -> None:
+        """Merge `values` into the store's metadata (e.g. a collection's progress record)."""
+        self.group.attrs["metadata"] = {**self.metadata, **dict(values)}
+
     @property
     def episode_ends(self) -> np.ndarray:
         return self._array("meta/episode_ends")[:].astype(np.int64)

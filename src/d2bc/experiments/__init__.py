@@ -1,7 +1,8 @@
 """Experiments of the paper: presets plus the wiring of collect -> train -> evaluate -> report.
 
 Each experiment is one module exposing `collect`, `evaluate`, `report` and `reproduce`
-functions; the command line finds them through `EXPERIMENTS`.
+functions, or an `EXPERIMENT` object with those methods; the command line finds them through
+`EXPERIMENTS`.
 """
 
 from __future__ import annotations
@@ -12,7 +13,12 @@ from types import ModuleType
 
 from d2bc.errors import D2BCError
 
-EXPERIMENTS: dict[str, str] = {"claw": "d2bc.experiments.claw"}
+EXPERIMENTS: dict[str, str] = {
+    "claw": "d2bc.experiments.claw",
+    "carla-route": "d2bc.experiments.carla_route",
+    "carla-free": "d2bc.experiments.carla_free",
+    "carracing": "d2bc.experiments.carracing",
+}
 
 
 def load_experiment(name: str) -> ModuleType:
@@ -25,7 +31,9 @@ def load_experiment(name: str) -> ModuleType:
 
 def _run(stage: str):
     def run(args: argparse.Namespace) -> int:
-        return int(getattr(load_experiment(args.experiment), stage)(args) or 0)
+        module = load_experiment(args.experiment)
+        experiment = getattr(module, "EXPERIMENT", module)
+        return int(getattr(experiment, stage)(args) or 0)
 
     return run
 
@@ -44,6 +52,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--out", required=True, help="output folder")
         p.add_argument("--preset", default="quick", help="quick (CPU-sized) or paper")
         p.add_argument("--seed", type=int, default=0)
+        p.add_argument(
+            "--data-dir", help="folder with the CARLA maps and routes (default: $D2BC_DATA_DIR)"
+        )
         if stage == "evaluate":
             p.add_argument("runs", nargs="+", help="training run folders or checkpoints")
         p.add_argument("--no-progress", action="store_true", help="no progress bars")

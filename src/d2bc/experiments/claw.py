@@ -29,6 +29,7 @@ from d2bc.data.store import EpisodeStore
 from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import collect_claw, eval_scenes, load_scenes, save_scenes
 from d2bc.errors import D2BCError
+from d2bc.experiments.common import choose_preset
 from d2bc.policies import AlphaSchedule, Policy, load_policy
 from d2bc.policies.io import atomic_write_bytes, atomic_write_json, read_policy_config
 from d2bc.report.claw import plot_samples
@@ -252,11 +253,7 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
 
 # ---------------------------------------------------------------------- command-line stages
 def _preset(args: argparse.Namespace) -> ClawPreset:
-    if args.preset not in PRESETS:
-        raise D2BCError(
-            f"claw preset {args.preset!r} is unknown: expected one of {sorted(PRESETS)}"
-        )
-    return PRESETS[args.preset]
+    return choose_preset("claw", PRESETS, args.preset)
 
 
 def collect(args: argparse.Namespace) -> int:

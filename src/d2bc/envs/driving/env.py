@@ -66,6 +66,14 @@ def load_town(name: str, data_dir: str | None = None) -> tuple[Town, TownRaster]
     return town, TownRaster(town)
 
 
+@cache
+def display_raster(name: str, data_dir: str | None, ppm: float) -> TownRaster:
+    """The raster a BEV is cropped from: below 5 px/m one drawn at the view's own scale, so
+    that lane boundaries stay unbroken lines instead of nearest-neighbour aliasing."""
+    town, raster = load_town(name, data_dir)
+    return raster if ppm >= raster.ppm else TownRaster(town, ppm=ppm)
+
+
 class DrivingEnv(gym.Env):
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
@@ -75,7 +83,9 @@ class DrivingEnv(gym.Env):
         self.config = config
         self.render_mode = render_mode
         self.town, self.raster = load_town(config.town, config.data_dir)
-        self.renderer = BEVRenderer(self.raster, config.bev)
+        self.renderer = BEVRenderer(
+            display_raster(config.town, config.data_dir, config.bev.ppm), config.bev
+        )
         s = config.bev.size
         self.observation_space = gym.spaces.Box(0, 255, (s, s, 3), np.uint8)
         self.action_space = gym.spaces.Box(

@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: batched rollouts, checkpoint sweeps, selection, route diversity."""

@@ -1,0 +1,16 @@
+"""Route-conditioned CARLA BEV driving (paper Sec. 5.4, Table 5, Fig. 4).
+
+The expert's one Town01 route (Leaderboard route 7, first 1,900 steps) with the planned route
+drawn; each model is evaluated on 10 seeded random Town01 routes, ending at an infraction or
+the horizon. d2bc reproduce carla-route --preset quick|paper --out DIR
+"""
+
+from d2bc.experiments.driving import DrivingExperiment, DrivingPreset
+
+PRESETS = {
+    "paper": DrivingPreset("carla-route/paper", trainings=3, horizon=3000, rollouts=10),
+    # 64 px, 30 epochs, checkpoints every 10, 2 models per method, 1,000-step horizon.
+    "quick": DrivingPreset("carla-route/quick", trainings=2, horizon=1000, rollouts=10),
+}
+
+EXPERIMENT = DrivingExperiment("carla-route", route_conditioned=True, presets=PRESETS)

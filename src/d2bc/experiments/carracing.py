@@ -1,0 +1,275 @@
+"""CarRacing (paper Supplementary Note S1, Table S1, Figs. S1-S2).
+
+d2bc reproduce carracing --preset quick|paper --out DIR
+
+DIR/data/train.zarr           expert episodes scoring above 900 (RGB frames, actions, rewards)
+DIR/runs/<method>-<k>/        training run k of each method
+DIR/episodes/<run>.npz        per evaluation track: seed, score, reward per step
+DIR/results.csv               one row per (model, track): method, run, seed, score, steps
+DIR/report.md, DIR/figures/   Table S1 beside the paper, reward histograms, cumulative rewards
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from d2bc.config import RunConfig, preset
+from d2bc.envs.carracing.env import MAX_STEPS, SUCCESS_SCORE, make_carracing, make_policy_env
+from d2bc.envs.carracing.expert import CarRacingExpert
+from d2bc.envs.carracing.record import collect_expert
+from d2bc.errors import D2BCError
+from d2bc.experiments.common import METHOD_NAMES, choose_preset, train_methods
+from d2bc.policies import Policy, load_policy
+from d2bc.policies.io import atomic_write_bytes, atomic_write_json, read_policy_config
+from d2bc.report import carracing as figures
+from d2bc.report.tables import markdown_table, read_csv, write_csv
+
+# Paper Table S1 (and the expert's demonstrations): mean, std, % above 900.
+PAPER = {
+    "expert": (930.34, 7.46, None),
+    "MSE-BC": (638.79, 105.20, 0.0),
+    "Diffusion-BC": (861.35, 48.07, 41.0),
+}
+EVAL_SEED_BASE = 1_000_000  # evaluation tracks: never among the collection seeds below it
+
+
+@dataclass(frozen=True)
+class CarRacingPreset:
+    run_preset: str
+    episodes: int = 20  # expert episodes kept (each above 900)
+    trainings: int = 2
+    eval_tracks: int = 100
+    max_steps: int = MAX_STEPS  # per evaluation episode (gymnasium's limit; fewer in tests)
+    overrides: tuple[str, ...] = field(default_factory=tuple)
+
+    def run_config(self) -> RunConfig:
+        return preset(self.run_preset).with_overrides(list(self.overrides))
+
+
+PRESETS = {
+    "paper": CarRacingPreset("carracing/paper", episodes=20, trainings=2, eval_tracks=100),
+    # 10 expert episodes, one model per method, 20 tracks; model settings in carracing/quick.
+    "quick": CarRacingPreset("carracing/quick", episodes=10, trainings=1, eval_tracks=20),
+}
+
+
+def collection_seeds(seed: int) -> range:
+    return range(seed * 10_000, seed * 10_000 + 10_000)
+
+
+def evaluation_seeds(seed: int, count: int) -> list[int]:
+    return [EVAL_SEED_BASE + seed * 10_000 + j for j in range(count)]
+
+
+def rollout_policy(
+    policy: Policy,
+    seeds: list[int],
+    frame_stack: int,
+    seed: int,
+    progress: bool,
+    desc: str,
+    max_steps: int = MAX_STEPS,
+) -> np.ndarray:
+    """Rewards (tracks, MAX_STEPS) of one policy on every track at once, one batched call per
+    step; steps after an episode's end hold NaN."""
+    envs = [make_policy_env(frame_stack) for _ in seeds]
+    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)])
+    rewards = np.full((len(seeds), max_steps), np.nan, np.float32)
+    running = np.ones(len(seeds), bool)
+    generator = torch.Generator(device=policy.device).manual_seed(seed)
+    for t in tqdm(range(max_steps), desc=desc, disable=not progress, leave=False):
+        idx = np.flatnonzero(running)
+        if not idx.size:
+            break
+        actions = policy.act(torch.from_numpy(obs[idx]).to(policy.device), 1, generator)
+        for i, action in zip(idx, actions[:, 0].float().cpu().numpy(), strict=True):
+            o, r, terminated, truncated, _ = envs[i].step(action)
+            obs[i], rewards[i, t] = o, r
+            running[i] = not (terminated or truncated)
+    for env in envs:
+        env.close()
+    return rewards
+
+
+def expert_rewards(
+    seeds: list[int], progress: bool = False, max_steps: int = MAX_STEPS
+) -> np.ndarray:
+    """The scripted expert's rewards (tracks, MAX_STEPS; NaN after the end) on the tracks."""
+    env, expert = make_carracing(), CarRacingExpert()
+    rewards = np.full((len(seeds), max_steps), np.nan, np.float32)
+    for i, s in enumerate(tqdm(seeds, desc="expert", disable=not progress)):
+        env.reset(seed=s)
+        expert.reset(env)
+        for t in range(max_steps):
+            _, r, terminated, truncated, _ = env.step(expert.act())
+            rewards[i, t] = r
+            if terminated or truncated:
+                break
+    env.close()
+    return rewards
+
+
+def _save_rewards(path: Path, seeds: list[int], rewards: np.ndarray, label: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}")
+    with open(tmp, "wb") as f:
+        steps = rewards.shape[1] - np.argmax(~np.isnan(rewards)[:, ::-1], axis=1)
+        np.savez_compressed(
+            f, seeds=np.array(seeds), rewards=np.nan_to_num(rewards), steps=steps,
+            label=json.dumps(label),
+        )  # fmt: skip
+    tmp.replace(path)
+
+
+# ---------------------------------------------------------------------- stages
+def collect_stage(out: Path, exp: CarRacingPreset, seed: int, progress: bool) -> Path:
+    path = out / "data" / "train.zarr"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    store, tried = collect_expert(
+        path, exp.episodes, collection_seeds(seed), SUCCESS_SCORE, progress
+    )
+    kept = [t["score"] for t in tried if t["kept"]]
+    print(f"[carracing] {store.num_episodes} expert episodes, {store.num_steps} pairs; "
+          f"{len(kept)}/{len(tried)} tries above {SUCCESS_SCORE:.0f}")  # fmt: skip
+    return path
+
+
+def evaluate_stage(
+    out: Path, runs: list[Path], exp: CarRacingPreset, seed: int, progress: bool
+) -> list[dict]:
+    """Every model (and the expert) on the same held-out tracks; finished models are kept."""
+    seeds = evaluation_seeds(seed, exp.eval_tracks)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    expert_file = out / "episodes" / "expert.npz"
+    if not expert_file.is_file():
+        _save_rewards(
+            expert_file,
+            seeds,
+            expert_rewards(seeds, progress, exp.max_steps),
+            {"method": "expert", "run": "expert"},
+        )
+    for run in map(Path, runs):
+        file = out / "episodes" / f"{run.name}.npz"
+        if file.is_file():
+            continue
+        policy_dir = run / "policy"
+        if not (policy_dir / "model.safetensors").is_file():
+            raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
+        config = read_policy_config(policy_dir)
+        policy = load_policy(policy_dir, device)
+        frame_stack = int(config["observation"]["frame_stack"])
+        rewards = rollout_policy(
+            policy, seeds, frame_stack, seed, progress, f"evaluate {run.name}", exp.max_steps
+        )
+        label = {"method": METHOD_NAMES[config["policy"]["kind"]], "run": run.name}
+        _save_rewards(file, seeds, rewards, label)
+    rows = []
+    for file in sorted((out / "episodes").glob("*.npz")):
+        with np.load(file) as data:
+            label = json.loads(str(data["label"]))
+            for s, r, n in zip(data["seeds"], data["rewards"], data["steps"], strict=True):
+                rows.append(
+                    {**label, "track_seed": int(s), "score": float(r.sum()), "steps": int(n)}
+                )
+    write_csv(out / "results.csv", rows)
+    return rows
+
+
+def report_stage(out: Path) -> Path:
+    results = out / "results.csv"
+    if not results.is_file():
+        raise D2BCError(f"{results}: no results yet; run `d2bc evaluate carracing` first")
+    rows = read_csv(results)
+    order = ["expert", "MSE-BC", "Diffusion-BC", "Diffusion-2BC"]
+    methods = [m for m in order if any(r["method"] == m for r in rows)]
+    table = []
+    for method in methods:
+        scores = np.array([float(r["score"]) for r in rows if r["method"] == method])
+        models = len({r["run"] for r in rows if r["method"] == method})
+        paper = PAPER.get(method)
+        table.append([
+            method, models, len(scores), f"{scores.mean():.2f} ± {scores.std():.2f}",
+            f"{100 * np.mean(scores > SUCCESS_SCORE):.0f}%",
+            "" if paper is None else f"{paper[0]:.2f} ± {paper[1]:.2f}",
+            "" if paper is None or paper[2] is None else f"{paper[2]:.0f}%",
+        ])  # fmt: skip
+    header = [
+        "method",
+        "models",
+        "episodes",
+        "reward",
+        "above 900",
+        "paper reward",
+        "paper above 900",
+    ]
+    tracks = len({r["track_seed"] for r in rows})
+    figures.plot_histograms(out / "figures" / "reward_histograms.png", rows, methods, SUCCESS_SCORE)
+    figures.plot_cumulative(
+        out / "figures" / "cumulative_reward.png", out / "episodes", methods, 20
+    )
+    lines = [
+        "# CarRacing (paper Table S1)",
+        "",
+        f"Reward on {tracks} seeded random tracks not used for collection (gymnasium "
+        "CarRacing-v3, 1,000-step limit); mean ± std over all episodes of all models of a "
+        "method. The expert row is our scripted driver on the same tracks; the paper's expert "
+        "value is that of its demonstrations.",
+        "",
+        markdown_table(header, table),
+        "",
+        "![histograms](figures/reward_histograms.png)",
+        "",
+        "![cumulative](figures/cumulative_reward.png)",
+        "",
+    ]
+    page = out / "report.md"
+    atomic_write_bytes(page, "\n".join(lines).encode())
+    return page
+
+
+# ---------------------------------------------------------------------- command line
+def _preset(args: argparse.Namespace) -> CarRacingPreset:
+    return choose_preset("carracing", PRESETS, args.preset)
+
+
+def collect(args: argparse.Namespace) -> int:
+    collect_stage(Path(args.out), _preset(args), args.seed, not args.no_progress)
+    return 0
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    rows = evaluate_stage(Path(args.out), [Path(r) for r in args.runs], _preset(args), args.seed,
+                          not args.no_progress)  # fmt: skip
+    print(f"{len(rows)} episodes in {Path(args.out) / 'results.csv'}")
+    return 0
+
+
+def report(args: argparse.Namespace) -> int:
+    print(f"report: {report_stage(Path(args.out))}")
+    return 0
+
+
+def reproduce(args: argparse.Namespace) -> int:
+    out, exp, progress = Path(args.out), _preset(args), not args.no_progress
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "experiment.json",
+                      {"experiment": "carracing", "preset": args.preset, "seed": args.seed,
+                       "settings": asdict(exp)})  # fmt: skip
+    start = time.perf_counter()
+    store = collect_stage(out, exp, args.seed, progress)
+    runs = train_methods(
+        "carracing", out, exp.run_config, store, exp.trainings, args.seed, progress
+    )
+    evaluate_stage(out, runs, exp, args.seed, progress)
+    page = report_stage(out)
+    print(page.read_text().split("![")[0])
+    print(f"[carracing] finished in {time.perf_counter() - start:.0f} s; report: {page}")
+    return 0

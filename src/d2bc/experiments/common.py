@@ -1,0 +1,66 @@
+"""What the experiments share: the three methods and the loop that trains each of them."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TypeVar
+
+from d2bc.config import RunConfig
+from d2bc.errors import D2BCError
+from d2bc.train import train
+from d2bc.train.trainer import STATE_FILE
+
+# Run-folder slug -> policy kind, and the kind's name in the paper's tables.
+METHODS = {"mse-bc": "mse_bc", "diffusion-bc": "diffusion_bc", "diffusion-2bc": "diffusion_2bc"}
+METHOD_NAMES = {
+    "mse_bc": "MSE-BC",
+    "diffusion_bc": "Diffusion-BC",
+    "diffusion_2bc": "Diffusion-2BC",
+}
+
+
+P = TypeVar("P")
+
+
+def choose_preset(experiment: str, presets: Mapping[str, P], name: str) -> P:
+    if name not in presets:
+        raise D2BCError(
+            f"{experiment} preset {name!r} is unknown: expected one of {sorted(presets)}"
+        )
+    return presets[name]
+
+
+def method_of(config: RunConfig) -> str:
+    return METHOD_NAMES[config.policy.kind]
+
+
+def train_methods(
+    name: str,
+    out: Path,
+    make_config: Callable[[], RunConfig],
+    store: Path,
+    trainings: int,
+    seed: int,
+    progress: bool,
+) -> list[Path]:
+    """Train every method `trainings` times (seeds seed, seed + 1, ...) into out/runs/<slug>-<k>;
+    finished runs are kept and interrupted ones resumed."""
+    runs = []
+    for k in range(trainings):
+        for slug, kind in METHODS.items():
+            run_dir = out / "runs" / f"{slug}-{k}"
+            runs.append(run_dir)
+            if (run_dir / "policy" / "model.safetensors").is_file():
+                continue
+            config = make_config()
+            config.policy.kind = kind
+            config.data.store = str(store)
+            config.train.seed = seed + k
+            config.validate()
+            print(f"[{name}] training {METHOD_NAMES[kind]} #{k} -> {run_dir}", flush=True)
+            start = time.perf_counter()
+            train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)
+            print(f"[{name}]   done in {time.perf_counter() - start:.0f} s", flush=True)
+    return runs

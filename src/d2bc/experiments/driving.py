@@ -1,0 +1,300 @@
+"""The paper's CARLA BEV experiments (Sec. 5.3-5.5, Tables 5 and 6): collect -> train -> sweep ->
+report, shared by the route-conditioned (`carla_route`) and route-free (`carla_free`) modules.
+
+DIR/data/train.zarr                  expert demonstrations (RGB BEV frames, actions, pose, speed)
+DIR/runs/<method>-<k>/               training run k of each method (all checkpoints kept)
+DIR/rollouts.jsonl, rollouts.csv     one row per rollout: stage, method, run, epoch, town, ...
+DIR/trajectories/<run>/*.npz         the trajectory of every rollout
+DIR/checkpoints.csv                  per checkpoint and town: distance/completion stats, diversity
+DIR/selection.json                   route-free: the top-k Town01 checkpoints sent to Town02
+DIR/compute.json                     training s / 10 epochs, inference s / 100 steps, hardware
+DIR/report.md, DIR/figures/          the tables beside the paper's and all figures
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from d2bc.config import RunConfig, preset
+from d2bc.data.store import EpisodeStore
+from d2bc.envs.driving.bev import BEVConfig
+from d2bc.envs.driving.demonstrations import (
+    ROUTE_FREE_COUNT,
+    ROUTE_STEPS,
+    collect_driving,
+    demonstration_config,
+    route_free_routes,
+    training_route,
+)
+from d2bc.envs.driving.env import DrivingConfig, load_town
+from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
+from d2bc.errors import D2BCError
+from d2bc.evaluate.rollouts import Rollout, rollout
+from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
+from d2bc.experiments.common import METHOD_NAMES, choose_preset, method_of, train_methods
+from d2bc.policies import Policy, load_policy
+from d2bc.policies.io import atomic_write_json, read_policy_config
+from d2bc.report import driving as report_driving
+from d2bc.report.tables import write_csv
+from d2bc.train.hardware import describe
+
+
+@dataclass(frozen=True)
+class DrivingPreset:
+    """Experiment-level settings; the model and optimiser live in the run preset."""
+
+    run_preset: str
+    trainings: int  # independently trained models per method (seeds seed, seed + 1, ...)
+    horizon: int = 3000
+    rollouts: int = 10  # route-conditioned: random routes per model; route-free: per start
+    top_k: int = 5  # route-free: Town01 checkpoints transferred to Town02, per method
+    overlay_rollouts: int = 10  # route-free: rollouts drawn from one start (Fig. 6)
+    demo_routes: int = ROUTE_FREE_COUNT  # route-free: expert routes recorded
+    episode_steps: int | None = None  # cap per expert episode (route-conditioned: 1,900)
+    overrides: tuple[str, ...] = field(default_factory=tuple)  # "section.field=value"
+
+    def run_config(self) -> RunConfig:
+        return preset(self.run_preset).with_overrides(list(self.overrides))
+
+
+def resolution(exp: DrivingPreset) -> int:
+    return int(exp.run_config().policy.obs_shape[-1])
+
+
+def evaluation_routes(
+    town_name: str, count: int, horizon: int, seed: int, data_dir: str | None, exclude: Route
+) -> list[Route]:
+    """`count` seeded random Town01 routes, long enough to outlast the horizon at 6 m/s, none
+    sharing more than half its lane samples with the training route."""
+    town, _ = load_town(town_name, data_dir)
+    rng = np.random.default_rng([seed, 7919])
+    lo = 0.65 * horizon  # metres: 0.65 m per 0.1 s step is above the expert's top speed
+    taken, routes = set(exclude.nodes), []
+    while len(routes) < count:
+        route = random_route(town, rng, lo, lo + 500.0)
+        if np.mean([n in taken for n in route.nodes]) <= 0.5:
+            routes.append(
+                Route(route.town, route.nodes, route.xy, route.yaw, f"eval-{len(routes)}")
+            )
+    return routes
+
+
+def route_free_start(town_name: str, data_dir: str | None) -> tuple[float, float, float]:
+    """The documented fixed start of each town: the first pose of its Leaderboard route 0."""
+    town, _ = load_town(town_name, data_dir)
+    first = leaderboard_routes(town, data_dir=data_dir)[0]
+    return float(first.xy[0, 0]), float(first.xy[0, 1]), float(first.yaw[0])
+
+
+class DrivingExperiment:
+    """One protocol (route-conditioned or route-free) with its presets and paper values."""
+
+    def __init__(self, name: str, route_conditioned: bool, presets: dict[str, DrivingPreset]):
+        self.name = name
+        self.route_conditioned = route_conditioned
+        self.presets = presets
+
+    # ------------------------------------------------------------------ stages
+    def collect_stage(
+        self, out: Path, exp: DrivingPreset, seed: int, data_dir: str | None, progress: bool
+    ) -> Path:
+        town, raster = load_town("Town01", data_dir)
+        if self.route_conditioned:
+            routes, max_steps = [training_route(town, data_dir)], exp.episode_steps or ROUTE_STEPS
+        else:
+            routes, max_steps = route_free_routes(town, seed, exp.demo_routes), exp.episode_steps
+        config = demonstration_config("Town01", resolution(exp), self.route_conditioned, data_dir)
+        path = out / "data" / "train.zarr"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"seed": seed, "experiment": self.name, "max_steps": max_steps}
+        store = collect_driving(path, routes, config, max_steps, meta, progress)
+        trajectories = [store.episode(i)["pose"][:, :2] for i in range(store.num_episodes)]
+        report_driving.plot_dataset(
+            out / "figures" / "dataset_routes.png",
+            raster,
+            trajectories,
+            f"{self.name}: {store.num_episodes} expert routes, {store.num_steps} pairs (Town01)",
+        )
+        return path
+
+    def train_stage(
+        self, out: Path, exp: DrivingPreset, store: Path, seed: int, progress: bool
+    ) -> list[Path]:
+        return train_methods(self.name, out, exp.run_config, store, exp.trainings, seed, progress)
+
+    def evaluate_stage(
+        self,
+        out: Path,
+        runs: list[Path],
+        exp: DrivingPreset,
+        seed: int,
+        data_dir: str | None,
+        progress: bool,
+    ) -> RolloutLog:
+        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
+        if not checkpoints:
+            raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
+        log = RolloutLog(out)
+        evaluator = _Evaluator(self, exp, seed, data_dir, progress)
+        sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress)
+        if not self.route_conditioned:
+            top = top_checkpoints(log.select("sweep", "Town01"), exp.top_k)
+            by_key = {(c.run, c.epoch): c for c in checkpoints}
+            chosen = [by_key[key] for keys in top.values() for key in keys]
+            atomic_write_json(
+                out / "selection.json", {m: [list(k) for k in v] for m, v in top.items()}
+            )
+            sweep(log, "transfer", chosen, ["Town02"], evaluator, progress)
+            # Fig. 6: more rollouts from the start, at each method's Town01 peak and at its best
+            # transferred checkpoint in Town02.
+            best02 = top_checkpoints(log.select("transfer", "Town02"), 1)
+            overlay = _Evaluator(self, exp, seed, data_dir, progress, exp.overlay_rollouts)
+            peaks = [by_key[keys[0]] for keys in top.values()]
+            sweep(log, "overlay", peaks, ["Town01"], overlay, progress)
+            sweep(
+                log,
+                "overlay",
+                [by_key[v[0]] for v in best02.values()],
+                ["Town02"],
+                overlay,
+                progress,
+            )
+        write_csv(out / "rollouts.csv", log.rows)
+        self.compute_stage(out, runs, exp)
+        return log
+
+    def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
+        """Measured cost per method: training seconds per 10 epochs (mean over its runs' epochs)
+        and inference seconds per 100 single-vehicle steps (final policy, after a warm-up)."""
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+        table: dict[str, dict] = {}
+        for run in map(Path, runs):
+            lines = (run / "metrics.jsonl").read_text().splitlines()
+            seconds = [json.loads(x)["epoch_seconds"] for x in lines if x.strip()]
+            policy_dir = run / "policy"
+            method = METHOD_NAMES[read_policy_config(policy_dir)["policy"]["kind"]]
+            entry = table.setdefault(method, {"epoch_seconds": [], "policy": str(policy_dir)})
+            entry["epoch_seconds"] += seconds
+        for entry in table.values():
+            policy = load_policy(entry["policy"], device)
+            obs = torch.randint(0, 256, (1, *policy.config.obs_shape), dtype=torch.uint8)
+            generator = torch.Generator(device=policy.device).manual_seed(0)
+            for _ in range(5):
+                policy.act(obs.to(policy.device), 1, generator)
+            start = time.perf_counter()
+            for _ in range(100):
+                policy.act(obs.to(policy.device), 1, generator)
+            entry["inference_s_per_100_steps"] = time.perf_counter() - start
+            entry["train_s_per_10_epochs"] = 10 * float(np.mean(entry.pop("epoch_seconds")))
+        result = {"hardware": describe(torch.device(device)), "methods": table}
+        atomic_write_json(out / "compute.json", result)
+        return result
+
+    # ------------------------------------------------------------------ command line
+    def _preset(self, args: argparse.Namespace) -> DrivingPreset:
+        return choose_preset(self.name, self.presets, args.preset)
+
+    def collect(self, args: argparse.Namespace) -> int:
+        path = self.collect_stage(
+            Path(args.out), self._preset(args), args.seed, args.data_dir, not args.no_progress
+        )
+        store = EpisodeStore.open(path)
+        print(f"{self.name} data: {path} ({store.num_episodes} episodes, {store.num_steps} pairs)")
+        return 0
+
+    def evaluate(self, args: argparse.Namespace) -> int:
+        out = Path(args.out)
+        log = self.evaluate_stage(
+            out, [Path(r) for r in args.runs], self._preset(args), args.seed, args.data_dir,
+            not args.no_progress,
+        )  # fmt: skip
+        print(f"{len(log.rows)} rollouts in {out / 'rollouts.csv'}")
+        return 0
+
+    def report(self, args: argparse.Namespace) -> int:
+        page = report_driving.write_report(
+            Path(args.out), self.name, self.route_conditioned, args.data_dir
+        )
+        print(f"report: {page}")
+        return 0
+
+    def reproduce(self, args: argparse.Namespace) -> int:
+        out, exp, progress = Path(args.out), self._preset(args), not args.no_progress
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(
+            out / "experiment.json",
+            {
+                "experiment": self.name,
+                "preset": args.preset,
+                "seed": args.seed,
+                "settings": asdict(exp),
+            },
+        )
+        start = time.perf_counter()
+        store = self.collect_stage(out, exp, args.seed, args.data_dir, progress)
+        runs = self.train_stage(out, exp, store, args.seed, progress)
+        self.evaluate_stage(out, runs, exp, args.seed, args.data_dir, progress)
+        page = report_driving.write_report(out, self.name, self.route_conditioned, args.data_dir)
+        print(page.read_text().split("## Figures")[0])
+        print(f"[{self.name}] finished in {time.perf_counter() - start:.0f} s; report: {page}")
+        return 0
+
+
+class _Evaluator:
+    """Rolls out one checkpoint in one town with the experiment's protocol."""
+
+    def __init__(
+        self,
+        experiment: DrivingExperiment,
+        exp: DrivingPreset,
+        seed: int,
+        data_dir: str | None,
+        progress: bool,
+        rollouts: int | None = None,
+    ) -> None:
+        self.experiment, self.exp, self.seed = experiment, exp, seed
+        self.data_dir, self.progress = data_dir, progress
+        self.rollouts = rollouts or exp.rollouts
+        self.device = "cuda" if torch.cuda.is_available() else "cpu"
+
+    def options(self, town: str) -> list[dict]:
+        if self.experiment.route_conditioned:
+            town01, _ = load_town("Town01", self.data_dir)
+            train_route = training_route(town01, self.data_dir)
+            routes = evaluation_routes(
+                town, self.rollouts, self.exp.horizon, self.seed, self.data_dir, train_route
+            )
+            return [{"route": r} for r in routes]
+        return [{"start": route_free_start(town, self.data_dir)}] * self.rollouts
+
+    def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]:
+        policy: Policy = load_policy(ckpt.path, self.device)
+        spec = read_policy_config(ckpt.path)["observation"]
+        config = DrivingConfig(
+            town=town,
+            bev=BEVConfig().scaled(int(policy.config.obs_shape[-1])),
+            horizon=self.exp.horizon,
+            data_dir=self.data_dir,
+        )
+        if not self.experiment.route_conditioned:
+            config = config.for_route_free()
+        options = self.options(town)
+        start = time.perf_counter()
+        results, policy_seconds = rollout(
+            policy, config, options, int(spec["frame_stack"]), bool(spec["grayscale"]),
+            self.seed, self.progress, f"{ckpt.run} epoch {ckpt.epoch} {town}",
+        )  # fmt: skip
+        steps = max(r.steps for r in results)
+        extra = {
+            "horizon": self.exp.horizon,
+            "wall_s": round(time.perf_counter() - start, 2),
+            "policy_ms_per_step": round(1000 * policy_seconds / max(steps, 1), 2),
+        }
+        return results, extra

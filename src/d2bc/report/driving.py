@@ -1,0 +1,363 @@
+"""Tables and figures of the CARLA experiments, and their report page (paper Tables 5-6, Figs. 3-6).
+
+Everything here is computed from the sweep's tidy rollout log and saved trajectories, so a
+report can be rewritten at any time, also while a sweep is still running.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from d2bc.envs.driving.bev import TownRaster
+from d2bc.envs.driving.env import load_town
+from d2bc.errors import D2BCError
+from d2bc.evaluate.diversity import diversity
+from d2bc.evaluate.sweep import RolloutLog, load_trajectory
+from d2bc.policies.io import atomic_write_bytes
+from d2bc.report.figures import save_figure
+from d2bc.report.tables import markdown_table, write_csv
+
+METHOD_ORDER = ("MSE-BC", "Diffusion-BC", "Diffusion-2BC")
+COLOURS = {"MSE-BC": "tab:blue", "Diffusion-BC": "tab:orange", "Diffusion-2BC": "tab:green"}
+# Paper Table 5: epoch, distance mean, std (m), completion mean, std.
+PAPER_ROUTE = {
+    "MSE-BC": (200, 1430.05, 580.55, 0.83, 0.26),
+    "Diffusion-BC": (300, 1339.85, 150.60, 1.00, 0.00),
+    "Diffusion-2BC": (300, 1498.09, 74.81, 1.00, 0.00),
+}
+# Paper Table 6 (simulator units, not metres): Town01 peak mean and min-max, Town02 best of 5.
+PAPER_FREE = {
+    "MSE-BC": (124.945, "identical", 70.563, "identical"),
+    "Diffusion-BC": (51.873, "0.907-121.469", 165.717, "7.489-364.232"),
+    "Diffusion-2BC": (304.697, "116.741-360.201", 383.963, "150.107-429.379"),
+}
+# Paper compute (RTX 3060): minutes per 10 epochs, seconds per 100 inference steps.
+PAPER_COMPUTE = {"MSE-BC": (1, 5), "Diffusion-BC": (10, 32), "Diffusion-2BC": (10, 32)}
+MAP_COLOURS = np.array([[255, 255, 255], [214, 214, 222], [150, 150, 160]], np.uint8)
+
+
+def _methods(rows: Sequence[dict]) -> list[str]:
+    present = {r["method"] for r in rows}
+    return [m for m in METHOD_ORDER if m in present] + sorted(present - set(METHOD_ORDER))
+
+
+def _map_axes(ax, raster: TownRaster, trajectories: Sequence[np.ndarray], margin_m: float | None):
+    """Draw the town (light grey roads) and zoom to the trajectories plus `margin_m`."""
+    ax.imshow(MAP_COLOURS[raster.labels], interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if margin_m is not None and trajectories:
+        px = np.concatenate([raster.to_pixels(t) for t in trajectories if len(t)])
+        pad = margin_m * raster.ppm
+        ax.set_xlim(px[:, 0].min() - pad, px[:, 0].max() + pad)
+        ax.set_ylim(px[:, 1].max() + pad, px[:, 1].min() - pad)
+
+
+def plot_dataset(path: Path, raster: TownRaster, trajectories: Sequence[np.ndarray], title: str):
+    """Paper Fig. 3: every expert trajectory of a dataset on the town map."""
+    fig, ax = plt.subplots(figsize=(7, 7))
+    _map_axes(ax, raster, trajectories, None)
+    cmap = plt.get_cmap("turbo")
+    for i, t in enumerate(trajectories):
+        px = raster.to_pixels(t)
+        ax.plot(px[:, 0], px[:, 1], color=cmap(i / max(len(trajectories) - 1, 1)), lw=1.2)
+        ax.plot(*px[0], "o", color=cmap(i / max(len(trajectories) - 1, 1)), ms=3)
+    ax.set_title(title, fontsize=9)
+    save_figure(fig, path)
+
+
+def plot_curves(path: Path, rows: Sequence[dict], metric: str, ylabel: str, title: str) -> None:
+    """Paper Fig. 4: a metric against epoch per method, pooled over runs and rollouts: the mean,
+    a +-1 std band and a lighter min-max band."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for method in _methods(rows):
+        by_epoch: dict[int, list[float]] = defaultdict(list)
+        for r in rows:
+            if r["method"] == method:
+                by_epoch[int(r["epoch"])].append(float(r[metric]))
+        epochs = sorted(by_epoch)
+        values = [np.array(by_epoch[e]) for e in epochs]
+        mean = np.array([v.mean() for v in values])
+        std = np.array([v.std() for v in values])
+        colour = COLOURS.get(method)
+        ax.plot(epochs, mean, "o-", color=colour, label=method, ms=3)
+        ax.fill_between(epochs, mean - std, mean + std, color=colour, alpha=0.25, lw=0)
+        lo, hi = [v.min() for v in values], [v.max() for v in values]
+        ax.fill_between(epochs, lo, hi, color=colour, alpha=0.08, lw=0)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def plot_top(path: Path, rows: Sequence[dict], title: str) -> None:
+    """Paper Fig. 5 / S3: each method's selected checkpoints, mean distance with min-max bounds."""
+    methods = _methods(rows)
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.4 * len(methods), 3.2), squeeze=False)
+    for ax, method in zip(axes[0], methods, strict=True):
+        groups: dict[tuple[str, int], list[float]] = defaultdict(list)
+        for r in rows:
+            if r["method"] == method:
+                groups[(r["run"], int(r["epoch"]))].append(float(r["distance_m"]))
+        keys = sorted(groups, key=lambda k: (k[1], k[0]))
+        values = [np.array(groups[k]) for k in keys]
+        mean = np.array([v.mean() for v in values])
+        err = np.maximum(0.0, [mean - [v.min() for v in values], [v.max() for v in values] - mean])
+        labels = [
+            f"ep {e}" + (f"\n{run}" if len({k[0] for k in keys}) > 1 else "") for run, e in keys
+        ]
+        ax.bar(range(len(keys)), mean, yerr=err, color=COLOURS.get(method), alpha=0.8, capsize=4)
+        ax.set_xticks(range(len(keys)), labels, fontsize=7)
+        ax.set_title(method, fontsize=9)
+        ax.set_ylabel("distance (m)")
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    save_figure(fig, path)
+
+
+def plot_overlay(
+    path: Path, raster: TownRaster, panels: Sequence[tuple[str, list[np.ndarray]]], title: str
+) -> None:
+    """Paper Fig. 6: the trajectories of repeated rollouts from one start, one panel per method."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4), squeeze=False)
+    for ax, (label, trajectories) in zip(axes[0], panels, strict=True):
+        _map_axes(ax, raster, trajectories, 25.0)
+        cmap = plt.get_cmap("tab10")
+        for i, t in enumerate(trajectories):
+            px = raster.to_pixels(t)
+            ax.plot(px[:, 0], px[:, 1], color=cmap(i % 10), lw=1.4, alpha=0.8)
+            ax.plot(*px[-1], "x", color=cmap(i % 10), ms=5)
+        if trajectories:
+            ax.plot(*raster.to_pixels(trajectories[0][0]), "ko", ms=5)
+        ax.set_title(label, fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    save_figure(fig, path)
+
+
+# ---------------------------------------------------------------------- summaries
+def checkpoint_table(out: Path, rows: Sequence[dict], data_dir: str | None, with_diversity: bool):
+    """One row per (stage, town, run, epoch): distance and completion statistics, endings and,
+    route-free, the diversity of its rollouts' trajectories."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in rows:
+        groups[(r["stage"], r["town"], r["method"], r["run"], int(r["epoch"]))].append(r)
+    table = []
+    for (stage, town, method, run, epoch), items in sorted(groups.items()):
+        d = np.array([float(r["distance_m"]) for r in items])
+        c = np.array([float(r["completion"]) for r in items])
+        endings = defaultdict(int)
+        for r in items:
+            endings[r["ending"]] += 1
+        entry = {
+            "stage": stage, "town": town, "method": method, "run": run, "epoch": epoch,
+            "rollouts": len(items), "distance_mean": d.mean(), "distance_std": d.std(),
+            "distance_min": d.min(), "distance_max": d.max(), "completion_mean": c.mean(),
+            "completion_std": c.std(), "endings": " ".join(f"{k}:{v}" for k, v in sorted(endings.items())),
+        }  # fmt: skip
+        if with_diversity:
+            town_obj, _ = load_town(town, data_dir)
+            trajectories = [load_trajectory(out, r["trajectory"]) for r in items]
+            entry.update(diversity(town_obj, trajectories))
+        table.append(entry)
+    return table
+
+
+def _pm(values: np.ndarray) -> str:
+    return f"{values.mean():.2f} ± {values.std():.2f}"
+
+
+def route_table(rows: Sequence[dict]) -> tuple[str, list[dict]]:
+    """Table 5: per method, the epoch with the highest mean completion (then distance), pooled
+    over its runs and routes; also the first epoch at which every rollout completed."""
+    lines, picked = [], []
+    for method in _methods(rows):
+        by_epoch: dict[int, list[dict]] = defaultdict(list)
+        for r in rows:
+            if r["method"] == method:
+                by_epoch[int(r["epoch"])].append(r)
+
+        def score(e: int, groups: dict = by_epoch) -> tuple[float, float, int]:
+            items = groups[e]
+            return (np.mean([float(r["completion"]) for r in items]),
+                    np.mean([float(r["distance_m"]) for r in items]), -e)  # fmt: skip
+
+        best = max(by_epoch, key=score)
+        d = np.array([float(r["distance_m"]) for r in by_epoch[best]])
+        c = np.array([float(r["completion"]) for r in by_epoch[best]])
+        full = [
+            e for e in sorted(by_epoch) if all(float(r["completion"]) == 1.0 for r in by_epoch[e])
+        ]
+        paper = PAPER_ROUTE.get(method)
+        lines.append(
+            [method, best, _pm(d), _pm(c), len(d), full[0] if full else "never",
+             paper and paper[0], paper and f"{paper[1]:.2f} ± {paper[2]:.2f}",
+             paper and f"{paper[3]:.2f} ± {paper[4]:.2f}"]
+        )  # fmt: skip
+        picked.append({"method": method, "epoch": best})
+    header = ["method", "epoch", "distance (m)", "completion", "rollouts", "first epoch all complete",
+              "paper epoch", "paper distance", "paper completion"]  # fmt: skip
+    return markdown_table(header, lines), picked
+
+
+def _best(table: Sequence[dict], stage: str, town: str, method: str) -> dict | None:
+    rows = [r for r in table if (r["stage"], r["town"], r["method"]) == (stage, town, method)]
+    return max(rows, key=lambda r: (r["distance_mean"], -r["epoch"])) if rows else None
+
+
+FREE_ROWS = (  # (label, cell formatter, index into PAPER_FREE's tuple for that town or None)
+    ("mean distance (m)", lambda b: f"{b['distance_mean']:.1f}", 0),
+    ("min-max at it (m)", lambda b: f"{b['distance_min']:.1f}-{b['distance_max']:.1f}", 1),
+    ("checkpoint", lambda b: f"{b['run']} ep {b['epoch']}", None),
+    ("distinct decision sequences", lambda b: f"{b['distinct_sequences']}/{b['rollouts']}", None),
+    ("route entropy (bits)", lambda b: f"{b['route_entropy_bits']:.2f}", None),
+    ("mean pairwise distance (m)", lambda b: f"{b['mean_pairwise_distance_m']:.1f}", None),
+)
+
+
+def free_table(table: Sequence[dict]) -> str:
+    """Table 6, metrics as rows and methods as columns, each beside the paper's value.
+
+    Town01: the checkpoint with the highest mean distance over the whole sweep; Town02: the
+    highest mean among the transferred checkpoints.
+    """
+    methods = [m for m in METHOD_ORDER if any(r["method"] == m for r in table)]
+    header = ["town", "metric"] + [x for m in methods for x in (m, "paper")]
+    lines = []
+    for town, stage, offset in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
+        best = {m: _best(table, stage, town, m) for m in methods}
+        for label, fmt, paper_index in FREE_ROWS:
+            cells = []
+            for m in methods:
+                paper = PAPER_FREE.get(m)
+                cells.append(fmt(best[m]) if best[m] and label_ok(best[m], label) else "")
+                cells.append(
+                    "" if paper is None or paper_index is None else paper[offset + paper_index]
+                )
+            lines.append([town, label, *cells])
+    return markdown_table(header, lines)
+
+
+def label_ok(row: dict, label: str) -> bool:
+    """Diversity rows exist only where the table was computed with diversity."""
+    return "distinct_sequences" in row or label in (
+        "mean distance (m)",
+        "min-max at it (m)",
+        "checkpoint",
+    )
+
+
+def compute_table(out: Path) -> str:
+    path = out / "compute.json"
+    if not path.is_file():
+        return "(no compute.json yet)"
+    data = json.loads(path.read_text())
+    lines = []
+    for method in METHOD_ORDER:
+        entry = data["methods"].get(method)
+        if entry:
+            paper = PAPER_COMPUTE[method]
+            lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s",
+                          f"{entry['inference_s_per_100_steps']:.2f} s",
+                          f"{paper[0]} min", f"{paper[1]} s"])  # fmt: skip
+    header = [
+        "method",
+        "train / 10 epochs",
+        "inference / 100 steps",
+        "paper train",
+        "paper inference",
+    ]
+    return f"Measured on {data['hardware']}; paper on an RTX 3060.\n\n" + markdown_table(
+        header, lines
+    )
+
+
+def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | None) -> Path:
+    log = RolloutLog(out)
+    if not log.rows:
+        raise D2BCError(f"{out / 'rollouts.jsonl'}: no rollouts yet; run `d2bc evaluate {name}`")
+    write_csv(out / "rollouts.csv", log.rows)
+    table = checkpoint_table(out, log.rows, data_dir, with_diversity=not route_conditioned)
+    write_csv(out / "checkpoints.csv", table)
+    sweep_rows = log.select("sweep", "Town01")
+    figures = out / "figures"
+    lines = [f"# {name}", ""]
+    horizon = sweep_rows[0].get("horizon", "?")
+    if route_conditioned:
+        text, _ = route_table(sweep_rows)
+        lines += [
+            "## Table 5: route-conditioned evaluation",
+            "",
+            f"Per method, the epoch with the highest mean completion (fraction of the {horizon}-step "
+            "horizon), pooled over its training runs and random Town01 routes; ± is the standard "
+            "deviation over those rollouts. Paper values beside (3,000-step horizon).",
+            "",
+            text,
+            "",
+        ]
+    else:
+        lines += [
+            "## Table 6: route-free, Town01 -> Town02",
+            "",
+            f"Rollouts from one fixed start per town ({horizon}-step horizon). Town01: the checkpoint "
+            "with the highest mean distance; Town02: the highest mean among the top Town01 "
+            "checkpoints, evaluated unchanged. Our distances are metres; the paper's are a "
+            "simulator coordinate sum. Decision sequences: the junction manoeuvres of each rollout.",
+            "",
+            free_table(table),
+            "",
+        ]
+    lines += ["## Compute", "", compute_table(out), "", "## Figures", ""]
+    plot_curves(figures / "distance_vs_epoch.png", sweep_rows, "distance_m", "distance (m)",
+                "Town01: distance before termination (mean, ±1 std, min-max)")  # fmt: skip
+    plot_curves(figures / "completion_vs_epoch.png", sweep_rows, "completion",
+                "fraction of horizon", "Town01: fraction of the horizon completed")  # fmt: skip
+    lines += ["![distance](figures/distance_vs_epoch.png)", "",
+              "![completion](figures/completion_vs_epoch.png)", ""]  # fmt: skip
+    if (figures / "dataset_routes.png").is_file():
+        lines += ["![dataset](figures/dataset_routes.png)", ""]
+    if not route_conditioned:
+        selection = json.loads((out / "selection.json").read_text())
+        chosen = {(m, run, e) for m, keys in selection.items() for run, e in keys}
+        top01 = [r for r in sweep_rows if (r["method"], r["run"], int(r["epoch"])) in chosen]
+        plot_top(
+            figures / "top_town01.png", top01, "Town01: the selected checkpoints (Supp. Fig. S3)"
+        )
+        plot_top(figures / "top_town02.png", log.select("transfer", "Town02"),
+                 "Town02: the same checkpoints, unchanged (Fig. 5)")  # fmt: skip
+        lines += [
+            "![top Town01](figures/top_town01.png)",
+            "",
+            "![top Town02](figures/top_town02.png)",
+            "",
+        ]
+        for town in ("Town01", "Town02"):
+            overlay = log.select("overlay", town)
+            if not overlay:
+                continue
+            _, raster = load_town(town, data_dir)
+            panels = []
+            for method in _methods(overlay):
+                items = [r for r in overlay if r["method"] == method]
+                trajectories = [load_trajectory(out, r["trajectory"]) for r in items]
+                panels.append(
+                    (f"{method}, {items[0]['run']} epoch {items[0]['epoch']}", trajectories)
+                )
+            figure = figures / f"overlay_{town.lower()}.png"
+            plot_overlay(
+                figure,
+                raster,
+                panels,
+                f"{town}: {len(panels[0][1])} rollouts from one start (Fig. 6)",
+            )
+            lines += [f"![overlay {town}](figures/{figure.name})", ""]
+    page = out / "report.md"
+    atomic_write_bytes(page, "\n".join(lines).encode())
+    return page

@@ -1,0 +1,245 @@
+"""The CARLA experiments: demonstrations, batched sweeps (resume, top-k transfer), diversity, report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from d2bc.data.store import EpisodeStore
+from d2bc.envs.driving.demonstrations import (
+    MANOEUVRES,
+    collect_driving,
+    demonstration_config,
+    junction_manoeuvres,
+    route_free_routes,
+    training_route,
+)
+from d2bc.envs.driving.env import load_town
+from d2bc.envs.driving.routes import route_from_nodes
+from d2bc.errors import D2BCError
+from d2bc.evaluate.diversity import (
+    decision_sequence,
+    diversity,
+    mean_pairwise_distance,
+    route_entropy,
+)
+from d2bc.evaluate.rollouts import Rollout
+from d2bc.evaluate.sweep import Checkpoint, RolloutLog, sweep, top_checkpoints
+from d2bc.experiments import driving
+from d2bc.experiments.carla_free import EXPERIMENT as FREE
+from d2bc.experiments.carla_route import EXPERIMENT as ROUTE
+from d2bc.report.tables import read_csv
+from test_driving import DATA
+
+TINY = (
+    "train.epochs=2",
+    "train.checkpoint_every=1",
+    "train.batch_size=16",
+    "train.device=cpu",
+    "policy.obs_shape=[4,48,48]",
+    "policy.encoder_channels=[8,16]",
+    "policy.encoder_pool=2",
+    "policy.num_heads=2",
+    "policy.diffusion.num_steps=5",
+)
+
+
+@pytest.fixture(scope="module")
+def town01():
+    return load_town("Town01", DATA)[0]
+
+
+# ---------------------------------------------------------------------- demonstrations
+def test_route_free_routes_cover_every_manoeuvre_deterministically(town01):
+    routes = route_free_routes(town01, seed=0)
+    assert len(routes) == 34
+    kinds = Counter(r.name.split("-")[2] for r in routes)
+    assert set(kinds) == set(MANOEUVRES) and min(kinds.values()) >= 11
+    junctions = {r.name.split("-")[3] for r in routes}
+    assert len(junctions) >= 10  # "many intersections"
+    again = route_free_routes(town01, seed=0)
+    assert [r.nodes for r in routes] == [r.nodes for r in again]
+    assert [r.nodes for r in route_free_routes(town01, seed=1)] != [r.nodes for r in routes]
+
+
+def test_manoeuvre_kinds_match_heading_change(town01):
+    for m in junction_manoeuvres(town01)[:40]:
+        yaw = town01.lanes.yaw
+        change = np.rad2deg(np.angle(np.exp(1j * (yaw[m.exit] - yaw[m.entry]))))
+        expected = "straight" if abs(change) < 30 else ("right" if change > 0 else "left")
+        assert m.kind == expected
+        assert all(town01.lanes.junction[list(m.nodes[1:-1])])
+
+
+def test_collection_resumes_and_keeps_finished_episodes(town01, tmp_path):
+    routes = route_free_routes(town01, seed=0, count=3)
+    config = demonstration_config("Town01", 32, False, DATA)
+    path = tmp_path / "free.zarr"
+    collect_driving(path, routes[:2], config, max_steps=20, progress=False)
+    first = EpisodeStore.open(path).episode(1)["action"].copy()
+    store = collect_driving(path, routes, config, max_steps=20, progress=False)
+    assert store.num_episodes == 3 and store.num_steps == 60
+    np.testing.assert_array_equal(store.episode(1)["action"], first)
+    # The route channel is omitted in route-free frames: no yellow pixel.
+    frames = store.read("obs")
+    assert not np.any(np.all(frames == (255, 255, 0), axis=-1))
+    with pytest.raises(D2BCError, match="expected d2bc/BEVDriving-Town01-Route-v0"):
+        collect_driving(path, routes, demonstration_config("Town01", 32, True, DATA), 20)
+
+
+def test_training_route_is_the_documented_leaderboard_route(town01):
+    route = training_route(town01, DATA)
+    assert route.name == "leaderboard-7" and 1100 < route.length < 1250
+
+
+# ---------------------------------------------------------------------- diversity
+def test_diversity_metrics_on_hand_built_trajectories():
+    line = np.stack([np.linspace(0, 50, 51), np.zeros(51)], 1)
+    shifted = line + np.array([0.0, 3.0])
+    assert mean_pairwise_distance([line, line]) == pytest.approx(0.0)
+    assert mean_pairwise_distance([line, shifted]) == pytest.approx(3.0)
+    # Over their common 10 m only; three paths give the mean of three pairs.
+    short = line[:11] + np.array([0.0, 6.0])
+    assert mean_pairwise_distance([line, shifted, short]) == pytest.approx((3 + 6 + 3) / 3)
+    a, b = ((1, 2),), ((1, 3),)
+    assert route_entropy([a, a, a]) == 0.0
+    assert route_entropy([a, a, b, b]) == pytest.approx(1.0)
+    assert route_entropy([a, b, (), ((0, 0),)]) == pytest.approx(2.0)
+
+
+def test_decision_sequences_tell_junction_choices_apart(town01):
+    by_entry: dict[int, list] = {}
+    for m in junction_manoeuvres(town01):
+        by_entry.setdefault(m.entry, []).append(m)
+    options = next(ms for ms in by_entry.values() if len({m.kind for m in ms}) > 1)
+    first, second = options[0], next(m for m in options if m.kind != options[0].kind)
+    trajectories = []
+    for m in (first, second, first):
+        nodes = list(m.nodes)
+        for _ in range(15):  # 15 m of approach and of exit lane
+            nodes.insert(0, min(town01.graph.predecessors(nodes[0])))
+            nodes.append(min(town01.graph.successors(nodes[-1])))
+        trajectories.append(route_from_nodes(town01, nodes).xy)
+    sequences = [decision_sequence(town01, t) for t in trajectories]
+    assert len(sequences[0]) == 1 and sequences[0] == sequences[2] != sequences[1]
+    d = diversity(town01, trajectories)
+    assert d["distinct_sequences"] == 2
+    assert d["route_entropy_bits"] == pytest.approx(0.918, abs=1e-3)
+    assert d["mean_pairwise_distance_m"] > 0
+
+
+# ---------------------------------------------------------------------- sweeps
+def fake_rollouts(distances: list[float]) -> list[Rollout]:
+    return [
+        Rollout(d, 1.0, 0.0, "horizon", None, 10, np.zeros((11, 2), np.float32)) for d in distances
+    ]
+
+
+def test_top_checkpoints_rank_by_mean_then_earlier_epoch():
+    rows = []
+    for run, epoch, ds in [("a", 1, [1, 3]), ("a", 2, [5, 5]), ("b", 1, [4, 6]), ("b", 2, [0, 2]),
+                           ("a", 3, [9, 0])]:  # fmt: skip
+        rows += [{"method": "M", "run": run, "epoch": epoch, "distance_m": d} for d in ds]
+    rows.append({"method": "N", "run": "c", "epoch": 4, "distance_m": 1.0})
+    top = top_checkpoints(rows, k=3)
+    assert top["M"] == [("b", 1), ("a", 2), ("a", 3)]  # means 5, 5 (earlier epoch first), 4.5
+    assert top["N"] == [("c", 4)]
+
+
+def test_interrupted_sweep_resumes_where_it_stopped(tmp_path):
+    checkpoints = [Checkpoint("M", "run", e, tmp_path) for e in (1, 2, 3)]
+    calls = []
+
+    def evaluate(ckpt, town):
+        calls.append((ckpt.epoch, town))
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return fake_rollouts([ckpt.epoch, 2 * ckpt.epoch]), {"horizon": 10}
+
+    log = RolloutLog(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        sweep(log, "sweep", checkpoints, ["Town01"], evaluate, progress=False)
+    # A crash while writing a line: the torn line is dropped when the log is reopened.
+    with open(tmp_path / "rollouts.jsonl", "a") as f:
+        f.write('{"stage": "sweep", "run"')
+    log = RolloutLog(tmp_path)
+    assert len(log.rows) == 4
+    calls.clear()
+    sweep(log, "sweep", checkpoints, ["Town01"], evaluate, progress=False)
+    assert calls == [(3, "Town01")]
+    reopened = RolloutLog(tmp_path)
+    assert [(r["epoch"], r["distance_m"]) for r in reopened.rows] == [
+        (1, 1), (1, 2), (2, 2), (2, 4), (3, 3), (3, 6)
+    ]  # fmt: skip
+    assert (tmp_path / "trajectories" / "run" / "sweep-Town01-epoch_0003.npz").is_file()
+
+
+# ---------------------------------------------------------------------- end to end
+def tiny_args(out: Path, preset: str) -> argparse.Namespace:
+    return argparse.Namespace(out=str(out), preset=preset, seed=0, data_dir=DATA, no_progress=True)
+
+
+def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
+    tiny = driving.DrivingPreset(
+        "carla-free/quick", trainings=1, horizon=30, rollouts=2, top_k=1, overlay_rollouts=3,
+        demo_routes=2, episode_steps=25, overrides=TINY,
+    )  # fmt: skip
+    monkeypatch.setitem(FREE.presets, "tiny", tiny)
+    out = tmp_path / "free"
+    assert FREE.reproduce(tiny_args(out, "tiny")) == 0
+    store = EpisodeStore.open(out / "data" / "train.zarr")
+    assert store.num_episodes == 2 and store.spec.obs_shape == (48, 48, 3)
+    rows = read_csv(out / "rollouts.csv")
+    stages = Counter((r["stage"], r["town"]) for r in rows)
+    # 3 methods x 2 checkpoints x 2 rollouts in Town01; the top 1 per method in Town02; the
+    # overlay rollouts at each method's Town01 peak and Town02 best.
+    assert stages == {("sweep", "Town01"): 12, ("transfer", "Town02"): 6,
+                      ("overlay", "Town01"): 9, ("overlay", "Town02"): 9}  # fmt: skip
+    selection = json.loads((out / "selection.json").read_text())
+    transferred = {
+        (r["method"], r["run"], int(r["epoch"])) for r in rows if r["stage"] == "transfer"
+    }
+    assert transferred == {(m, run, e) for m, keys in selection.items() for run, e in keys}
+    for method, [(_, epoch)] in selection.items():  # the Town01 peak was selected
+        means = {}
+        for r in rows:
+            if r["stage"] == "sweep" and r["method"] == method:
+                means.setdefault(int(r["epoch"]), []).append(float(r["distance_m"]))
+        assert max(means, key=lambda e: (np.mean(means[e]), -e)) == epoch
+    for r in rows:
+        assert 1 <= int(r["steps"]) <= 30 and float(r["distance_m"]) >= 0
+        file, _, key = r["trajectory"].partition("#")
+        assert np.load(out / file)[key].shape == (int(r["steps"]) + 1, 2)
+    page = (out / "report.md").read_text()
+    assert "Table 6" in page and "304.697" in page
+    for figure in ("dataset_routes", "distance_vs_epoch", "completion_vs_epoch", "top_town01",
+                   "top_town02", "overlay_town01", "overlay_town02"):  # fmt: skip
+        assert (out / "figures" / f"{figure}.png").is_file(), figure
+    compute = json.loads((out / "compute.json").read_text())
+    assert set(compute["methods"]) == {"MSE-BC", "Diffusion-BC", "Diffusion-2BC"}
+    # Rerunning finds everything done: same rollouts, nothing retrained or re-evaluated.
+    before = (out / "rollouts.jsonl").read_text()
+    FREE.reproduce(tiny_args(out, "tiny"))
+    assert (out / "rollouts.jsonl").read_text() == before
+
+
+def test_route_conditioned_end_to_end(tmp_path, monkeypatch):
+    tiny = driving.DrivingPreset(
+        "carla-route/quick", trainings=1, horizon=20, rollouts=2, episode_steps=40,
+        overrides=(*TINY, "train.epochs=1"),
+    )  # fmt: skip
+    monkeypatch.setitem(ROUTE.presets, "tiny", tiny)
+    out = tmp_path / "route"
+    assert ROUTE.reproduce(tiny_args(out, "tiny")) == 0
+    frames = EpisodeStore.open(out / "data" / "train.zarr").read("obs")
+    assert frames.shape == (40, 48, 48, 3)
+    assert np.any(np.all(frames == (255, 255, 0), axis=-1))  # the route is drawn
+    rows = read_csv(out / "rollouts.csv")
+    assert len(rows) == 3 * 2 and {r["stage"] for r in rows} == {"sweep"}
+    assert {r["route"] for r in rows} == {"eval-0", "eval-1"}
+    assert "Table 5" in (out / "report.md").read_text()
