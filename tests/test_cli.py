@@ -7,7 +7,9 @@ import pytest
 from d2bc.cli import main
 
 
-@pytest.mark.parametrize("command", ["train", "info", "collect", "evaluate", "report", "reproduce"])
+@pytest.mark.parametrize(
+    "command", ["train", "info", "drive", "teleop", "collect", "evaluate", "report", "reproduce"]
+)
 def test_every_command_has_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
@@ -17,7 +19,20 @@ def test_every_command_has_help(command, capsys):
 
 def test_unknown_experiment(tmp_path, capsys):
     assert main(["reproduce", "carla-moon", "--out", str(tmp_path)]) == 2
-    assert "experiment 'carla-moon' is unknown: expected one of ['claw']" in capsys.readouterr().err
+    expected = "['carla-free', 'carla-route', 'carracing', 'claw']"
+    assert (
+        f"experiment 'carla-moon' is unknown: expected one of {expected}" in capsys.readouterr().err
+    )
+
+
+@pytest.mark.parametrize("experiment", ["carla-free", "carla-route", "carracing", "claw"])
+def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["reproduce", experiment, "--preset", "huge", "--out", str(out)]) == 2
+    assert f"{experiment} preset 'huge' is unknown: expected one of ['paper', 'quick']" in (
+        capsys.readouterr().err
+    )
+    assert not (out / "data").exists()
 
 
 def test_info_on_something_else(tmp_path, capsys):
