@@ -263,8 +263,15 @@ class _Evaluator:
         self.data_dir, self.progress = data_dir, progress
         self.rollouts = rollouts or exp.rollouts
         self.device = "cuda" if torch.cuda.is_available() else "cpu"
+        self._options: dict[str, list[dict]] = {}
 
     def options(self, town: str) -> list[dict]:
+        """The protocol's routes or starts for `town`: built once, the same for every checkpoint."""
+        if town not in self._options:
+            self._options[town] = self._build_options(town)
+        return self._options[town]
+
+    def _build_options(self, town: str) -> list[dict]:
         if self.experiment.route_conditioned:
             town01, _ = load_town("Town01", self.data_dir)
             train_route = training_route(town01, self.data_dir)
