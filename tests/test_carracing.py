@@ -23,7 +23,7 @@ def test_policy_view_is_four_stacked_grayscale_frames_like_training():
     raw = make_carracing()
     obs, _ = env.reset(seed=3)
     frame, _ = raw.reset(seed=3)
-    oracle = FrameStack(4, grayscale=True)
+    oracle = FrameStack(4, grayscale=True, start="first")  # gymnasium pads with the reset frame
     np.testing.assert_array_equal(obs, oracle.reset(frame))
     assert obs.dtype == np.uint8 and all(np.array_equal(obs[0], obs[i]) for i in range(4))
     for _ in range(6):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 
 import numpy as np
 import pytest
@@ -176,3 +177,15 @@ def test_evaluate_a_checkpoint(tmp_path, monkeypatch):
     with open(tmp_path / "c" / "results.csv") as f:
         (row,) = list(csv.DictReader(f))
     assert row["run"] == "mse-bc-100-epoch_0001" and row["epoch"] == "1"
+
+
+def test_exact_distance_to_the_valid_region_has_no_half_pixel_floor():
+    from d2bc.envs.claw.metrics import exact_valid_distance
+
+    scene = _scene_with_squares((10, 20, 10, 20))  # rows 10-19, columns 10-19: x, y in [10, 20]
+    points = np.array([[25.5, 15.5], [20.25, 15.0], [15.0, 15.0], [23.0, 24.0]]) / 64
+    np.testing.assert_allclose(
+        exact_valid_distance(points, scene.mask), [5.5, 0.25, 0.0, 5.0], atol=1e-9
+    )
+    centres = nearest_valid_distance(points, scene.mask)
+    assert centres[0] == pytest.approx(6.0) and centres[1] == pytest.approx(math.hypot(0.75, 0.5))

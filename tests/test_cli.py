@@ -29,7 +29,10 @@ def test_unknown_experiment(tmp_path, capsys):
 def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["reproduce", experiment, "--preset", "huge", "--out", str(out)]) == 2
-    assert f"{experiment} preset 'huge' is unknown: expected one of ['paper', 'quick']" in (
+    presets = (
+        "['medium', 'paper', 'quick']" if experiment.startswith("carla-") else "['paper', 'quick']"
+    )
+    assert f"{experiment} preset 'huge' is unknown: expected one of {presets}" in (
         capsys.readouterr().err
     )
     assert not (out / "data").exists()

@@ -90,7 +90,7 @@ def test_validation_errors_name_path_and_field(tmp_path):
 
 
 def test_stack_indices_never_cross_episodes():
-    table = stack_indices(np.array([3, 5]), 4)
+    table = stack_indices(np.array([3, 5]), 4, "first")
     assert table.tolist() == [
         [0, 0, 0, 0],
         [0, 0, 0, 1],
@@ -100,12 +100,14 @@ def test_stack_indices_never_cross_episodes():
     ]
 
 
-def test_dataset_stacks_oldest_first_and_repeats_first_frame(store):
+def test_dataset_stacks_oldest_first_from_the_episode_start(store):
     data = StackedFrameDataset(store, frame_stack=4)
     assert len(data) == 12 and data.obs_shape == (4, 16, 16)
     batch = data.get_batch(np.array([0, 6, 11]))
     firsts = batch["obs"][:, :, 0, 0].tolist()  # frame value == global step
-    assert firsts == [[0, 0, 0, 0], [5, 5, 5, 6], [8, 9, 10, 11]]
+    assert firsts == [[0, 0, 0, 0], [6, 6, 6, 6], [8, 9, 10, 11]]  # the current frame at first
+    first = StackedFrameDataset(store, frame_stack=4, stack_start="first")
+    assert first.get_batch(np.array([6]))["obs"][0, :, 0, 0].tolist() == [5, 5, 5, 6]
     assert batch["action"].shape == (3, 1)
 
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 import math
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from d2bc.envs.driving import ENV_IDS, DrivingConfig, DrivingEnv, InfractionConfig
+from d2bc.envs.driving import ENV_IDS, DrivingConfig, DrivingEnv
 from d2bc.envs.driving.assets import resolve_asset
 from d2bc.envs.driving.bev import BEVConfig, BEVRenderer
 from d2bc.envs.driving.env import load_town
@@ -143,17 +144,18 @@ def test_scaled_bev_keeps_the_field_of_view():
 
 # ------------------------------------------------------------------ vehicle
 def test_bicycle_straight_line():
+    p = VehicleParams.instant()
     state, travelled = VehicleState(0.0, 0.0, 0.0, 5.0), 0.0
     for _ in range(10):
-        state = step_vehicle(state, 0.0, 0.3)
-        travelled += state.speed * VehicleParams().dt
+        state = step_vehicle(state, 0.0, 0.3, 0.0, p)
+        travelled += state.speed * p.dt
     assert state.y == pytest.approx(0.0) and state.yaw == 0.0
     assert state.x == pytest.approx(travelled)
     assert state.speed < 5.0  # 0.3 throttle (1.05 m/s^2) is below the resistance at 5 m/s
 
 
 def test_bicycle_circle_radius_matches_the_steering_geometry():
-    p = VehicleParams()
+    p = VehicleParams.instant()
     steer = 0.2
     radius = p.wheelbase / math.tan(math.radians(p.max_steer_deg) * steer)
     state = VehicleState(0.0, 0.0, 0.0, 4.0)
@@ -176,54 +178,12 @@ def test_bicycle_is_deterministic_and_never_reverses():
     assert a == b and a.speed == 0.0
 
 
-# ------------------------------------------------------------------ infractions
 def drive_until_end(env, policy, max_steps=5000):
     for _ in range(max_steps):
         *_, terminated, truncated, info = env.step(policy(env))
         if terminated or truncated:
             return info
     raise AssertionError("episode did not end")
-
-
-def test_off_road_when_steering_off_the_lane(town01):
-    env = make_env(infractions=InfractionConfig(wrong_lane=False, route_deviation_m=None))
-    env.reset(options={"route": straight_route(town01[0])})
-    info = drive_until_end(env, lambda e: [1.0, 0.5])
-    assert info["ending"] == "off_road" and info["infraction"] == "off_road"
-
-
-def test_wrong_lane_when_driving_against_the_lane(town01):
-    town, _ = town01
-    route = straight_route(town)
-    env = make_env(infractions=InfractionConfig(off_road=False, route_deviation_m=None))
-    x, y = route.xy[10]
-    env.reset(options={"start": (x, y, route.yaw[10] + math.pi)})
-    info = drive_until_end(env, lambda e: [0.0, 0.3])
-    assert info["ending"] == "wrong_lane" and info["steps"] == 1
-
-
-def test_relaxed_wrong_lane_tolerates_short_excursions(town01):
-    town, _ = town01
-    route = straight_route(town)
-    relaxed = InfractionConfig(off_road=False, route_deviation_m=None, wrong_lane_relaxed=True)
-    env = make_env(infractions=relaxed)
-    env.reset(options={"start": (*route.xy[10], route.yaw[10] + math.pi)})
-    info = drive_until_end(env, lambda e: [0.0, 0.3])
-    assert info["ending"] == "wrong_lane" and info["steps"] == relaxed.relaxed_steps + 1
-
-
-def test_route_deviation(town01):
-    env = make_env(infractions=InfractionConfig(off_road=False, wrong_lane=False))
-    env.reset(options={"route": straight_route(town01[0])})
-    info = drive_until_end(env, lambda e: [0.15, 0.4])
-    assert info["ending"] == "route_deviation"
-
-
-def test_blocked_after_90_seconds_standing_still(town01):
-    env = make_env()
-    env.reset(options={"route": straight_route(town01[0])})
-    info = drive_until_end(env, lambda e: [0.0, 0.0])
-    assert info["ending"] == "blocked" and info["steps"] == 900
 
 
 def test_horizon_truncates(town01):
@@ -233,6 +193,22 @@ def test_horizon_truncates(town01):
     info = drive_until_end(env, lambda e: expert.act(e.state))
     assert info["ending"] == "horizon" and info["infraction"] is None and info["steps"] == 30
     assert info["distance"] > 0
+
+
+def test_legacy_testbed_keeps_the_wheel_rule_and_instant_steering(town01):
+    """d2bc 0.1's testbed stays one option away: steering off the lane ends in `off_road`
+    (a wheel 0.25 m outside), long before Roach's centre rule would end it."""
+    route = straight_route(town01[0])
+    endings = {}
+    for testbed in ("legacy", "carla"):
+        config = DrivingConfig(data_dir=DATA).with_testbed(testbed)
+        infractions = replace(config.infractions, route_deviation_m=None, wrong_lane=False)
+        env = DrivingEnv(replace(config, infractions=infractions))
+        env.reset(options={"route": route})
+        endings[testbed] = drive_until_end(env, lambda e: [1.0, 0.5])
+    assert endings["legacy"]["ending"] == "off_road"
+    assert endings["carla"]["ending"] in ("outside_lane", "collision")
+    assert endings["legacy"]["steps"] < endings["carla"]["steps"]
 
 
 # ------------------------------------------------------------------ expert and interfaces

@@ -197,9 +197,19 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     rows = read_csv(out / "rollouts.csv")
     stages = Counter((r["stage"], r["town"]) for r in rows)
     # 3 methods x 2 checkpoints x 2 rollouts in Town01; the top 1 per method in Town02; the
-    # overlay rollouts at each method's Town01 peak and Town02 best.
+    # overlay rollouts at each method's Town01 peak and Town02 best; each method's best under
+    # the authors' termination in both towns; each diffusion method's best with 3 samplers.
     assert stages == {("sweep", "Town01"): 12, ("transfer", "Town02"): 6,
-                      ("overlay", "Town01"): 9, ("overlay", "Town02"): 9}  # fmt: skip
+                      ("overlay", "Town01"): 9, ("overlay", "Town02"): 9,
+                      ("variant-authors", "Town01"): 6, ("variant-authors", "Town02"): 6,
+                      ("sampler-ddpm", "Town01"): 4, ("sampler-diffusion-x16", "Town01"): 4,
+                      ("sampler-ddim-10", "Town01"): 4}  # fmt: skip
+    assert {r["termination"] for r in rows if r["stage"] == "sweep"} == {"paper"}
+    assert {r["termination"] for r in rows if r["stage"] == "variant-authors"} == {"authors"}
+    assert {r["sampler"] for r in rows if r["stage"] == "sampler-ddim-10"} == {"ddim-10"}
+    assert {r["sampler"] for r in rows if r["stage"] == "sweep" and r["method"] != "MSE-BC"} == {
+        "ddpm+x16"
+    }
     selection = json.loads((out / "selection.json").read_text())
     transferred = {
         (r["method"], r["run"], int(r["epoch"])) for r in rows if r["stage"] == "transfer"
@@ -217,6 +227,8 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
         assert np.load(out / file)[key].shape == (int(r["steps"]) + 1, 2)
     page = (out / "report.md").read_text()
     assert "Table 6" in page and "304.697" in page
+    assert "Termination variant of the tables above: **paper**" in page
+    assert "## The other termination variant" in page and "## Samplers" in page
     for figure in ("dataset_routes", "distance_vs_epoch", "completion_vs_epoch", "top_town01",
                    "top_town02", "overlay_town01", "overlay_town02"):  # fmt: skip
         assert (out / "figures" / f"{figure}.png").is_file(), figure
@@ -231,7 +243,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
 def test_route_conditioned_end_to_end(tmp_path, monkeypatch):
     tiny = driving.DrivingPreset(
         "carla-route/quick", trainings=1, horizon=20, rollouts=2, episode_steps=40,
-        overrides=(*TINY, "train.epochs=1"),
+        overrides=(*TINY, "train.epochs=1"), terminations=("paper",), samplers=False,
     )  # fmt: skip
     monkeypatch.setitem(ROUTE.presets, "tiny", tiny)
     out = tmp_path / "route"

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from d2bc.data.dataset import STACK_STARTS
 from d2bc.errors import D2BCError
 from d2bc.policies.alpha import AlphaSchedule
 from d2bc.policies.config import DiffusionConfig, PolicyConfig, from_dict
@@ -28,12 +29,19 @@ class DataConfig:
     store: str = ""
     frame_stack: int = 4
     grayscale: bool = True
+    # The first k - 1 steps of an episode: the current frame repeated (the paper's CARLA input,
+    # Sec. 5.3) or the episode's first frame (gymnasium's FrameStackObservation, CarRacing).
+    stack_start: str = "current"
     fraction: float = 1.0  # seeded subset of episodes (Claw's 90% runs)
     val_fraction: float = 0.0
     normalize: str = "bounds"  # actions to [-1, 1] from the store's bounds, or the data's min/max
 
     def validate(self) -> None:
         _check(self.frame_stack >= 1, "data.frame_stack", self.frame_stack, ">= 1")
+        _check(
+            self.stack_start in STACK_STARTS, "data.stack_start", self.stack_start,
+            f"one of {STACK_STARTS}",
+        )  # fmt: skip
         _check(0 < self.fraction <= 1, "data.fraction", self.fraction, "0 < fraction <= 1")
         _check(0 <= self.val_fraction < 1, "data.val_fraction", self.val_fraction, "in [0, 1)")
         _check(
@@ -159,7 +167,9 @@ def _carla(
             obs_shape=(4, resolution, resolution),
             # At reduced resolution keep a 6 x 6 feature map (the paper's 192 -> 6).
             encoder_pool=max(1, resolution // 24),
-            diffusion=DiffusionConfig(num_steps=20),
+            # The authors' CARLA sampler: DDPM plus 16 Diffusion-X steps (SPEC; M = 0 is
+            # `--set policy.diffusion.extra_steps=0`).
+            diffusion=DiffusionConfig(num_steps=20, extra_steps=16),
         ),
         data=DataConfig(frame_stack=4, grayscale=True),
         train=TrainConfig(
@@ -242,7 +252,7 @@ def _carracing(epochs: int, precision: str) -> RunConfig:
             aux_hidden=(512, 512),
             diffusion=DiffusionConfig(num_steps=50),
         ),
-        data=DataConfig(frame_stack=4, grayscale=True),
+        data=DataConfig(frame_stack=4, grayscale=True, stack_start="first"),
         train=TrainConfig(
             epochs=epochs,
             batch_size=64,
@@ -269,6 +279,8 @@ PRESETS: dict[str, Callable[[], RunConfig]] = {
     "carla-route/quick": lambda: _carla_quick(30, 10, AlphaSchedule("fixed", 0.3)),
     "carla-free/paper": lambda: _carla(192, 700, 10, AlphaSchedule("exponential"), route=False),
     "carla-free/quick": lambda: _carla_quick(QUICK_FREE_EPOCHS, 1, AlphaSchedule("exponential")),
+    "carla-route/medium": lambda: _carla_quick(80, 20, AlphaSchedule("fixed", 0.3)),
+    "carla-free/medium": lambda: _carla_quick(20, 4, AlphaSchedule("exponential")),
     "claw/paper": lambda: _claw(150, "fp32"),
     "claw/quick": _claw_quick,
     "carracing/paper": lambda: _carracing(80, "fp32"),

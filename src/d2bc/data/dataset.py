@@ -2,8 +2,9 @@
 
 Frames are loaded once as uint8 (grayscale converted once, at load), and a precomputed
 (steps, k) index table holds each step's frame stack, so a batch is one numpy gather. The
-stack is [t-k+1, ..., t] (oldest first), repeats the first frame at an episode's start and
-never crosses episodes (SPEC section 4). Observations reach the policy as uint8; the policy
+stack is [t-k+1, ..., t] (oldest first) and never crosses episodes; for the first k - 1 steps
+of an episode the current frame fills the whole stack (paper Sec. 5.3: "for the first three
+indices, the current frame is repeated four times"; SPEC section 4). Observations reach the policy as uint8; the policy
 scales them to [0, 1].
 """
 
@@ -17,6 +18,8 @@ import torch
 from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
 
+STACK_STARTS = ("current", "first")
+
 # ITU-R BT.601 luma, the weights of OpenCV's RGB2GRAY and PIL's "L" conversion.
 LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
@@ -27,14 +30,21 @@ def to_grayscale(frames: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(gray), 0, 255).astype(np.uint8)
 
 
-def stack_indices(episode_ends: np.ndarray, frame_stack: int) -> np.ndarray:
-    """(N, k) global frame indices; row t holds max(t - k + 1 + j, episode start) for j < k."""
+def stack_indices(episode_ends: np.ndarray, frame_stack: int, start: str = "current") -> np.ndarray:
+    """(N, k) global frame indices: row t holds t - k + 1 + j for j < k. While t is among the
+    first k - 1 steps of its episode, `start="current"` repeats t, `"first"` clamps to the
+    episode's first frame."""
     ends = np.asarray(episode_ends, dtype=np.int64)
     starts = np.concatenate([[0], ends[:-1]])
     steps = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
     episode_of_step = np.searchsorted(ends, steps, side="right")
     offsets = np.arange(-frame_stack + 1, 1, dtype=np.int64)
-    return np.maximum(steps[:, None] + offsets[None, :], starts[episode_of_step][:, None])
+    table = steps[:, None] + offsets[None, :]
+    if start == "first":
+        return np.maximum(table, starts[episode_of_step][:, None])
+    early = steps - starts[episode_of_step] < frame_stack - 1
+    table[early] = steps[early, None]
+    return table
 
 
 def choose_episodes(num_episodes: int, fraction: float = 1.0, seed: int = 0) -> np.ndarray:
@@ -73,6 +83,7 @@ class StackedFrameDataset:
         grayscale: bool = True,
         episodes: Sequence[int] | np.ndarray | None = None,
         frames: np.ndarray | None = None,
+        stack_start: str = "current",
     ) -> None:
         if frame_stack < 1:
             raise D2BCError(f"frame_stack = {frame_stack!r} is invalid: expected >= 1")
@@ -83,7 +94,7 @@ class StackedFrameDataset:
             raise D2BCError(f"{store.path}: the store holds no episodes")
         self.frames = frames if frames is not None else load_frames(store, grayscale)
         self.actions = store.read("action").astype(np.float32)
-        table = stack_indices(ends, frame_stack)
+        table = stack_indices(ends, frame_stack, stack_start)
         chosen = np.arange(len(ends)) if episodes is None else np.asarray(episodes, dtype=np.int64)
         if chosen.size and (chosen.min() < 0 or chosen.max() >= len(ends)):
             raise D2BCError(f"{store.path}: episode index out of range 0..{len(ends) - 1}")
@@ -144,14 +155,16 @@ def action_range(actions: np.ndarray) -> tuple[list[float], list[float]]:
 class FrameStack:
     """The online twin of `stack_indices`: builds the policy input step by step in a rollout.
 
-    Frames are converted exactly as in training (luma if `grayscale`, channels first); at an
-    episode's start the first frame fills the whole stack.
+    Frames are converted exactly as in training (luma if `grayscale`, channels first); the
+    first k - 1 steps of an episode follow `start`, as `stack_indices` does.
     """
 
-    def __init__(self, frame_stack: int, grayscale: bool) -> None:
+    def __init__(self, frame_stack: int, grayscale: bool, start: str = "current") -> None:
         self.frame_stack = frame_stack
         self.grayscale = grayscale
+        self.start = start
         self.frames: list[np.ndarray] = []
+        self.step = 0
 
     def _convert(self, frame: np.ndarray) -> np.ndarray:
         if frame.ndim == 3 and self.grayscale:
@@ -160,12 +173,16 @@ class FrameStack:
 
     def reset(self, frame: np.ndarray) -> np.ndarray:
         self.frames = [self._convert(frame)] * self.frame_stack
+        self.step = 0
         return self.observation()
 
     def push(self, frame: np.ndarray) -> np.ndarray:
         self.frames = [*self.frames[1:], self._convert(frame)]
+        self.step += 1
         return self.observation()
 
     def observation(self) -> np.ndarray:
         """(frame_stack x channels, H, W) uint8, oldest frame first."""
+        if self.start == "current" and self.step < self.frame_stack - 1:
+            return np.concatenate([self.frames[-1]] * self.frame_stack, axis=0)
         return np.concatenate(self.frames, axis=0)

@@ -25,6 +25,9 @@ class Rollout:
     steps: int
     trajectory: np.ndarray  # (steps + 1, 2) metres
     route: str = ""  # the route's name, when one was driven
+    steer_jitter: float = 0.0  # mean |steer_t - steer_t-1| of the commanded steering
+    outside_lane_steps: int = 0  # steps the outside-lane criterion was active
+    wrong_lane_steps: int = 0
 
 
 def rollout(
@@ -36,34 +39,52 @@ def rollout(
     seed: int,
     progress: bool = False,
     desc: str = "rollouts",
+    stack_start: str = "current",
+    batch_size: int | None = None,
 ) -> tuple[list[Rollout], float]:
     """Drive every `options` entry ({"route": ...} or {"start": ...}) to its end.
 
     Returns the rollouts and the seconds spent in policy calls. Sampling noise comes from one
-    generator seeded with `seed`, so the same checkpoint and seed give the same rollouts.
+    generator seeded with `seed`, so the same checkpoint and seed give the same rollouts. The
+    policy sees all N vehicles at every step, finished ones included (their actions are
+    dropped), so a rollout's actions never depend on how many others are still running; the
+    call is padded to `batch_size` rows (default N), since CPU kernels round differently for
+    different batch shapes: with the same `batch_size`, a vehicle's rollout is bitwise the same
+    whether it drives alone or beside others.
     """
-    envs = DrivingVectorEnv(len(options), config)
+    n = len(options)
+    rows = max(batch_size or n, n)
+    envs = DrivingVectorEnv(n, config)
     frames = envs.reset(options)
-    stacks = [FrameStack(frame_stack, grayscale) for _ in options]
+    stacks = [FrameStack(frame_stack, grayscale, stack_start) for _ in options]
     obs = np.stack([s.reset(f) for s, f in zip(stacks, frames, strict=True)])
     generator = torch.Generator(device=policy.device).manual_seed(seed)
-    actions = np.zeros((len(options), 2), np.float32)
+    previous = np.zeros(n, np.float32)
+    jitter = np.zeros(n)
     policy_seconds = 0.0
     bar = tqdm(total=config.horizon, desc=desc, disable=not progress, unit="step", leave=False)
+    step = 0
     while not envs.done.all():
         running = np.flatnonzero(~envs.done)
         start = time.perf_counter()
-        batch = torch.from_numpy(obs[running]).to(policy.device)
-        actions[running] = policy.act(batch, 1, generator)[:, 0].float().cpu().numpy()
+        batch = torch.from_numpy(obs).to(policy.device)
+        if rows > n:
+            batch = torch.cat([batch, batch[:1].expand(rows - n, *batch.shape[1:])])
+        actions = policy.act(batch, 1, generator)[:n, 0].float().cpu().numpy()
         policy_seconds += time.perf_counter() - start
+        if step > 0:
+            jitter[running] += np.abs(actions[running, 0] - previous[running])
+        previous[running] = actions[running, 0]
         frames, _, _ = envs.step(actions)
         for i in running:
             obs[i] = stacks[i].push(frames[i])
+        step += 1
         bar.update(1)
     bar.close()
     results = []
-    for env, info, opts in zip(envs.envs, envs.infos, options, strict=True):
+    for i, (env, info, opts) in enumerate(zip(envs.envs, envs.infos, options, strict=True)):
         finished = info["ending"] in ("horizon", "route_completed")
+        steps = int(info["steps"])
         results.append(
             Rollout(
                 distance=float(info["distance"]),
@@ -71,9 +92,12 @@ def rollout(
                 route_completion=float(info["route_completion"]),
                 ending=str(info["ending"]),
                 infraction=info["infraction"],
-                steps=int(info["steps"]),
+                steps=steps,
                 trajectory=np.asarray(env.trajectory, np.float32),
                 route=opts["route"].name if "route" in opts else "",
+                steer_jitter=float(jitter[i] / max(steps - 1, 1)),
+                outside_lane_steps=int(info.get("outside_lane_steps", 0)),
+                wrong_lane_steps=int(info.get("wrong_lane_steps", 0)),
             )
         )
     return results, policy_seconds

@@ -93,6 +93,11 @@ class RolloutLog:
                 "ending": r.ending,
                 "infraction": r.infraction or "",
                 "steps": r.steps,
+                "steer_jitter": round(r.steer_jitter, 5),
+                "outside_lane_steps": r.outside_lane_steps,
+                "wrong_lane_steps": r.wrong_lane_steps,
+                "end_x": round(float(r.trajectory[-1, 0]), 2),
+                "end_y": round(float(r.trajectory[-1, 1]), 2),
                 "trajectory": f"trajectories/{ckpt.run}/{name}#arr_{i}",
                 **extra,
             }
@@ -144,17 +149,19 @@ def checkpoint_means(rows: Iterable[dict], metric: str = "distance_m") -> dict[t
     return values
 
 
-def top_checkpoints(rows: Iterable[dict], k: int = 5) -> dict[str, list[tuple[str, int]]]:
-    """Per method, the k (run, epoch) with the highest mean distance, best first.
-
-    Ties go to the earlier epoch, then the run name, so the selection is deterministic.
+def top_checkpoints(
+    rows: Iterable[dict], k: int = 5, per_run: bool = False
+) -> dict[str, list[tuple[str, int]]]:
+    """Per method, the k (run, epoch) with the highest mean distance, best first; with
+    `per_run`, the k best of each trained model (the paper's route-free selection), runs in
+    name order. Ties go to the earlier epoch, then the run name, so the selection is
+    deterministic.
     """
-    by_method: dict[str, list[tuple[float, str, int]]] = defaultdict(list)
+    groups: dict[tuple[str, str], list[tuple[float, str, int]]] = defaultdict(list)
     for (method, run, epoch), values in checkpoint_means(rows).items():
-        by_method[method].append((float(np.mean(values)), run, epoch))
-    return {
-        method: [
-            (run, epoch) for _, run, epoch in sorted(items, key=lambda t: (-t[0], t[2], t[1]))[:k]
-        ]
-        for method, items in by_method.items()
-    }
+        groups[(method, run if per_run else "")].append((float(np.mean(values)), run, epoch))
+    top: dict[str, list[tuple[str, int]]] = defaultdict(list)
+    for (method, _), items in sorted(groups.items()):
+        ranked = sorted(items, key=lambda t: (-t[0], t[2], t[1]))[:k]
+        top[method] += [(run, epoch) for _, run, epoch in ranked]
+    return dict(top)

@@ -9,8 +9,12 @@ from d2bc.experiments.driving import DrivingExperiment, DrivingPreset
 
 PRESETS = {
     "paper": DrivingPreset("carla-free/paper", trainings=2, horizon=3000, rollouts=5),
-    # 64 px, 8 epochs, a checkpoint every epoch, one model per method, 1,000-step horizon.
-    "quick": DrivingPreset("carla-free/quick", trainings=1, horizon=1000, rollouts=5),
+    # 64 px, 20 epochs, a checkpoint every 4, one model per method (sized for ~2 h on 2 cores).
+    "medium": DrivingPreset("carla-free/medium", trainings=1, horizon=3000, rollouts=5),
+    # 64 px, 8 epochs, a checkpoint every epoch, one model per method; the paper's horizon.
+    "quick": DrivingPreset(
+        "carla-free/quick", trainings=1, horizon=3000, rollouts=5, terminations=("paper",)
+    ),
 }
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)

@@ -9,8 +9,12 @@ from d2bc.experiments.driving import DrivingExperiment, DrivingPreset
 
 PRESETS = {
     "paper": DrivingPreset("carla-route/paper", trainings=3, horizon=3000, rollouts=10),
-    # 64 px, 30 epochs, checkpoints every 10, 2 models per method, 1,000-step horizon.
-    "quick": DrivingPreset("carla-route/quick", trainings=2, horizon=1000, rollouts=10),
+    # 64 px, 80 epochs, checkpoints every 20, 2 models per method.
+    "medium": DrivingPreset("carla-route/medium", trainings=2, horizon=3000, rollouts=10),
+    # 64 px, 30 epochs, checkpoints every 10, 2 models per method; the paper's horizon.
+    "quick": DrivingPreset(
+        "carla-route/quick", trainings=2, horizon=3000, rollouts=10, terminations=("paper",)
+    ),
 }
 
 EXPERIMENT = DrivingExperiment("carla-route", route_conditioned=True, presets=PRESETS)

@@ -201,6 +201,7 @@ def evaluate_stage(
                 "mean_distance": float(np.mean([s.mean_distance for s in per_scene])),
                 "mode_coverage": float(np.mean([s.mode_coverage for s in per_scene])),
                 "inside_rate": float(np.mean([s.inside_rate for s in per_scene])),
+                "exact_distance": float(np.mean([s.exact_distance for s in per_scene])),
                 "samples_per_scene": samples,
                 "distance_unit": "mask pixels (1/64 image width)",
             }
@@ -221,7 +222,8 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
         "# Claw (paper Table 4)",
         "",
         "Mean Euclidean distance from each sampled action to the nearest valid point, in mask "
-        "pixels (1/64 of the image width; 0 inside an object), over 7 held-out scenes x "
+        "pixels (1/64 of the image width; 0 inside an object), in both readings of the paper: "
+        "to the nearest valid pixel centre and to the valid region itself, over 7 held-out scenes x "
         f"{rows[0]['samples_per_scene']} samples. Mode coverage (ours): fraction of a scene's "
         "objects that receive at least 5% of the samples. Paper values for reference; their "
         "scenes, unit conversion and data differ from ours.",
@@ -233,10 +235,12 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
         frac = float(row["data_fraction"])
         paper_value = None if paper is None else paper[0 if frac == 1.0 else 1]
         table.append(
-            [row["method"], f"{frac:.0%}", float(row["mean_distance"]), paper_value,
+            [row["method"], f"{frac:.0%}", float(row["mean_distance"]),
+             float(row.get("exact_distance", "nan")), paper_value,
              float(row["mode_coverage"]), float(row["inside_rate"])]
         )  # fmt: skip
-    header = ["method", "data", "mean distance (px)", "paper", "mode coverage", "inside rate"]
+    header = ["method", "data", "to pixel centres (px)", "to the region (px)", "paper",
+              "mode coverage", "inside rate"]  # fmt: skip
     lines += [markdown_table(header, table), "", "## Samples", ""]
     for row in rows:
         actions = np.load(out / "samples" / f"{row['run']}.npz")["actions"]

@@ -7,6 +7,10 @@ DIR/rollouts.jsonl, rollouts.csv     one row per rollout: stage, method, run, ep
 DIR/trajectories/<run>/*.npz         the trajectory of every rollout
 DIR/checkpoints.csv                  per checkpoint and town: distance/completion stats, diversity
 DIR/selection.json                   route-free: the top-k Town01 checkpoints sent to Town02
+DIR/rollouts.jsonl stages            sweep (every checkpoint, Town01), transfer (Town02), overlay
+                                     (Fig. 6), variant-<termination> (the selected checkpoints
+                                     under the other termination variant), sampler-<name> (each
+                                     method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10)
 DIR/compute.json                     training s / 10 epochs, inference s / 100 steps, hardware
 DIR/report.md, DIR/figures/          the tables beside the paper's and all figures
 """
@@ -16,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +37,8 @@ from d2bc.envs.driving.demonstrations import (
     route_free_routes,
     training_route,
 )
-from d2bc.envs.driving.env import DrivingConfig, load_town
+from d2bc.envs.driving.env import TESTBEDS, DrivingConfig, load_town
+from d2bc.envs.driving.infractions import TERMINATIONS
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout, rollout
@@ -59,9 +64,33 @@ class DrivingPreset:
     demo_routes: int = ROUTE_FREE_COUNT  # route-free: expert routes recorded
     episode_steps: int | None = None  # cap per expert episode (route-conditioned: 1,900)
     overrides: tuple[str, ...] = field(default_factory=tuple)  # "section.field=value"
+    testbed: str = "carla"  # carla (Roach's criteria, CARLA's steering) | legacy (d2bc 0.1)
+    # Termination variants: the first selects checkpoints and fills the tables; each other one
+    # re-drives the selected checkpoints (stage variant-<name>).
+    terminations: tuple[str, ...] = ("paper", "authors")
+    selection: str = "per_model"  # route-free top-k: per trained model (the paper) | pooled
+    samplers: bool = True  # each method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10
+
+    def __post_init__(self) -> None:
+        if self.testbed not in TESTBEDS:
+            raise D2BCError(f"testbed {self.testbed!r} is unknown: expected one of {TESTBEDS}")
+        bad = [t for t in self.terminations if t not in TERMINATIONS]
+        if bad or not self.terminations:
+            raise D2BCError(f"terminations {self.terminations!r}: expected some of {TERMINATIONS}")
+        if self.selection not in SELECTIONS:
+            raise D2BCError(f"selection {self.selection!r}: expected one of {SELECTIONS}")
 
     def run_config(self) -> RunConfig:
         return preset(self.run_preset).with_overrides(list(self.overrides))
+
+
+SELECTIONS = ("per_model", "pooled")
+# name -> diffusion-config fields: the paper's DDPM, the authors' CARLA sampler, a fast DDIM.
+SAMPLERS = {
+    "ddpm": {"sampler": "ddpm", "extra_steps": 0},
+    "diffusion-x16": {"sampler": "ddpm", "extra_steps": 16},
+    "ddim-10": {"sampler": "ddim", "ddim_steps": 10, "extra_steps": 0},
+}
 
 
 def resolution(exp: DrivingPreset) -> int:
@@ -142,11 +171,15 @@ class DrivingExperiment:
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
         log = RolloutLog(out)
-        evaluator = _Evaluator(self, exp, seed, data_dir, progress)
+        main = exp.terminations[0]
+        evaluator = _Evaluator(self, exp, seed, data_dir, progress, termination=main)
         sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress)
+        by_key = {(c.run, c.epoch): c for c in checkpoints}
+        towns = ["Town01"] if self.route_conditioned else ["Town01", "Town02"]
         if not self.route_conditioned:
-            top = top_checkpoints(log.select("sweep", "Town01"), exp.top_k)
-            by_key = {(c.run, c.epoch): c for c in checkpoints}
+            top = top_checkpoints(
+                log.select("sweep", "Town01"), exp.top_k, per_run=exp.selection == "per_model"
+            )
             chosen = [by_key[key] for keys in top.values() for key in keys]
             atomic_write_json(
                 out / "selection.json", {m: [list(k) for k in v] for m, v in top.items()}
@@ -166,6 +199,20 @@ class DrivingExperiment:
                 overlay,
                 progress,
             )
+        # Each method's best Town01 checkpoint under the other variants and samplers.
+        best = [
+            by_key[keys[0]] for keys in top_checkpoints(log.select("sweep", "Town01"), 1).values()
+        ]
+        for variant in exp.terminations[1:]:
+            other = _Evaluator(self, exp, seed, data_dir, progress, termination=variant)
+            sweep(log, f"variant-{variant}", best, towns, other, progress)
+        if exp.samplers:
+            for name, fields in SAMPLERS.items():
+                sampled = _Evaluator(
+                    self, exp, seed, data_dir, progress, termination=main, sampler=fields
+                )
+                diffusion = [c for c in best if c.method != "MSE-BC"]
+                sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress)
         write_csv(out / "rollouts.csv", log.rows)
         self.compute_stage(out, runs, exp)
         return log
@@ -258,10 +305,14 @@ class _Evaluator:
         data_dir: str | None,
         progress: bool,
         rollouts: int | None = None,
+        termination: str | None = None,
+        sampler: dict | None = None,
     ) -> None:
         self.experiment, self.exp, self.seed = experiment, exp, seed
         self.data_dir, self.progress = data_dir, progress
         self.rollouts = rollouts or exp.rollouts
+        self.termination = termination or exp.terminations[0]
+        self.sampler = sampler
         self.device = "cuda" if torch.cuda.is_available() else "cpu"
         self._options: dict[str, list[dict]] = {}
 
@@ -283,23 +334,33 @@ class _Evaluator:
 
     def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]:
         policy: Policy = load_policy(ckpt.path, self.device)
+        if self.sampler is not None:
+            policy.config.diffusion = replace(policy.config.diffusion, **self.sampler)
         spec = read_policy_config(ckpt.path)["observation"]
         config = DrivingConfig(
             town=town,
             bev=BEVConfig().scaled(int(policy.config.obs_shape[-1])),
             horizon=self.exp.horizon,
             data_dir=self.data_dir,
-        )
+        ).with_testbed(self.exp.testbed, self.termination)
         if not self.experiment.route_conditioned:
             config = config.for_route_free()
         options = self.options(town)
         start = time.perf_counter()
+        # Policies saved before `stack_start` existed were trained with the first frame repeated.
+        stack_start = str(spec.get("stack_start", "first"))
         results, policy_seconds = rollout(
             policy, config, options, int(spec["frame_stack"]), bool(spec["grayscale"]),
-            self.seed, self.progress, f"{ckpt.run} epoch {ckpt.epoch} {town}",
+            self.seed, self.progress, f"{ckpt.run} epoch {ckpt.epoch} {town}", stack_start,
         )  # fmt: skip
         steps = max(r.steps for r in results)
+        d = policy.config.diffusion
         extra = {
+            "testbed": self.exp.testbed,
+            "termination": self.termination,
+            "sampler": ""
+            if policy.kind == "mse_bc"
+            else (f"ddim-{d.ddim_steps}" if d.sampler == "ddim" else f"ddpm+x{d.extra_steps}"),
             "horizon": self.exp.horizon,
             "wall_s": round(time.perf_counter() - start, 2),
             "policy_ms_per_step": round(1000 * policy_seconds / max(steps, 1), 2),

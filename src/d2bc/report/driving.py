@@ -161,6 +161,9 @@ def checkpoint_table(out: Path, rows: Sequence[dict], data_dir: str | None, with
             "rollouts": len(items), "distance_mean": d.mean(), "distance_std": d.std(),
             "distance_min": d.min(), "distance_max": d.max(), "completion_mean": c.mean(),
             "completion_std": c.std(), "endings": " ".join(f"{k}:{v}" for k, v in sorted(endings.items())),
+            "steer_jitter": float(np.mean([float(r.get("steer_jitter", np.nan)) for r in items])),
+            "termination": items[0].get("termination", "paper"),
+            "testbed": items[0].get("testbed", "legacy"), "sampler": items[0].get("sampler", ""),
         }  # fmt: skip
         if with_diversity:
             town_obj, _ = load_town(town, data_dir)
@@ -168,6 +171,48 @@ def checkpoint_table(out: Path, rows: Sequence[dict], data_dir: str | None, with
             entry.update(diversity(town_obj, trajectories))
         table.append(entry)
     return table
+
+
+def stage_table(table: Sequence[dict], prefix: str, label: str) -> str:
+    """The rows of every `prefix`-* stage (other termination variants, other samplers): one line
+    per stage, town and method, with distance, jitter and endings."""
+    rows = sorted(
+        (r for r in table if str(r["stage"]).startswith(prefix)),
+        key=lambda r: (r["stage"], r["town"], r["method"]),
+    )
+    if not rows:
+        return ""
+    lines = [
+        f"| {label} | town | method | checkpoint | mean distance (m) | min-max | steer jitter | endings |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {str(r['stage'])[len(prefix) :]} | {r['town']} | {r['method']} | {r['run']} epoch "
+            f"{r['epoch']} | {r['distance_mean']:.1f} ± {r['distance_std']:.1f} | "
+            f"{r['distance_min']:.1f}-{r['distance_max']:.1f} | {r['steer_jitter']:.3f} | "
+            f"{r['endings']} |"
+        )
+    return "\n".join(lines)
+
+
+def endings_table(table: Sequence[dict], stage: str = "sweep") -> str:
+    """Per method over its whole sweep: how rollouts ended, and the mean steering jitter."""
+    by_method: dict[str, dict] = {}
+    for r in table:
+        if r["stage"] != stage:
+            continue
+        entry = by_method.setdefault(r["method"], {"endings": defaultdict(int), "jitter": []})
+        for item in str(r["endings"]).split():
+            name, _, count = item.rpartition(":")
+            entry["endings"][name] += int(count)
+        entry["jitter"].append(float(r["steer_jitter"]))
+    lines = ["| method | endings over the sweep | mean steer jitter |", "|---|---|---|"]
+    for method in [m for m in METHOD_ORDER if m in by_method]:
+        e = by_method[method]
+        endings = ", ".join(f"{k} {v}" for k, v in sorted(e["endings"].items()))
+        lines.append(f"| {method} | {endings} | {np.nanmean(e['jitter']):.3f} |")
+    return "\n".join(lines)
 
 
 def _pm(values: np.ndarray) -> str:
@@ -314,11 +359,37 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
             free_table(table),
             "",
         ]
+    variant = sweep_rows[0].get("termination", "paper")
+    testbed = sweep_rows[0].get("testbed", "legacy")
+    tag = f"\n[{testbed} testbed, {variant} termination]"
+    lines += [
+        f"Termination variant of the tables above: **{variant}**; testbed: **{testbed}** "
+        "(`d2bc.envs.driving.infractions`, `d2bc.envs.driving.vehicle`).",
+        "",
+        "## Endings and steering jitter",
+        "",
+        "How the sweep's rollouts ended, and the mean absolute step-to-step change of the "
+        "commanded steering (per rollout, averaged over checkpoints).",
+        "",
+        endings_table(table),
+        "",
+    ]
+    variants = stage_table(table, "variant-", "termination")
+    if variants:
+        lines += ["## The other termination variant", "",
+                  "Each method's best Town01 checkpoint, driven again under the other variant.", "",
+                  variants, ""]  # fmt: skip
+    samplers = stage_table(table, "sampler-", "sampler")
+    if samplers:
+        lines += ["## Samplers", "",
+                  "Each diffusion method's best Town01 checkpoint with DDPM (M = 0), Diffusion-X "
+                  "M = 16 (the authors' CARLA sampler) and DDIM with 10 steps.", "",
+                  samplers, ""]  # fmt: skip
     lines += ["## Compute", "", compute_table(out), "", "## Figures", ""]
     plot_curves(figures / "distance_vs_epoch.png", sweep_rows, "distance_m", "distance (m)",
-                "Town01: distance before termination (mean, ±1 std, min-max)")  # fmt: skip
+                f"Town01: distance before termination (mean, ±1 std, min-max){tag}")  # fmt: skip
     plot_curves(figures / "completion_vs_epoch.png", sweep_rows, "completion",
-                "fraction of horizon", "Town01: fraction of the horizon completed")  # fmt: skip
+                "fraction of horizon", f"Town01: fraction of the horizon completed{tag}")  # fmt: skip
     lines += ["![distance](figures/distance_vs_epoch.png)", "",
               "![completion](figures/completion_vs_epoch.png)", ""]  # fmt: skip
     if (figures / "dataset_routes.png").is_file():
@@ -328,10 +399,12 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
         chosen = {(m, run, e) for m, keys in selection.items() for run, e in keys}
         top01 = [r for r in sweep_rows if (r["method"], r["run"], int(r["epoch"])) in chosen]
         plot_top(
-            figures / "top_town01.png", top01, "Town01: the selected checkpoints (Supp. Fig. S3)"
+            figures / "top_town01.png",
+            top01,
+            f"Town01: the selected checkpoints (Supp. Fig. S3){tag}",
         )
         plot_top(figures / "top_town02.png", log.select("transfer", "Town02"),
-                 "Town02: the same checkpoints, unchanged (Fig. 5)")  # fmt: skip
+                 f"Town02: the same checkpoints, unchanged (Fig. 5){tag}")  # fmt: skip
         lines += [
             "![top Town01](figures/top_town01.png)",
             "",
@@ -355,7 +428,7 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
                 figure,
                 raster,
                 panels,
-                f"{town}: {len(panels[0][1])} rollouts from one start (Fig. 6)",
+                f"{town}: {len(panels[0][1])} rollouts from one start (Fig. 6){tag}",
             )
             lines += [f"![overlay {town}](figures/{figure.name})", ""]
     page = out / "report.md"

@@ -97,8 +97,9 @@ class Trainer:
         episodes = choose_episodes(self.store.num_episodes, cfg.data.fraction, cfg.train.seed)
         train_eps, val_eps = split_episodes(episodes, cfg.data.val_fraction, cfg.train.seed)
         self.train_set = StackedFrameDataset(
-            self.store, cfg.data.frame_stack, cfg.data.grayscale, train_eps
-        )
+            self.store, cfg.data.frame_stack, cfg.data.grayscale, train_eps,
+            stack_start=cfg.data.stack_start,
+        )  # fmt: skip
         self.val_set = (
             StackedFrameDataset(
                 self.store,
@@ -106,6 +107,7 @@ class Trainer:
                 cfg.data.grayscale,
                 val_eps,
                 frames=self.train_set.frames,
+                stack_start=cfg.data.stack_start,
             )
             if len(val_eps)
             else None
@@ -252,6 +254,7 @@ class Trainer:
         return {
             "frame_stack": data.frame_stack,
             "grayscale": data.grayscale,
+            "stack_start": data.stack_start,
             "env_id": self.store.spec.env_id,
         }
 

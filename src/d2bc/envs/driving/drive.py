@@ -75,7 +75,7 @@ def drive(
     data_dir: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    size, frame_stack, grayscale, model = 192, 4, True, None
+    size, frame_stack, grayscale, model, stack_start = 192, 4, True, None, "current"
     if policy != "expert":
         spec = read_policy_config(policy).get("observation", {})
         if not str(spec.get("env_id", "d2bc/BEVDriving")).startswith("d2bc/BEVDriving"):
@@ -83,6 +83,8 @@ def drive(
         shape = spec.get("shape_chw")
         frame_stack, grayscale = int(spec.get("frame_stack", 4)), bool(spec.get("grayscale", True))
         size = int(shape[-1]) if shape else 192
+        # Policies saved before `stack_start` existed were trained with the first frame repeated.
+        stack_start = str(spec.get("stack_start", "first"))
         model = load_policy(policy, "cuda" if torch.cuda.is_available() else "cpu")
     config = DrivingConfig(
         town=town, bev=BEVConfig().scaled(size), horizon=max_steps, data_dir=data_dir
@@ -93,7 +95,7 @@ def drive(
     chosen = pick_route(env, route, seed, data_dir)
     obs, info = env.reset(seed=seed, options={"route": chosen})
     expert = PIDExpert(chosen.xy)
-    stack = FrameStack(frame_stack, grayscale)
+    stack = FrameStack(frame_stack, grayscale, stack_start)
     policy_obs = stack.reset(obs)
     generator = torch.Generator(device=model.device if model else "cpu").manual_seed(seed)
     zoom = max(1, 384 // env.config.bev.size)  # GIF frames at least 384 px high

@@ -1,9 +1,12 @@
 """The embedded driving environment: a gymnasium Env over a CARLA town's real road network.
 
 Observation: the ego BEV image (H, W, 3) uint8. Action: (steer in [-1, 1], throttle in [0, 1]),
-applied for 0.1 s. Episodes end at an infraction (terminated), at route completion
-(terminated, not an infraction; route-conditioned only) or at the horizon (truncated). `info` reports the distance
-travelled (m, sum of planar displacements), route completion, the ending and the pose.
+applied for 0.1 s (`vehicle.py`: CARLA's steering response by default). Episodes end at an
+infraction that the termination variant counts (terminated; `infractions.py`), at route
+completion (terminated, not an infraction; route-conditioned only) or at the horizon
+(truncated). `info` reports the distance travelled (m, sum of planar displacements), route
+completion, the ending, the pose, the applied steering and how many steps the outside-lane and
+wrong-lane criteria were active.
 """
 
 from __future__ import annotations
@@ -17,26 +20,15 @@ import gymnasium as gym
 import numpy as np
 
 from d2bc.envs.driving.bev import BEVConfig, BEVRenderer, TownRaster
+from d2bc.envs.driving.infractions import CONTROL_HZ, InfractionConfig, InfractionMonitor
 from d2bc.envs.driving.routes import Route, random_route
 from d2bc.envs.driving.town import Town
-from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, footprint, step_vehicle
+from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, step_vehicle
+from d2bc.errors import D2BCError
 
-CONTROL_HZ = 10.0
+TESTBEDS = ("carla", "legacy")
 
-
-@dataclass(frozen=True)
-class InfractionConfig:
-    """Which infractions end an episode (per protocol)."""
-
-    off_road: bool = True
-    # A wheel may lie this far outside the lanes (one raster pixel at 5 px/m, plus rounding).
-    off_road_tolerance_m: float = 0.25
-    wrong_lane: bool = True
-    wrong_lane_relaxed: bool = False  # tolerate short excursions in wide turns
-    relaxed_steps: int = 20  # 2 s against the lane before it counts, when relaxed
-    route_deviation_m: float | None = 3.5  # None: not checked (route-free)
-    blocked_seconds: float = 90.0
-    blocked_speed: float = 0.1
+__all__ = ["CONTROL_HZ", "DrivingConfig", "DrivingEnv", "InfractionConfig", "load_town"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +42,19 @@ class DrivingConfig:
     random_route_length: tuple[float, float] = (300.0, 1500.0)
     route_ahead_m: float = 60.0  # how much of the route is drawn
     data_dir: str | None = None
+
+    def with_testbed(self, testbed: str, termination: str | None = None) -> DrivingConfig:
+        """`carla` (the defaults: Roach's criteria, CARLA's steering response) or `legacy`
+        (d2bc 0.1: the wheel rule, instant steering, no collision check); `termination` picks
+        the variant (`paper` | `authors`)."""
+        if testbed not in TESTBEDS:
+            raise D2BCError(f"testbed {testbed!r} is unknown: expected one of {TESTBEDS}")
+        inf, vehicle = self.infractions, self.vehicle
+        if testbed == "legacy":
+            inf, vehicle = replace(inf, lane_rule="wheel", collision=False), VehicleParams.instant()
+        if termination is not None:
+            inf = replace(inf, termination=termination)
+        return replace(self, infractions=inf, vehicle=vehicle)
 
     def for_route_free(self) -> DrivingConfig:
         return replace(
@@ -110,10 +115,11 @@ class DrivingEnv(gym.Env):
             assert self.route is not None
             start = (*self.route.xy[0], self.route.yaw[0])
         self.state = VehicleState(float(start[0]), float(start[1]), float(start[2]), 0.0)
+        self.monitor = InfractionMonitor(
+            self.town, self.raster, self.config.infractions, self.config.vehicle, self.state
+        )
         self.steps = 0
         self.distance = 0.0
-        self.slow_steps = 0
-        self.wrong_lane_steps = 0
         self.route_index = 0
         self.trajectory = [(self.state.x, self.state.y)]
         return self._observation(), self._info(None)
@@ -133,40 +139,29 @@ class DrivingEnv(gym.Env):
 
     # ------------------------------------------------------------------ checks
     def _check_ending(self) -> str | None:
-        cfg, inf = self.config, self.config.infractions
-        st = self.state
-        wheels = np.array(footprint(st, cfg.vehicle))
-        if inf.off_road and self.raster.distance_outside(wheels).max() > inf.off_road_tolerance_m:
-            return "off_road"
-        if inf.wrong_lane and self._against_lane():
-            self.wrong_lane_steps += 1
-            if not inf.wrong_lane_relaxed or self.wrong_lane_steps > inf.relaxed_steps:
-                return "wrong_lane"
-        else:
-            self.wrong_lane_steps = 0
+        cfg, st = self.config, self.state
+        lateral = None
         if self.route is not None:
             window = self.route.xy[self.route_index : self.route_index + 50]
             d = np.hypot(*(window - (st.x, st.y)).T)
             self.route_index += int(np.argmin(d))
-            if inf.route_deviation_m is not None and d.min() > inf.route_deviation_m:
-                return "route_deviation"
-            # Route-free driving goes on past the end of the route it was started on.
-            if cfg.route_conditioned and self.route_index >= len(self.route.xy) - 2:
-                return "route_completed"
-        self.slow_steps = self.slow_steps + 1 if st.speed < inf.blocked_speed else 0
-        if self.slow_steps >= inf.blocked_seconds * CONTROL_HZ:
-            return "blocked"
+            # Lateral distance to the route point, across the route's heading there.
+            rx, ry = self.route.xy[self.route_index]
+            ryaw = self.route.yaw[self.route_index]
+            lateral = abs(-math.sin(ryaw) * (st.x - rx) + math.cos(ryaw) * (st.y - ry))
+        ending = self.monitor.check(st, lateral if cfg.route_conditioned else None)
+        if ending is not None:
+            return ending
+        # Route-free driving goes on past the end of the route it was started on.
+        if (
+            self.route is not None
+            and cfg.route_conditioned
+            and self.route_index >= len(self.route.xy) - 2
+        ):
+            return "route_completed"
         if self.steps >= cfg.horizon:
             return "horizon"
         return None
-
-    def _against_lane(self) -> bool:
-        """Outside junctions, driving against the direction of the lane under the vehicle."""
-        st = self.state
-        node = self.town.nearest_sample(st.x, st.y)
-        if self.town.lanes.junction[node]:
-            return False
-        return math.cos(self.town.lanes.yaw[node] - st.yaw) < 0.0
 
     # ------------------------------------------------------------------ outputs
     def _route_ahead(self) -> np.ndarray | None:
@@ -195,7 +190,10 @@ class DrivingEnv(gym.Env):
             "y": st.y,
             "yaw": st.yaw,
             "speed": st.speed,
+            "steer": st.steer,
             "steps": self.steps,
+            "outside_lane_steps": self.monitor.counts["outside_lane"],
+            "wrong_lane_steps": self.monitor.counts["wrong_lane"],
         }
 
     def render(self):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +32,11 @@ class Route:
 
     @property
     def length(self) -> float:
-        return float(np.hypot(*np.diff(self.xy, axis=0).T).sum()) if len(self.xy) > 1 else 0.0
+        return float(self.cumulative[-1])
 
-    @property
+    @cached_property
     def cumulative(self) -> np.ndarray:
+        """Arc length at each point (computed once: a route's points never change)."""
         steps = np.hypot(*np.diff(self.xy, axis=0).T) if len(self.xy) > 1 else np.zeros(0)
         return np.concatenate([[0.0], np.cumsum(steps)])
 

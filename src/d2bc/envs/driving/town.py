@@ -8,6 +8,7 @@ successors through junctions. Routes are shortest paths in that graph.
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,37 @@ def _carla():
             "the driving simulator needs the `carla` wheel (Python 3.10-3.12): pip install carla==0.9.16"
         ) from exc
     return carla
+
+
+ROADSIDE_TYPES = ("shoulder", "sidewalk", "border")
+
+
+def roadside(xodr: str) -> tuple[float, bool]:
+    """(narrowest shoulder + sidewalk + border width beside the outermost driving lane of any
+    road outside junctions, metres; whether the map has Parking lanes), read from OpenDRIVE.
+
+    Beyond that width lies what the collision proxy treats as an obstacle (kerbside buildings,
+    walls, fences). Widths are the lanes' constant `a` coefficients at each lane section.
+    """
+    root = ET.fromstring(xodr)
+    widths, parking = [], False
+    for road in root.iter("road"):
+        for section in road.iter("laneSection"):
+            for side in ("left", "right"):
+                lanes = section.find(side)
+                if lanes is None:
+                    continue
+                types = [lane.get("type") for lane in lanes.iter("lane")]
+                parking = parking or "parking" in types
+                if road.get("junction", "-1") != "-1" or "driving" not in types:
+                    continue
+                width = 0.0
+                for lane in lanes.iter("lane"):
+                    w = lane.find("width")
+                    if lane.get("type") in ROADSIDE_TYPES and w is not None:
+                        width += float(w.get("a", 0.0))
+                widths.append(width)
+    return (min(widths) if widths else 0.0), parking
 
 
 @dataclass
@@ -59,7 +91,9 @@ class Town:
         # Known towns are checked against their sha256; another map is taken as given.
         known = name in TOWNS
         self.path = resolve_asset(name, xodr, data_dir) if known else Path(xodr)
-        self.map = carla.Map(name, self.path.read_text())
+        xodr_text = self.path.read_text()
+        self.map = carla.Map(name, xodr_text)
+        self.roadside_width, self.has_parking = roadside(xodr_text)
         self.resolution = resolution
         self.lanes, self.graph = self._build_graph(resolution)
         self._tree = cKDTree(self.lanes.xy)
