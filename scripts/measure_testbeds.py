@@ -17,7 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from d2bc.evaluate.sweep import RolloutLog, run_checkpoints, sweep, top_checkpoints
+from d2bc.envs.driving.env import load_town
+from d2bc.evaluate.diversity import diversity
+from d2bc.evaluate.sweep import (
+    RolloutLog,
+    load_trajectory,
+    run_checkpoints,
+    sweep,
+    top_checkpoints,
+)
 from d2bc.experiments.carla_free import EXPERIMENT
 from d2bc.experiments.common import method_of
 from d2bc.experiments.driving import SAMPLERS, _Evaluator
@@ -55,11 +63,19 @@ def main() -> None:
             sweep(log, "legacy", checkpoints, ["Town01"], evaluator("legacy"), True)
         elif stage == "authors":
             sweep(log, "authors", checkpoints, ["Town01"], evaluator("carla", "authors"), True)
+        elif stage == "town02":
+            best = top_checkpoints(log.select("sweep", "Town01"), 1)
+            by_key = {(c.run, c.epoch): c for c in checkpoints}
+            chosen = [by_key[v[0]] for v in best.values()]
+            sweep(log, "town02", chosen, ["Town02"], evaluator("carla"), True)
         elif stage == "samplers":
             best = top_checkpoints(log.select("sweep", "Town01"), 1)
             by_key = {(c.run, c.epoch): c for c in checkpoints}
             chosen = [by_key[v[0]] for m, v in best.items() if m != "MSE-BC"]
+            own = exp.run_config().policy.diffusion
             for name, fields in SAMPLERS.items():
+                if replace(own, **fields) == own:
+                    continue  # the preset's own sampler: the sweep rows hold it
                 sweep(
                     log,
                     f"sampler-{name}",
@@ -69,20 +85,26 @@ def main() -> None:
                     True,
                 )
 
-    print("| stage | method | epoch | mean distance (m) | min-max | steer jitter | endings |")
-    print("|---|---|---|---|---|---|---|")
+    towns = {name: load_town(name, args.data_dir)[0] for name in ("Town01", "Town02")}
+    print("| stage | method | epoch | mean distance (m) | min-max | decision sequences | "
+          "steer jitter | endings | wall s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     groups: dict[tuple, list[dict]] = {}
     for r in log.rows:
-        groups.setdefault((r["stage"], r["method"], r["epoch"]), []).append(r)
-    for (stage, method, epoch), rows in sorted(groups.items()):
+        groups.setdefault((r["stage"], r["town"], r["method"], r["epoch"]), []).append(r)
+    for (stage, _, method, epoch), rows in sorted(groups.items()):
         d = np.array([r["distance_m"] for r in rows])
         endings: dict[str, int] = {}
         for r in rows:
             endings[r["ending"]] = endings.get(r["ending"], 0) + 1
         jitter = np.mean([r["steer_jitter"] for r in rows])
         ends = " ".join(f"{k}:{v}" for k, v in sorted(endings.items()))
+        trajectories = [load_trajectory(args.out, r["trajectory"]) for r in rows]
+        div = diversity(towns[rows[0]["town"]], trajectories)
         print(
-            f"| {stage} | {method} | {epoch} | {d.mean():.1f} | {d.min():.1f}-{d.max():.1f} | {jitter:.3f} | {ends} |"
+            f"| {stage} | {method} | {epoch} | {d.mean():.1f} | {d.min():.1f}-{d.max():.1f} | "
+            f"{div['distinct_sequences']}/{len(rows)} | {jitter:.3f} | {ends} | "
+            f"{rows[0]['wall_s']:.0f} |"
         )
 
 

@@ -212,17 +212,7 @@ def test_legacy_testbed_keeps_the_wheel_rule_and_instant_steering(town01):
 
 
 # ------------------------------------------------------------------ expert and interfaces
-@pytest.mark.parametrize("town", ["Town01", "Town02"])
-def test_expert_completes_every_leaderboard_route_without_infraction(town):
-    env = make_env(town=town, horizon=100_000)
-    routes = leaderboard_routes(env.town, data_dir=DATA)
-    assert len(routes) == (10 if town == "Town01" else 6)
-    for route in routes:
-        env.reset(options={"route": route})
-        expert = PIDExpert(route.xy)
-        info = drive_until_end(env, lambda e, ex=expert: ex.act(e.state), max_steps=100_000)
-        assert info["ending"] == "route_completed", (route.name, info)
-        assert info["distance"] == pytest.approx(route.length, rel=0.03)
+# The expert on every Leaderboard route: tests/test_fidelity.py (with the criteria counts).
 
 
 def test_gymnasium_env_checker_and_registry():

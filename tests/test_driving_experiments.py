@@ -202,8 +202,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert stages == {("sweep", "Town01"): 12, ("transfer", "Town02"): 6,
                       ("overlay", "Town01"): 9, ("overlay", "Town02"): 9,
                       ("variant-authors", "Town01"): 6, ("variant-authors", "Town02"): 6,
-                      ("sampler-ddpm", "Town01"): 4, ("sampler-diffusion-x16", "Town01"): 4,
-                      ("sampler-ddim-10", "Town01"): 4}  # fmt: skip
+                      ("sampler-ddpm", "Town01"): 4, ("sampler-ddim-10", "Town01"): 4}  # fmt: skip
     assert {r["termination"] for r in rows if r["stage"] == "sweep"} == {"paper"}
     assert {r["termination"] for r in rows if r["stage"] == "variant-authors"} == {"authors"}
     assert {r["sampler"] for r in rows if r["stage"] == "sampler-ddim-10"} == {"ddim-10"}
@@ -229,6 +228,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert "Table 6" in page and "304.697" in page
     assert "Termination variant of the tables above: **paper**" in page
     assert "## The other termination variant" in page and "## Samplers" in page
+    assert "ddpm+x16 (the sweep)" in page  # the preset's own sampler, from the sweep rows
     for figure in ("dataset_routes", "distance_vs_epoch", "completion_vs_epoch", "top_town01",
                    "top_town02", "overlay_town01", "overlay_town02"):  # fmt: skip
         assert (out / "figures" / f"{figure}.png").is_file(), figure

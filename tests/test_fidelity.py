@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -330,8 +331,8 @@ def test_deterministic_rollouts_do_not_depend_on_the_batch(town01):
     env_config = DrivingConfig(data_dir=DATA, horizon=80, bev=BEVConfig().scaled(32))
     env_config = env_config.for_route_free()
     start = {"start": route_free_start("Town01", DATA)}
-    many, _ = rollout(policy, env_config, [start] * 3, 4, True, seed=0)
-    one, _ = rollout(policy, env_config, [start], 4, True, seed=0, batch_size=3)
+    many, _ = rollout(policy, env_config, [start] * 5, 4, True, seed=0)
+    one, _ = rollout(policy, env_config, [start], 4, True, seed=0)
     for r in many:
         np.testing.assert_array_equal(r.trajectory, one[0].trajectory)
         assert (r.ending, r.steps, r.distance, r.steer_jitter) == (
@@ -340,9 +341,12 @@ def test_deterministic_rollouts_do_not_depend_on_the_batch(town01):
             one[0].distance,
             one[0].steer_jitter,
         )
-    # Unpadded, only the kernels' rounding differs (about 1e-9 here).
-    alone, _ = rollout(policy, env_config, [start], 4, True, seed=0)
-    np.testing.assert_allclose(alone[0].trajectory, one[0].trajectory, atol=1e-3)
+    # A stochastic policy padded to the same batch shape: the vehicle in row 0 draws the same
+    # noise and computes the same numbers whether the other rows are vehicles or padding.
+    stochastic = build_policy(replace(config, kind="diffusion_bc", num_heads=2)).eval()
+    crowd, _ = rollout(stochastic, env_config, [start] * 3, 4, True, seed=0)
+    alone, _ = rollout(stochastic, env_config, [start], 4, True, seed=0, batch_size=3)
+    np.testing.assert_array_equal(crowd[0].trajectory, alone[0].trajectory)
 
 
 def test_top_checkpoints_per_model_or_pooled():

@@ -278,7 +278,7 @@ PRESETS: dict[str, Callable[[], RunConfig]] = {
     "carla-route/paper": lambda: _carla(192, 300, 50, AlphaSchedule("fixed", 0.3), route=True),
     "carla-route/quick": lambda: _carla_quick(30, 10, AlphaSchedule("fixed", 0.3)),
     "carla-free/paper": lambda: _carla(192, 700, 10, AlphaSchedule("exponential"), route=False),
-    "carla-free/quick": lambda: _carla_quick(QUICK_FREE_EPOCHS, 1, AlphaSchedule("exponential")),
+    "carla-free/quick": lambda: _carla_quick(QUICK_FREE_EPOCHS, 2, AlphaSchedule("exponential")),
     "carla-route/medium": lambda: _carla_quick(80, 20, AlphaSchedule("fixed", 0.3)),
     "carla-free/medium": lambda: _carla_quick(20, 4, AlphaSchedule("exponential")),
     "claw/paper": lambda: _claw(150, "fp32"),

@@ -30,6 +30,22 @@ class Rollout:
     wrong_lane_steps: int = 0
 
 
+def _act(policy: Policy, obs: np.ndarray, rows: int, generator: torch.Generator) -> np.ndarray:
+    """One action per observation; (N, action_dim)."""
+    n = len(obs)
+    inverse = np.arange(n)
+    if policy.deterministic:
+        slot: dict[bytes, int] = {}  # observation bytes -> row of the distinct batch
+        inverse = np.array([slot.setdefault(o.tobytes(), len(slot)) for o in obs])
+        obs = obs[[int(np.flatnonzero(inverse == j)[0]) for j in range(len(slot))]]
+        rows = len(obs)
+    batch = torch.from_numpy(np.ascontiguousarray(obs)).to(policy.device)
+    if rows > len(batch):
+        batch = torch.cat([batch, batch[:1].expand(rows - len(batch), *batch.shape[1:])])
+    actions = policy.act(batch, 1, generator)[:, 0].float().cpu().numpy()
+    return actions[inverse]
+
+
 def rollout(
     policy: Policy,
     config: DrivingConfig,
@@ -48,9 +64,10 @@ def rollout(
     generator seeded with `seed`, so the same checkpoint and seed give the same rollouts. The
     policy sees all N vehicles at every step, finished ones included (their actions are
     dropped), so a rollout's actions never depend on how many others are still running; the
-    call is padded to `batch_size` rows (default N), since CPU kernels round differently for
-    different batch shapes: with the same `batch_size`, a vehicle's rollout is bitwise the same
-    whether it drives alone or beside others.
+    call is padded to `batch_size` rows (default N). CPU kernels round differently for
+    different batch shapes and even for different rows of one batch, so a deterministic policy
+    is called once per distinct observation: its rollouts from one start are bitwise identical
+    to each other and to a single-vehicle rollout.
     """
     n = len(options)
     rows = max(batch_size or n, n)
@@ -67,10 +84,7 @@ def rollout(
     while not envs.done.all():
         running = np.flatnonzero(~envs.done)
         start = time.perf_counter()
-        batch = torch.from_numpy(obs).to(policy.device)
-        if rows > n:
-            batch = torch.cat([batch, batch[:1].expand(rows - n, *batch.shape[1:])])
-        actions = policy.act(batch, 1, generator)[:n, 0].float().cpu().numpy()
+        actions = _act(policy, obs, rows, generator)
         policy_seconds += time.perf_counter() - start
         if step > 0:
             jitter[running] += np.abs(actions[running, 0] - previous[running])

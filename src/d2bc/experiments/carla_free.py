@@ -11,9 +11,10 @@ PRESETS = {
     "paper": DrivingPreset("carla-free/paper", trainings=2, horizon=3000, rollouts=5),
     # 64 px, 20 epochs, a checkpoint every 4, one model per method (sized for ~2 h on 2 cores).
     "medium": DrivingPreset("carla-free/medium", trainings=1, horizon=3000, rollouts=5),
-    # 64 px, 8 epochs, a checkpoint every epoch, one model per method; the paper's horizon.
+    # 64 px, 8 epochs, a checkpoint every 2, one model per method; the paper's horizon, so
+    # the 2 best Town01 checkpoints per model go to Town02.
     "quick": DrivingPreset(
-        "carla-free/quick", trainings=1, horizon=3000, rollouts=5, terminations=("paper",)
+        "carla-free/quick", trainings=1, horizon=3000, rollouts=5, top_k=2, terminations=("paper",)
     ),
 }
 

@@ -207,7 +207,10 @@ class DrivingExperiment:
             other = _Evaluator(self, exp, seed, data_dir, progress, termination=variant)
             sweep(log, f"variant-{variant}", best, towns, other, progress)
         if exp.samplers:
+            own = exp.run_config().policy.diffusion
             for name, fields in SAMPLERS.items():
+                if replace(own, **fields) == own:
+                    continue  # the preset's own sampler: the sweep rows already hold it
                 sampled = _Evaluator(
                     self, exp, seed, data_dir, progress, termination=main, sampler=fields
                 )

@@ -24,6 +24,9 @@ class Policy(nn.Module):
     """Shared visual encoder, action normaliser and observation handling."""
 
     kind: str = ""
+    # The same observation always gives the same action (no sampling noise): rollouts may then
+    # evaluate each distinct observation once.
+    deterministic: bool = False
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
         super().__init__()

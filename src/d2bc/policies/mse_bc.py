@@ -17,6 +17,7 @@ def regression_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Ten
 
 class MSEBCPolicy(Policy):
     kind = "mse_bc"
+    deterministic = True
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
         super().__init__(config, normalizer)

@@ -379,7 +379,15 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
         lines += ["## The other termination variant", "",
                   "Each method's best Town01 checkpoint, driven again under the other variant.", "",
                   variants, ""]  # fmt: skip
-    samplers = stage_table(table, "sampler-", "sampler")
+    sampled = {
+        (r["method"], r["run"], r["epoch"]) for r in table if str(r["stage"]).startswith("sampler-")
+    }
+    native = [
+        {**r, "stage": f"sampler-{r['sampler']} (the sweep)"}
+        for r in table
+        if r["stage"] == "sweep" and (r["method"], r["run"], r["epoch"]) in sampled
+    ]
+    samplers = stage_table([*table, *native], "sampler-", "sampler")
     if samplers:
         lines += ["## Samplers", "",
                   "Each diffusion method's best Town01 checkpoint with DDPM (M = 0), Diffusion-X "
