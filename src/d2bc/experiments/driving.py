@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from d2bc.config import RunConfig, preset
+from d2bc.data.dataset import stack_start_of
 from d2bc.data.store import EpisodeStore
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.demonstrations import (
@@ -350,8 +351,7 @@ class _Evaluator:
             config = config.for_route_free()
         options = self.options(town)
         start = time.perf_counter()
-        # Policies saved before `stack_start` existed were trained with the first frame repeated.
-        stack_start = str(spec.get("stack_start", "first"))
+        stack_start = stack_start_of(spec)
         results, policy_seconds = rollout(
             policy, config, options, int(spec["frame_stack"]), bool(spec["grayscale"]),
             self.seed, self.progress, f"{ckpt.run} epoch {ckpt.epoch} {town}", stack_start,

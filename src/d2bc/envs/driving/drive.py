@@ -16,7 +16,7 @@ import torch
 from PIL import Image
 from tqdm.auto import tqdm
 
-from d2bc.data.dataset import FrameStack
+from d2bc.data.dataset import FrameStack, stack_start_of
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
@@ -83,8 +83,7 @@ def drive(
         shape = spec.get("shape_chw")
         frame_stack, grayscale = int(spec.get("frame_stack", 4)), bool(spec.get("grayscale", True))
         size = int(shape[-1]) if shape else 192
-        # Policies saved before `stack_start` existed were trained with the first frame repeated.
-        stack_start = str(spec.get("stack_start", "first"))
+        stack_start = stack_start_of(spec)
         model = load_policy(policy, "cuda" if torch.cuda.is_available() else "cpu")
     config = DrivingConfig(
         town=town, bev=BEVConfig().scaled(size), horizon=max_steps, data_dir=data_dir
