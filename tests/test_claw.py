@@ -175,8 +175,10 @@ def test_evaluate_a_checkpoint(tmp_path, monkeypatch):
         == 0
     )
     with open(tmp_path / "c" / "results.csv") as f:
-        (row,) = list(csv.DictReader(f))
-    assert row["run"] == "mse-bc-100-epoch_0001" and row["epoch"] == "1"
+        rows = list(csv.DictReader(f))
+    # The checkpoint's row first; the eight runs evaluated by `reproduce` are kept.
+    assert rows[0]["run"] == "mse-bc-100-epoch_0001" and rows[0]["epoch"] == "1"
+    assert len(rows) == 9 and len({r["run"] for r in rows}) == 9
 
 
 def test_exact_distance_to_the_valid_region_has_no_half_pixel_floor():

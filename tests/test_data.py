@@ -147,3 +147,106 @@ def test_subset_and_split_are_deterministic():
     assert np.array_equal(train, t2) and np.array_equal(val, v2)
     with pytest.raises(D2BCError, match=r"data fraction = 1\.5 is invalid"):
         choose_episodes(10, 1.5)
+
+
+class _Killed(Exception):
+    """Stands in for kill -9 at one file write (zarr writes each file atomically)."""
+
+
+def _kill_at_write(monkeypatch, n: int) -> list[str]:
+    from zarr.storage import LocalStore
+
+    original, writes = LocalStore.set, []
+
+    async def dying(self, key, value):
+        if len(writes) == n:
+            raise _Killed(key)
+        writes.append(key)
+        return await original(self, key, value)
+
+    monkeypatch.setattr(LocalStore, "set", dying)
+    return writes
+
+
+def test_a_kill_at_every_write_of_an_append_keeps_every_committed_episode(tmp_path, monkeypatch):
+    points = 0
+    for n in range(100):
+        path = tmp_path / f"s{n}.zarr"
+        make_store(path)
+        before = EpisodeStore.open(path).read("obs").copy()
+        store = EpisodeStore.open(path, mode="a")
+        writes = _kill_at_write(monkeypatch, n)
+        try:
+            store.append_episodes(
+                [2, 3], np.full((5, 16, 16), 99, np.uint8), np.zeros((5, 1)),
+                {"speed": np.zeros(5)},
+            )  # fmt: skip
+            killed = False
+        except _Killed:
+            killed = True
+        monkeypatch.undo()
+        reopened = EpisodeStore.open(path, mode="a")
+        assert reopened.num_episodes in (3, 5), (n, writes)  # all of the append or none of it
+        assert np.array_equal(reopened.read("obs")[:12], before)
+        if killed:
+            assert reopened.num_episodes == 3
+        reopened.append_episodes(
+            [1], np.full((1, 16, 16), 7, np.uint8), np.zeros((1, 1)), {"speed": np.zeros(1)}
+        )
+        final = EpisodeStore.open(path)
+        assert final.episode(-1)["obs"][0, 0, 0] == 7 and final.num_steps in (13, 18)
+        if not killed:
+            break
+        points += 1
+    assert points >= 5  # obs, action, speed, episode_ends (shape and data), the commit record
+
+
+def test_a_store_from_before_the_commit_record_drops_a_torn_tail(tmp_path):
+    store = make_store(tmp_path / "s.zarr")
+    del store.group.attrs["committed"]
+    ends = store.group["meta/episode_ends"]
+    ends.resize((4,))  # the torn append: a new shape, its data never written (reads as 0)
+    reopened = EpisodeStore.open(tmp_path / "s.zarr", mode="a")
+    assert reopened.episode_ends.tolist() == [5, 8, 12]
+    reopened.append_episodes(
+        [2], np.zeros((2, 16, 16), np.uint8), np.zeros((2, 1)), {"speed": np.zeros(2)}
+    )
+    assert EpisodeStore.open(tmp_path / "s.zarr").episode_ends.tolist() == [5, 8, 12, 14]
+
+
+def test_leftover_temporary_files_are_removed_on_the_next_append(tmp_path):
+    make_store(tmp_path / "s.zarr")
+    partial = tmp_path / "s.zarr" / "data" / "obs" / "zarr.0123abcd.partial"
+    partial.write_bytes(b"half")
+    EpisodeStore.open(tmp_path / "s.zarr")  # reading leaves the folder alone
+    assert partial.exists()
+    EpisodeStore.open(tmp_path / "s.zarr", mode="a")
+    assert not partial.exists()
+
+
+def test_damaged_or_impossible_values_are_refused_by_name(tmp_path):
+    store = make_store(tmp_path / "s.zarr")
+    frames, speed = np.zeros((2, 16, 16), np.uint8), {"speed": np.zeros(2)}
+    with pytest.raises(D2BCError, match=r"action step 1 is \[nan\]: expected finite"):
+        store.append_episodes([2], frames, np.array([[0.0], [np.nan]]), speed)
+    with pytest.raises(D2BCError, match=r"action 'a0' at step 0 is 3: expected within .*\[-1, 1\]"):
+        store.append_episodes([2], frames, np.array([[3.0], [0.0]]), speed)
+    with pytest.raises(D2BCError, match=r"speed step 0 is inf"):
+        store.append_episodes([2], frames, np.zeros((2, 1)), {"speed": np.array([np.inf, 0])})
+    assert EpisodeStore.open(tmp_path / "s.zarr").num_steps == 12  # nothing was written
+    chunk = next((tmp_path / "s.zarr" / "data" / "obs" / "c").rglob("*"))
+    while chunk.is_dir():
+        chunk = next(chunk.iterdir())
+    chunk.unlink()
+    with pytest.raises(D2BCError, match=r"data/obs is missing chunk file\(s\) \['c/0/0/0'\]"):
+        EpisodeStore.open(tmp_path / "s.zarr")
+
+
+def test_check_reads_every_chunk_and_names_a_corrupt_one(tmp_path):
+    store = make_store(tmp_path / "s.zarr")
+    assert EpisodeStore.open(tmp_path / "s.zarr").check()["data/obs"] >= 1
+    chunk = tmp_path / "s.zarr" / "data" / "obs" / "c" / "0" / "0" / "0"
+    chunk.write_bytes(b"not blosc")
+    with pytest.raises(D2BCError, match=r"data/obs rows 0\.\.11 cannot be decoded"):
+        EpisodeStore.open(tmp_path / "s.zarr").check()
+    del store

@@ -151,32 +151,78 @@ def test_top_checkpoints_rank_by_mean_then_earlier_epoch():
     assert top["N"] == [("c", 4)]
 
 
-def test_interrupted_sweep_resumes_where_it_stopped(tmp_path):
-    checkpoints = [Checkpoint("M", "run", e, tmp_path) for e in (1, 2, 3)]
-    calls = []
+class FakeEvaluator:
+    """Two rollouts per checkpoint (distances epoch and 2 x epoch); dies on call `die_at`."""
 
-    def evaluate(ckpt, town):
-        calls.append((ckpt.epoch, town))
-        if len(calls) == 3:
+    def __init__(self, die_at: int | None = None, horizon: int = 10) -> None:
+        self.calls: list[tuple[int, str]] = []
+        self.die_at, self.horizon = die_at, horizon
+
+    def settings(self, town: str) -> dict:
+        return {"horizon": self.horizon}
+
+    def __call__(self, ckpt, town):
+        self.calls.append((ckpt.epoch, town))
+        if len(self.calls) == self.die_at:
             raise KeyboardInterrupt
-        return fake_rollouts([ckpt.epoch, 2 * ckpt.epoch]), {"horizon": 10}
+        return fake_rollouts([ckpt.epoch, 2 * ckpt.epoch]), {"horizon": self.horizon}
 
+
+def fake_checkpoints(root: Path, epochs=(1, 2, 3)) -> list[Checkpoint]:
+    found = []
+    for e in epochs:
+        folder = root / "run" / f"epoch_{e:04d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "model.safetensors").write_bytes(f"weights {e}".encode())
+        found.append(Checkpoint("M", "run", e, folder))
+    return found
+
+
+def test_interrupted_sweep_resumes_where_it_stopped(tmp_path):
+    checkpoints = fake_checkpoints(tmp_path / "ckpts")
     log = RolloutLog(tmp_path)
     with pytest.raises(KeyboardInterrupt):
-        sweep(log, "sweep", checkpoints, ["Town01"], evaluate, progress=False)
+        sweep(log, "sweep", checkpoints, ["Town01"], FakeEvaluator(die_at=3), progress=False)
     # A crash while writing a line: the torn line is dropped when the log is reopened.
     with open(tmp_path / "rollouts.jsonl", "a") as f:
         f.write('{"stage": "sweep", "run"')
     log = RolloutLog(tmp_path)
     assert len(log.rows) == 4
-    calls.clear()
-    sweep(log, "sweep", checkpoints, ["Town01"], evaluate, progress=False)
-    assert calls == [(3, "Town01")]
+    evaluator = FakeEvaluator()
+    sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress=False)
+    assert evaluator.calls == [(3, "Town01")]
     reopened = RolloutLog(tmp_path)
     assert [(r["epoch"], r["distance_m"]) for r in reopened.rows] == [
         (1, 1), (1, 2), (2, 2), (2, 4), (3, 3), (3, 6)
     ]  # fmt: skip
     assert (tmp_path / "trajectories" / "run" / "sweep-Town01-epoch_0003.npz").is_file()
+
+
+def test_a_checkpoint_cut_short_by_a_kill_is_evaluated_again(tmp_path):
+    checkpoints = fake_checkpoints(tmp_path / "ckpts", (1, 2))
+    sweep(RolloutLog(tmp_path), "sweep", checkpoints, ["Town01"], FakeEvaluator(), progress=False)
+    lines = (tmp_path / "rollouts.jsonl").read_text().splitlines()
+    # The kill came after the first of epoch 2's two lines (and tore the second).
+    (tmp_path / "rollouts.jsonl").write_text("\n".join(lines[:3]) + "\n" + lines[3][:20])
+    log = RolloutLog(tmp_path)
+    assert [r["epoch"] for r in log.rows] == [1, 1]
+    evaluator = FakeEvaluator()
+    sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress=False)
+    assert evaluator.calls == [(2, "Town01")]
+    assert [r["epoch"] for r in RolloutLog(tmp_path).rows] == [1, 1, 2, 2]
+
+
+def test_results_of_other_weights_or_settings_are_never_reused(tmp_path):
+    checkpoints = fake_checkpoints(tmp_path / "ckpts", (1,))
+    sweep(RolloutLog(tmp_path), "sweep", checkpoints, ["Town01"], FakeEvaluator(), progress=False)
+    with pytest.raises(D2BCError, match="from other weights or evaluation settings"):
+        sweep(RolloutLog(tmp_path), "sweep", checkpoints, ["Town01"], FakeEvaluator(horizon=20))
+    # A different run in a folder of the same name: new weights, same key.
+    (checkpoints[0].path / "model.safetensors").write_bytes(b"retrained")
+    evaluator = FakeEvaluator()
+    with pytest.raises(D2BCError, match="run epoch 1 in Town01"):
+        sweep(RolloutLog(tmp_path), "sweep", checkpoints, ["Town01"], evaluator)
+    assert evaluator.calls == []  # refused before any rollout
 
 
 # ---------------------------------------------------------------------- end to end

@@ -49,10 +49,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     if args.resume:
-        manifest = out / "config.json"
-        if not manifest.is_file():
-            raise D2BCError(f"{manifest}: cannot resume, the run folder has no config.json")
-        config = RunConfig.from_dict(json.loads(manifest.read_text())["run"], str(manifest))
+        if args.store:
+            raise D2BCError(
+                f"train --resume: the store comes from {out / 'config.json'}; do not pass "
+                f"{args.store!r}"
+            )
+        if not (out / "config.json").is_file():
+            raise D2BCError(
+                f"{out / 'config.json'}: cannot resume, the run folder has no config.json"
+            )
+        config = RunConfig.of_run(out)
     else:
         if not args.store:
             raise D2BCError("train: give the episode store to train on (or --resume)")
@@ -82,44 +88,66 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("path")
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="read every chunk of a store / load every weights file of a run (slow)",
+    )
     p.set_defaults(func=_cmd_info)
 
 
-def describe_path(path: Path) -> dict[str, Any]:
-    """A summary of whatever d2bc artefact lies at `path`."""
+def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
+    """A summary of whatever d2bc artefact lies at `path`; `check` reads every chunk of a store
+    and loads every weights file of a run or policy (damage becomes an error naming it)."""
     from d2bc.data.store import EpisodeStore
-    from d2bc.policies.io import read_policy_config
+    from d2bc.files import read_json, read_jsonl
+    from d2bc.policies.io import check_weights_header, load_policy, read_policy_config
 
     if not path.exists():
         raise D2BCError(f"{path}: no such file or folder")
     if (path / "zarr.json").is_file():
-        return {"kind": "episode store", **EpisodeStore.open(path).summary()}
+        store = EpisodeStore.open(path)
+        summary = {"kind": "episode store", **store.summary()}
+        if check:
+            summary["checked_chunks"] = store.check()
+        return summary
     config_file = path / "config.json"
     if config_file.is_file():
-        payload = json.loads(config_file.read_text())
-        if "run" in payload:
-            from d2bc.train.trainer import list_checkpoints
+        payload = read_json(config_file, "d2bc run or policy configuration")
+        if isinstance(payload, dict) and "run" in payload:
+            from d2bc.config import RunConfig
+            from d2bc.train.trainer import STATE_FILE, list_checkpoints
 
-            metrics = path / "metrics.jsonl"
-            rows = (
-                [json.loads(x) for x in metrics.read_text().splitlines() if x]
-                if metrics.is_file()
-                else []
-            )
-            return {
+            config = RunConfig.of_run(path)
+            rows, torn = read_jsonl(path / "metrics.jsonl")
+            checkpoints = list_checkpoints(path)
+            summary = {
                 "kind": "training run",
                 "path": str(path),
-                "policy": payload["run"]["policy"]["kind"],
+                "policy": config.policy.kind,
                 "epochs_done": rows[-1]["epoch"] if rows else 0,
-                "epochs_planned": payload["run"]["train"]["epochs"],
-                "checkpoints": [e for e, _ in list_checkpoints(path)],
+                "epochs_planned": config.train.epochs,
+                "checkpoints": [e for e, _ in checkpoints],
                 "last_metrics": rows[-1] if rows else None,
+                "metrics_last_line_torn": torn,
                 "hardware": payload.get("hardware"),
                 "data": payload.get("data"),
             }
+            if check:
+                folders = [p for _, p in checkpoints]
+                folders += [path / "policy"] if (path / "policy").is_dir() else []
+                for folder in folders:
+                    load_policy(folder)
+                if (path / STATE_FILE).is_file():
+                    _check_trainer_state(path / STATE_FILE)
+                summary["checked_weights"] = len(folders)
+            else:
+                for _, folder in checkpoints:
+                    check_weights_header(folder / "model.safetensors")
+            return summary
         policy = read_policy_config(path)
         weights = path / "model.safetensors"
-        return {
+        summary = {
             "kind": "policy",
             "path": str(path),
             "policy": policy["kind"],
@@ -129,13 +157,28 @@ def describe_path(path: Path) -> dict[str, Any]:
             "weights_mb": round(weights.stat().st_size / 2**20, 2) if weights.is_file() else None,
             "metadata": policy.get("metadata"),
         }
+        if check:
+            load_policy(path)
+            summary["checked_weights"] = 1
+        else:
+            check_weights_header(weights)
+        return summary
     raise D2BCError(
         f"{path}: not an episode store, policy or run folder (no zarr.json or config.json)"
     )
 
 
+def _check_trainer_state(path: Path) -> None:
+    import torch
+
+    try:
+        torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise D2BCError(f"{path}: unreadable trainer state ({exc})") from exc
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
-    summary = describe_path(Path(args.path))
+    summary = describe_path(Path(args.path), check=args.check)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -10,10 +10,12 @@ import dataclasses
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from d2bc.data.dataset import STACK_STARTS
 from d2bc.errors import D2BCError
+from d2bc.files import read_json
 from d2bc.policies.alpha import AlphaSchedule
 from d2bc.policies.config import DiffusionConfig, PolicyConfig, from_dict
 
@@ -121,8 +123,20 @@ class RunConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "run config") -> RunConfig:
-        return from_dict(cls, data, source)
+    def from_dict(
+        cls, data: dict[str, Any], source: str = "run config", complete: bool = False
+    ) -> RunConfig:
+        """Typed and checked; `complete` for a saved run, where a missing key is an error."""
+        return from_dict(cls, data, source, complete)
+
+    @classmethod
+    def of_run(cls, run_dir: Path) -> RunConfig:
+        """The configuration a run folder's config.json records (every field, checked)."""
+        manifest = run_dir / "config.json"
+        payload = read_json(manifest, "training run's configuration (d2bc train writes it)")
+        if not isinstance(payload, dict) or not isinstance(payload.get("run"), dict):
+            raise D2BCError(f"{manifest}: no 'run' section: not a d2bc training run's config.json")
+        return cls.from_dict(payload["run"], f"{manifest}: run", complete=True)
 
     def with_overrides(self, assignments: Sequence[str]) -> RunConfig:
         """Apply "section.field=value" strings (value parsed as JSON, else taken as text)."""
@@ -142,7 +156,7 @@ class RunConfig:
                     f"override {item!r}: unknown field {parts[-1]!r}; known: {sorted(node)}"
                 )
             node[parts[-1]] = _parse_value(raw)
-        return RunConfig.from_dict(tree, "overrides")
+        return RunConfig.from_dict(tree, "override")
 
 
 def _parse_value(raw: str) -> Any:

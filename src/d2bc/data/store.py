@@ -5,16 +5,22 @@
       data/obs           (N, H, W) or (N, H, W, C) uint8 frames, chunked and compressed
       data/action        (N, action_dim) float32, in environment units
       data/<extra>       (N, ...) float32 per-step extras (pose, speed, reward, ...)
-      meta/episode_ends  (E,) int64 cumulative step counts: the commit record
+      meta/episode_ends  (>= E,) int64 cumulative step counts of the committed episodes
+      zarr.json "committed"  {"episodes": E, "steps": S}: the commit record
 
-An episode becomes part of the store only when its end is appended to `meta/episode_ends`,
-after its steps were written. A crash in between leaves steps past the last recorded end;
-readers ignore them and the next append overwrites them, so finished episodes always survive.
+zarr writes every file atomically (a temporary file, then a rename), but an append changes an
+array's shape before its data, so a kill can leave any array longer than what was finished, a
+tail of fill values included. An append therefore writes the steps, then the episode ends, and
+commits them last by rewriting the group's attributes (one atomic file) with the new counts.
+Readers see only the first E episodes; the next append overwrites what lies past them, so
+finished episodes survive a kill at any point. Stores written before the commit record (d2bc
+0.1) are read by their episode ends, a torn tail dropped.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,6 +35,8 @@ from d2bc.errors import D2BCError
 FORMAT = "d2bc-episodes"
 FORMAT_VERSION = 1
 CHUNK_BYTES = 4 * 2**20
+# Leftovers of a killed writer: zarr's "<name>.<uuid>.partial" and d2bc's ".<name>.tmp<PID>".
+TEMPORARY_PATTERNS = ("*.partial", ".*.tmp*")
 
 
 @dataclass
@@ -86,6 +94,7 @@ class EpisodeStore:
         self.path = path
         self.group = group
         self.spec = spec
+        self._ends = np.zeros(0, np.int64)  # committed episode ends, set by create/open
 
     # ----------------------------------------------------------------- creation / opening
     @classmethod
@@ -122,6 +131,8 @@ class EpisodeStore:
             {
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,
+                "committed": {"episodes": 0, "steps": 0},
+                "every_chunk_written": True,
                 "spec": spec.to_dict(),
                 "metadata": {
                     "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -152,18 +163,41 @@ class EpisodeStore:
                 f"(this d2bc reads {FORMAT_VERSION})"
             )
         spec = StoreSpec.from_dict(attrs.get("spec", {}), str(path))
+        if mode != "r":
+            remove_temporary_files(path)
         store = cls(path, group, spec)
         store._validate()
         return store
 
     def _array(self, name: str) -> zarr.Array:
         try:
-            return self.group[name]
+            arr = self.group[name]
         except KeyError as exc:
             raise D2BCError(f"{self.path}: missing array {name!r}") from exc
+        # Write all-zero chunks too (zarr skips them by default), so that a chunk file that is
+        # not on disk always means damage.
+        return arr.with_config({"write_empty_chunks": True})
+
+    def _committed_ends(self) -> np.ndarray:
+        """The ends of the committed episodes: the commit record's count of them, or (stores
+        without one) the longest valid prefix of `meta/episode_ends`."""
+        stored = self._array("meta/episode_ends")[:].astype(np.int64)
+        record = self.group.attrs.get("committed")
+        if record is None:
+            valid = np.diff(stored, prepend=0) > 0
+            return stored[: int(np.argmin(valid)) if not valid.all() else stored.size]
+        episodes, steps = int(record["episodes"]), int(record["steps"])
+        ends = stored[:episodes]
+        if ends.size != episodes or (episodes and int(ends[-1]) != steps):
+            raise D2BCError(
+                f"{self.path}: meta/episode_ends holds {stored.size} entries ending at "
+                f"{int(stored[-1]) if stored.size else 0}, but the commit record says "
+                f"{episodes} episodes and {steps} steps: the store is damaged"
+            )
+        return ends
 
     def _validate(self) -> None:
-        ends = self._array("meta/episode_ends")[:]
+        ends = self._ends = self._committed_ends()
         if ends.size and (np.any(np.diff(ends) <= 0) or ends[0] <= 0):
             raise D2BCError(f"{self.path}: meta/episode_ends must be strictly increasing and > 0")
         committed = int(ends[-1]) if ends.size else 0
@@ -183,11 +217,72 @@ class EpisodeStore:
                     f"{self.path}: {name} has {arr.shape[0]} steps but episode_ends records "
                     f"{committed}: the store is damaged"
                 )
+            missing = self._missing_chunks(name, committed) if self._every_chunk_written else []
+            if missing:
+                raise D2BCError(
+                    f"{self.path}: {name} is missing chunk file(s) {missing[:5]} of the "
+                    f"{committed} committed steps (zarr would read them as zeros): the store is "
+                    "damaged; collect it again"
+                )
+
+    @property
+    def _every_chunk_written(self) -> bool:
+        """Stores of d2bc 0.1 let zarr skip all-zero chunks: a missing file proves nothing."""
+        return bool(self.group.attrs.get("every_chunk_written", False))
+
+    def _missing_chunks(self, name: str, steps: int) -> list[str]:
+        """Chunk files of the first `steps` rows that are not on disk (zarr reads them as the
+        fill value, so a lost file would silently become zeros)."""
+        arr = self._array(name)
+        rows = arr.chunks[0]
+        rest = (0,) * (arr.ndim - 1)
+        keys = [arr.metadata.encode_chunk_key((i, *rest)) for i in range(math.ceil(steps / rows))]
+        return [k for k in keys if not (self.path / name / k).is_file()]
+
+    def check(self) -> dict[str, int]:
+        """Read and decode every committed chunk of every array (slow; `d2bc info --check`).
+        Returns the chunks read per array; raises naming the first array that fails."""
+        read: dict[str, int] = {}
+        for name in ["meta/episode_ends", *(f"data/{n}" for n in self._data_names())]:
+            arr = self._array(name)
+            steps = self._ends.size if name.startswith("meta/") else self.num_steps
+            rows = arr.chunks[0]
+            for start in range(0, steps, rows):
+                try:
+                    values = arr[start : min(start + rows, steps)]
+                except Exception as exc:
+                    raise D2BCError(
+                        f"{self.path}: {name} rows {start}..{min(start + rows, steps) - 1} "
+                        f"cannot be decoded ({exc}): the store is damaged"
+                    ) from exc
+                if values.dtype.kind == "f" and not np.isfinite(values).all():
+                    raise D2BCError(
+                        f"{self.path}: {name} rows {start}..{start + len(values) - 1} hold "
+                        "non-finite values"
+                    )
+            read[name] = math.ceil(steps / rows)
+        return read
+
+    def _data_names(self) -> list[str]:
+        return ["obs", "action", *self.spec.extras]
 
     # ----------------------------------------------------------------- reading
     @property
     def metadata(self) -> dict[str, Any]:
         return dict(self.group.attrs.get("metadata", {}))
+
+    def require_metadata(self, expected: Mapping[str, Any]) -> None:
+        """Refuse to extend a store collected with other settings (seed, preset, ...)."""
+        have = self.metadata
+        differ = [k for k, v in expected.items() if k in have and have[k] != v]
+        if differ:
+            raise D2BCError(
+                f"{self.path}: was collected with "
+                + ", ".join(f"{k}={have[k]!r}" for k in differ)
+                + ", not "
+                + ", ".join(f"{k}={expected[k]!r}" for k in differ)
+                + "; use another --out (or delete the store to collect it again)"
+            )
 
     def update_metadata(self, values: Mapping[str, Any]) -> None:
         """Merge `values` into the store's metadata (e.g. a collection's progress record)."""
@@ -195,11 +290,11 @@ class EpisodeStore:
 
     @property
     def episode_ends(self) -> np.ndarray:
-        return self._array("meta/episode_ends")[:].astype(np.int64)
+        return self._ends.copy()
 
     @property
     def num_episodes(self) -> int:
-        return int(self._array("meta/episode_ends").shape[0])
+        return int(self._ends.size)
 
     @property
     def num_steps(self) -> int:
@@ -217,8 +312,7 @@ class EpisodeStore:
         index %= len(ends)
         start = int(ends[index - 1]) if index > 0 else 0
         stop = int(ends[index])
-        names = ["obs", "action", *self.spec.extras]
-        return {n: self._array(f"data/{n}")[start:stop] for n in names}
+        return {n: self._array(f"data/{n}")[start:stop] for n in self._data_names()}
 
     def size_on_disk(self) -> int:
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
@@ -260,8 +354,9 @@ class EpisodeStore:
     ) -> None:
         """Append whole episodes (concatenated steps plus their lengths) and commit them.
 
-        Steps are written first; recording their ends commits them. Validates shapes and
-        dtypes before anything is written.
+        Steps are written first, then their ends; the commit record commits them. Validates
+        shapes, dtypes and values (finite, actions within the declared bounds) before anything
+        is written.
         """
         extras = dict(extras or {})
         lengths = [int(n) for n in lengths]
@@ -290,14 +385,50 @@ class EpisodeStore:
                     f"{self.path}: extra {name!r} must have shape {(total, *shape)}, "
                     f"got {extras[name].shape}"
                 )
+        self._check_values(action, extras)
         committed = self.num_steps
         for name, values in {"obs": obs, "action": action, **extras}.items():
-            arr = self._array(f"data/{name}")
-            if arr.shape[0] != committed:  # drop steps of an episode that never committed
-                arr.resize((committed, *arr.shape[1:]))
-            arr.append(values, axis=0)
+            _append_after(self._array(f"data/{name}"), committed, values)
         ends = committed + np.cumsum(lengths, dtype=np.int64)
-        self._array("meta/episode_ends").append(ends)
+        _append_after(self._array("meta/episode_ends"), self.num_episodes, ends)
+        all_ends = np.concatenate([self._ends, ends])
+        self.group.attrs["committed"] = {"episodes": len(all_ends), "steps": int(all_ends[-1])}
+        self._ends = all_ends
+
+    def _check_values(self, action: np.ndarray, extras: Mapping[str, np.ndarray]) -> None:
+        for name, values in {"action": action, **extras}.items():
+            if not np.isfinite(values).all():
+                row = int(np.argwhere(~np.isfinite(values))[0][0])
+                raise D2BCError(
+                    f"{self.path}: {name} step {row} is {values[row].tolist()}: expected finite "
+                    "values (nothing was written)"
+                )
+        low = np.asarray(self.spec.action_low, np.float32)
+        high = np.asarray(self.spec.action_high, np.float32)
+        slack = 1e-5 * np.maximum(high - low, 1.0)
+        outside = (action < low - slack) | (action > high + slack)
+        if outside.any():
+            row, col = (int(v) for v in np.argwhere(outside)[0])
+            raise D2BCError(
+                f"{self.path}: action {self.spec.action_names[col]!r} at step {row} is "
+                f"{float(action[row, col]):g}: expected within the declared bounds "
+                f"[{low[col]:g}, {high[col]:g}] (nothing was written)"
+            )
+
+
+def _append_after(arr: zarr.Array, committed: int, values: np.ndarray) -> None:
+    """Append `values` after the first `committed` rows, dropping any uncommitted tail."""
+    if arr.shape[0] != committed:
+        arr.resize((committed, *arr.shape[1:]))
+    arr.append(values, axis=0)
+
+
+def remove_temporary_files(root: Path) -> list[Path]:
+    """Delete what a killed writer left half-written under `root`; returns what was removed."""
+    found = [p for pattern in TEMPORARY_PATTERNS for p in root.rglob(pattern) if p.is_file()]
+    for path in found:
+        path.unlink(missing_ok=True)
+    return found
 
 
 class EpisodeWriter:

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from d2bc.data.dataset import FrameStack
 from d2bc.envs.driving.env import DrivingConfig
 from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.policies import Policy
+from d2bc.progress import tqdm
 
 
 @dataclass

@@ -2,24 +2,26 @@
 
 Each finished (stage, run, epoch, town) appends one JSON line per rollout to `rollouts.jsonl`
 and saves the trajectories to `trajectories/<run>/<stage>-<town>-epoch_NNNN.npz`; a restarted
-sweep skips what the log already holds (a half-written last line is ignored and rewritten).
+sweep skips what the log already holds for the same weights and settings (a group cut short by
+a kill is dropped and redone).
 """
 
 from __future__ import annotations
 
-import json
-import os
 from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from d2bc.config import RunConfig
+from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout
+from d2bc.files import append_jsonl, read_jsonl, rewrite_jsonl, sha256_json
+from d2bc.policies.io import weights_digest
+from d2bc.progress import tqdm
 from d2bc.train.trainer import list_checkpoints
 
 
@@ -32,44 +34,62 @@ class Checkpoint:
 
 
 def run_checkpoints(run_dir: Path, method_of: Callable[[RunConfig], str]) -> list[Checkpoint]:
-    manifest = json.loads((run_dir / "config.json").read_text())
-    method = method_of(RunConfig.from_dict(manifest["run"], str(run_dir / "config.json")))
-    return [Checkpoint(method, run_dir.name, e, p) for e, p in list_checkpoints(run_dir)]
+    """Every saved checkpoint of a training run folder, or an error saying what `run_dir` is."""
+    if not run_dir.is_dir():
+        raise D2BCError(f"{run_dir}: no such run folder (expected the --out of `d2bc train`)")
+    if (run_dir / "model.safetensors").is_file():
+        raise D2BCError(
+            f"{run_dir}: is a saved policy, not a training run; give the run folder that "
+            "holds config.json and checkpoints/"
+        )
+    method = method_of(RunConfig.of_run(run_dir))
+    found = [Checkpoint(method, run_dir.name, e, p) for e, p in list_checkpoints(run_dir)]
+    if not found:
+        raise D2BCError(f"{run_dir / 'checkpoints'}: no saved checkpoints in this run yet")
+    return found
 
 
 class RolloutLog:
-    """The append-only record of a sweep, one JSON object per rollout."""
+    """The append-only record of a sweep, one JSON object per rollout.
+
+    The rollouts of one (stage, run, epoch, town) are written together; each row carries the
+    group's size (`of`) and a `fingerprint` of what produced it: the checkpoint's weights
+    (sha256) and the evaluation settings (protocol, termination, sampler, horizon, seed, routes).
+    A group cut short by a kill is dropped on open and evaluated again; a result with another
+    fingerprint is never taken for this one.
+    """
 
     def __init__(self, out: Path) -> None:
         self.out = out
         self.path = out / "rollouts.jsonl"
-        self.rows: list[dict[str, Any]] = []
-        if self.path.is_file():
-            lines = self.path.read_text().splitlines()
-            good = []
-            for line in lines:
-                try:
-                    self.rows.append(json.loads(line))
-                    good.append(line)
-                except json.JSONDecodeError:
-                    break  # a crash mid-write: drop the torn line and what follows
-            if len(good) != len(lines):
-                self._rewrite(good)
-
-    def _rewrite(self, lines: list[str]) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text("".join(line + "\n" for line in lines))
-        tmp.replace(self.path)
+        rows, torn = read_jsonl(self.path)
+        groups: dict[tuple, list[dict]] = defaultdict(list)
+        for row in rows:
+            groups[self.row_key(row)].append(row)
+        complete = {k for k, g in groups.items() if len(g) == int(g[0].get("of", len(g)))}
+        self.rows = [r for r in rows if self.row_key(r) in complete]
+        if torn or len(self.rows) != len(rows):
+            rewrite_jsonl(self.path, self.rows)
 
     @staticmethod
     def key(stage: str, run: str, epoch: int, town: str) -> tuple[str, str, int, str]:
         return stage, run, int(epoch), town
 
-    def done(self) -> set[tuple[str, str, int, str]]:
-        return {self.key(r["stage"], r["run"], r["epoch"], r["town"]) for r in self.rows}
+    def row_key(self, row: dict) -> tuple[str, str, int, str]:
+        return self.key(row["stage"], row["run"], row["epoch"], row["town"])
+
+    def done(self) -> dict[tuple[str, str, int, str], str]:
+        """key -> the fingerprint of its recorded result ("" for rows of d2bc 0.1)."""
+        return {self.row_key(r): r.get("fingerprint", "") for r in self.rows}
 
     def add(
-        self, stage: str, ckpt: Checkpoint, town: str, rollouts: list[Rollout], extra: dict
+        self,
+        stage: str,
+        ckpt: Checkpoint,
+        town: str,
+        rollouts: list[Rollout],
+        extra: dict,
+        fingerprint: str = "",
     ) -> list[dict]:
         trajectories = self.out / "trajectories" / ckpt.run
         trajectories.mkdir(parents=True, exist_ok=True)
@@ -100,13 +120,12 @@ class RolloutLog:
                 "end_y": round(float(r.trajectory[-1, 1]), 2),
                 "trajectory": f"trajectories/{ckpt.run}/{name}#arr_{i}",
                 **extra,
+                "of": len(rollouts),
+                "fingerprint": fingerprint,
             }
             for i, r in enumerate(rollouts)
         ]
-        with open(self.path, "a") as f:
-            f.write("".join(json.dumps(row) + "\n" for row in rows))
-            f.flush()
-            os.fsync(f.fileno())
+        append_jsonl(self.path, rows)
         self.rows += rows
         return rows
 
@@ -121,24 +140,49 @@ def load_trajectory(out: Path, reference: str) -> np.ndarray:
         return data[key]
 
 
+class Evaluator(Protocol):
+    """Rolls out one checkpoint in one town; `settings` is everything besides the weights that
+    decides the result (it goes into the fingerprint)."""
+
+    def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]: ...
+
+    def settings(self, town: str) -> dict[str, Any]: ...
+
+
+def fingerprint(stage: str, ckpt: Checkpoint, town: str, settings: dict[str, Any]) -> str:
+    weights = weights_digest(ckpt.path)
+    return sha256_json({"stage": stage, "town": town, "weights": weights, "settings": settings})
+
+
 def sweep(
     log: RolloutLog,
     stage: str,
     checkpoints: Iterable[Checkpoint],
     towns: Iterable[str],
-    evaluate: Callable[[Checkpoint, str], tuple[list[Rollout], dict]],
+    evaluate: Evaluator,
     progress: bool = True,
 ) -> None:
-    """Evaluate every (checkpoint, town) the log does not hold yet, recording each as it ends."""
+    """Evaluate every (checkpoint, town) the log does not hold yet, recording each as it ends.
+    A recorded result from other weights or settings is refused before any work starts."""
     done = log.done()
-    todo = [
-        (c, t) for c in checkpoints for t in towns if log.key(stage, c.run, c.epoch, t) not in done
-    ]
+    todo = []
+    for ckpt in checkpoints:
+        for town in towns:
+            key = log.key(stage, ckpt.run, ckpt.epoch, town)
+            wanted = fingerprint(stage, ckpt, town, evaluate.settings(town))
+            if key not in done:
+                todo.append((ckpt, town, wanted))
+            elif done[key] != wanted:
+                raise D2BCError(
+                    f"{log.path}: holds {stage} results for {ckpt.run} epoch {ckpt.epoch} in "
+                    f"{town} from other weights or evaluation settings (seed, preset, horizon, "
+                    "routes, sampler); evaluate into a new --out, or delete that folder to redo it"
+                )
     bar = tqdm(todo, desc=f"{stage} sweep", disable=not progress, unit="ckpt")
-    for ckpt, town in bar:
-        bar.set_postfix_str(f"{ckpt.run} epoch {ckpt.epoch} {town}")
+    for ckpt, town, wanted in bar:
+        bar.set_postfix_str(f"{ckpt.run} epoch {ckpt.epoch} {town}", refresh=False)
         rollouts, extra = evaluate(ckpt, town)
-        log.add(stage, ckpt, town, rollouts, extra)
+        log.add(stage, ckpt, town, rollouts, extra, wanted)
 
 
 def checkpoint_means(rows: Iterable[dict], metric: str = "distance_m") -> dict[tuple, list[float]]:

@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from d2bc.config import RunConfig, preset
 from d2bc.envs.carracing.env import MAX_STEPS, SUCCESS_SCORE, make_carracing, make_policy_env
@@ -27,8 +26,10 @@ from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.errors import D2BCError
 from d2bc.experiments.common import METHOD_NAMES, choose_preset, train_methods
+from d2bc.files import atomic_write_bytes, atomic_write_json
 from d2bc.policies import Policy, load_policy
-from d2bc.policies.io import atomic_write_bytes, atomic_write_json, read_policy_config
+from d2bc.policies.io import read_policy_config
+from d2bc.progress import tqdm
 from d2bc.report import carracing as figures
 from d2bc.report.tables import markdown_table, read_csv, write_csv
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,11 +26,12 @@ import torch
 from d2bc.config import RunConfig, preset
 from d2bc.data.store import EpisodeStore
 from d2bc.envs.claw import ClawScores
-from d2bc.envs.claw.dataset import collect_claw, eval_scenes, load_scenes, save_scenes
+from d2bc.envs.claw.dataset import ENV_ID, collect_claw, eval_scenes, load_scenes, save_scenes
 from d2bc.errors import D2BCError
 from d2bc.experiments.common import choose_preset
+from d2bc.files import atomic_write_bytes, atomic_write_json
 from d2bc.policies import AlphaSchedule, Policy, load_policy
-from d2bc.policies.io import atomic_write_bytes, atomic_write_json, read_policy_config
+from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.report.claw import plot_samples
 from d2bc.report.tables import markdown_table, read_csv, write_csv
 from d2bc.train import train
@@ -177,8 +177,8 @@ def evaluate_stage(
     for run in runs:
         policy_dir = resolve_policy_dir(run)
         run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir.parent.parent
-        manifest = json.loads((run_dir / "config.json").read_text())
-        config = RunConfig.from_dict(manifest["run"], str(run_dir / "config.json"))
+        check_policy_fits(policy_dir, (ENV_ID,), "evaluate claw")
+        config = RunConfig.of_run(run_dir)
         policy = load_policy(policy_dir, "cuda" if torch.cuda.is_available() else "cpu")
         actions = sample_actions(policy, scenes, samples, seed)
         # A run's final policy is named after the run; a checkpoint also after its epoch.
@@ -190,6 +190,8 @@ def evaluate_stage(
             "data_fraction": config.data.fraction,
             "run": label,
             "epoch": read_policy_config(policy_dir)["metadata"].get("epoch"),
+            "eval_seed": seed,
+            "samples_per_scene": samples,
         }
         for i, (score, scene) in enumerate(zip(per_scene, scenes, strict=True)):
             scene_rows.append(
@@ -206,9 +208,31 @@ def evaluate_stage(
                 "distance_unit": "mask pixels (1/64 image width)",
             }
         )
-    write_csv(out / "results.csv", rows)
-    write_csv(out / "results_per_scene.csv", scene_rows)
+    # Runs evaluated before (another `evaluate claw` into the same folder) are kept.
+    write_csv(out / "results.csv", _merge_rows(out / "results.csv", rows, samples, seed))
+    write_csv(
+        out / "results_per_scene.csv",
+        _merge_rows(out / "results_per_scene.csv", scene_rows, samples, seed),
+    )
     return rows
+
+
+def _merge_rows(path: Path, new: list[dict], samples: int, seed: int) -> list[dict]:
+    """The rows of `path` whose run is not in `new`, then `new`; refuses rows evaluated with
+    another sampling seed or sample count (they could not be compared)."""
+    if not path.is_file():
+        return new
+    old = read_csv(path)
+    for row in old:
+        settings = (row.get("eval_seed"), row.get("samples_per_scene"))
+        if row.get("eval_seed") and settings != (str(seed), str(samples)):
+            raise D2BCError(
+                f"{path}: holds runs evaluated with seed {row['eval_seed']} and "
+                f"{row.get('samples_per_scene')} samples per scene, not seed {seed} and {samples}; "
+                "use another --out"
+            )
+    fresh = {r["run"] for r in new}
+    return new + [r for r in old if r["run"] not in fresh]
 
 
 def report_stage(out: Path, scenes_path: Path) -> Path:

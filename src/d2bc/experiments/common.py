@@ -10,7 +10,7 @@ from typing import TypeVar
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
 from d2bc.train import train
-from d2bc.train.trainer import STATE_FILE
+from d2bc.train.trainer import STATE_FILE, config_differences
 
 # Run-folder slug -> policy kind, and the kind's name in the paper's tables.
 METHODS = {"mse-bc": "mse_bc", "diffusion-bc": "diffusion_bc", "diffusion-2bc": "diffusion_2bc"}
@@ -52,13 +52,22 @@ def train_methods(
         for slug, kind in METHODS.items():
             run_dir = out / "runs" / f"{slug}-{k}"
             runs.append(run_dir)
-            if (run_dir / "policy" / "model.safetensors").is_file():
-                continue
             config = make_config()
             config.policy.kind = kind
             config.data.store = str(store)
             config.train.seed = seed + k
             config.validate()
+            if (run_dir / "policy" / "model.safetensors").is_file():
+                differences = config_differences(RunConfig.of_run(run_dir), config)
+                if differences:
+                    raise D2BCError(
+                        f"{run_dir}: a finished run with another configuration ("
+                        + "; ".join(
+                            f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differences.items()
+                        )
+                        + "): use a new --out, or delete the run to retrain it"
+                    )
+                continue
             print(f"[{name}] training {METHOD_NAMES[kind]} #{k} -> {run_dir}", flush=True)
             start = time.perf_counter()
             train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)

@@ -45,8 +45,9 @@ from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
 from d2bc.experiments.common import METHOD_NAMES, choose_preset, method_of, train_methods
+from d2bc.files import atomic_write_json, sha256_json
 from d2bc.policies import Policy, load_policy
-from d2bc.policies.io import atomic_write_json, read_policy_config
+from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.report import driving as report_driving
 from d2bc.report.tables import write_csv
 from d2bc.train.hardware import describe
@@ -171,6 +172,13 @@ class DrivingExperiment:
         checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
+        variant = "Route" if self.route_conditioned else "RouteFree"
+        for ckpt in checkpoints:  # before any rollout: every policy must be one of ours
+            check_policy_fits(
+                ckpt.path,
+                tuple(f"d2bc/BEVDriving-{t}-{variant}-v0" for t in ("Town01", "Town02")),
+                f"evaluate {self.name}",
+            )
         log = RolloutLog(out)
         main = exp.terminations[0]
         evaluator = _Evaluator(self, exp, seed, data_dir, progress, termination=main)
@@ -335,6 +343,22 @@ class _Evaluator:
             )
             return [{"route": r} for r in routes]
         return [{"start": route_free_start(town, self.data_dir)}] * self.rollouts
+
+    def settings(self, town: str) -> dict:
+        """What besides the weights decides this evaluator's rollouts in `town`."""
+        options = [
+            {"route": [int(n) for n in o["route"].nodes]} if "route" in o else o
+            for o in self.options(town)
+        ]
+        return {
+            "experiment": self.experiment.name,
+            "testbed": self.exp.testbed,
+            "termination": self.termination,
+            "sampler": self.sampler,
+            "horizon": self.exp.horizon,
+            "seed": self.seed,
+            "options": sha256_json(options),
+        }
 
     def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]:
         policy: Policy = load_policy(ckpt.path, self.device)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -141,11 +143,13 @@ def _check(ok: bool, name: str, value: object, expected: str) -> None:
         raise D2BCError(f"{name} = {value!r} is invalid: expected {expected}")
 
 
-def from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
-    """Build a (nested) dataclass from a plain dict, rejecting unknown keys by name."""
+def from_dict(cls: type, data: Any, source: str, complete: bool = False) -> Any:
+    """Build a (nested) dataclass from a plain dict, checking every value against the field's
+    type and rejecting unknown keys by name; with `complete`, missing keys too (a saved run's
+    configuration must say everything, never fall back to today's defaults)."""
     if not isinstance(data, dict):
         raise D2BCError(
-            f"{source}: expected a mapping for {cls.__name__}, got {type(data).__name__}"
+            f"{source}: expected a mapping for {cls.__name__}, got {type(data).__name__} {data!r}"
         )
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
@@ -153,17 +157,52 @@ def from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
         raise D2BCError(
             f"{source}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(fields)}"
         )
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        default = getattr(cls(), name) if _has_default(fields[name]) else None
-        if dataclasses.is_dataclass(default) and isinstance(value, dict):
-            kwargs[name] = from_dict(type(default), value, f"{source}.{name}")
-        elif isinstance(default, tuple) and isinstance(value, list | tuple):
-            kwargs[name] = tuple(value)
-        else:
-            kwargs[name] = value
+    missing = sorted(set(fields) - set(data))
+    if complete and missing:
+        raise D2BCError(f"{source}: missing field(s) {missing} of {cls.__name__}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {
+        name: _typed(value, hints[name], f"{source}.{name}", complete)
+        for name, value in data.items()
+    }
     return cls(**kwargs)
 
 
-def _has_default(f: dataclasses.Field) -> bool:
-    return f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+def _typed(value: Any, hint: Any, name: str, complete: bool) -> Any:
+    """`value` as the type `hint` describes, or an error naming the field and the type."""
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, name, complete)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _typed(value, inner, name, complete)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise D2BCError(f"{name} = {value!r} is invalid: expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_typed(v, args[0], f"{name}[{i}]", complete) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise D2BCError(f"{name} = {list(value)!r} is invalid: expected {len(args)} entries")
+        return tuple(
+            _typed(v, a, f"{name}[{i}]", complete)
+            for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif hint is str:
+        ok = isinstance(value, str)
+    else:
+        return value
+    if not ok:
+        expected = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+        raise D2BCError(
+            f"{name} = {value!r} ({type(value).__name__}) is invalid: expected {expected[hint]}"
+        )
+    return value

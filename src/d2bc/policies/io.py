@@ -7,7 +7,6 @@ policy_dir/
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from safetensors.torch import load_file, save_file
 
 import d2bc
 from d2bc.errors import D2BCError
+from d2bc.files import atomic_write_json, read_json, sha256_file
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.normalizer import ActionNormalizer
 
@@ -25,20 +25,6 @@ FORMAT = "d2bc-policy"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, payload: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
 
 
 def save_policy(
@@ -89,10 +75,9 @@ def read_policy_config(path: str | Path) -> dict[str, Any]:
     config_path = path / CONFIG_FILE if path.is_dir() else path
     if not config_path.is_file():
         raise D2BCError(f"{config_path}: no saved policy here (missing {CONFIG_FILE})")
-    try:
-        payload = json.loads(config_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise D2BCError(f"{config_path}: not valid JSON ({exc})") from exc
+    payload = read_json(config_path, "saved policy's configuration")
+    if not isinstance(payload, dict):
+        raise D2BCError(f"{config_path}: expected a JSON object, got {type(payload).__name__}")
     if payload.get("format") != FORMAT:
         raise D2BCError(f"{config_path}: format is {payload.get('format')!r}, expected {FORMAT!r}")
     if payload.get("format_version") != FORMAT_VERSION:
@@ -151,3 +136,37 @@ def load_state_checked(
             details.append(f"shape mismatch {shapes[:5]}")
         raise D2BCError(f"{source}: weights do not match the config: {'; '.join(details)}")
     module.load_state_dict(state)
+
+
+def weights_digest(path: str | Path) -> str:
+    """sha256 of a saved policy's weights: what identifies a checkpoint's results."""
+    path = Path(path)
+    weights = (path if path.is_dir() else path.parent) / WEIGHTS_FILE
+    if not weights.is_file():
+        raise D2BCError(f"{weights}: missing weights file")
+    return sha256_file(weights)
+
+
+def check_policy_fits(path: str | Path, env_ids: tuple[str, ...], task: str) -> None:
+    """Refuse a policy trained for another environment before any rollout: its recorded
+    environment (the training store's env_id) must be one that `task` evaluates."""
+    payload = read_policy_config(path)
+    env_id = (payload.get("observation") or {}).get("env_id")
+    if env_id is not None and env_id not in env_ids:
+        raise D2BCError(
+            f"{path}: a policy trained on {env_id!r}; {task} evaluates policies of "
+            f"{', '.join(map(repr, env_ids))}"
+        )
+
+
+def check_weights_header(weights: Path) -> None:
+    """Cheap damage check: the safetensors header must parse and cover the whole file."""
+    from safetensors import safe_open
+
+    if not weights.is_file():
+        raise D2BCError(f"{weights}: missing weights file")
+    try:
+        with safe_open(str(weights), "pt"):
+            pass
+    except (SafetensorError, OSError) as exc:
+        raise D2BCError(f"{weights}: unreadable or truncated safetensors file ({exc})") from exc

@@ -19,7 +19,7 @@ from d2bc.envs.driving.env import load_town
 from d2bc.errors import D2BCError
 from d2bc.evaluate.diversity import diversity
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
-from d2bc.policies.io import atomic_write_bytes
+from d2bc.files import atomic_write_bytes
 from d2bc.report.figures import save_figure
 from d2bc.report.tables import markdown_table, write_csv
 

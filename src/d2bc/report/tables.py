@@ -8,7 +8,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from d2bc.policies.io import atomic_write_bytes
+from d2bc.files import atomic_write_bytes
 
 
 def write_csv(

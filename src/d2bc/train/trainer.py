@@ -14,7 +14,6 @@ exactly as an uninterrupted one would.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
 import platform
@@ -26,20 +25,33 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 import d2bc
 from d2bc.config import RunConfig
 from d2bc.data.dataset import StackedFrameDataset, action_range, choose_episodes, split_episodes
 from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
+from d2bc.files import (
+    append_jsonl,
+    atomic_write_json,
+    read_json,
+    read_jsonl,
+    remove_leftovers,
+    rewrite_jsonl,
+)
 from d2bc.policies import ActionNormalizer, Policy, build_policy, save_policy
 from d2bc.policies.base import evaluation_mode
-from d2bc.policies.io import atomic_write_bytes, atomic_write_json
+from d2bc.progress import tqdm
 from d2bc.train import hardware
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 STATE_FILE = "trainer_state.pt"
+RUN_FILES = ("config.json", "metrics.jsonl", STATE_FILE, "checkpoints", "policy")
+# What `--resume` may change: how the run is watched and saved, never what it computes.
+RESUME_SETTABLE = (
+    "train.epochs", "train.device", "train.tensorboard", "train.compile",
+    "train.checkpoint_every", "train.state_every", "train.eval_every",
+)  # fmt: skip
 
 
 def checkpoint_dir(run_dir: Path, epoch: int) -> Path:
@@ -163,11 +175,12 @@ class Trainer:
             self.scheduler.load_state_dict(state["scheduler"])
         self.epoch = int(state["epoch"])
 
-    def _write_manifest(self) -> None:
+    def _write_manifest(self, resumes: list[dict[str, Any]]) -> None:
         atomic_write_json(
             self.run_dir / "config.json",
             {
                 "run": self.config.to_dict(),
+                "resumes": resumes,
                 "versions": {
                     "d2bc": d2bc.__version__,
                     "torch": torch.__version__,
@@ -191,20 +204,43 @@ class Trainer:
         )
 
     def _trim_metrics(self) -> None:
-        """After a resume, drop metric lines of epochs that the restored state did not keep."""
+        """After a resume, drop metric lines of epochs that the restored state did not keep
+        (and a line torn by a kill)."""
         path = self.run_dir / "metrics.jsonl"
-        if not path.is_file():
-            return
-        kept = [
-            line
-            for line in path.read_text().splitlines()
-            if line.strip() and json.loads(line).get("epoch", 0) <= self.epoch
-        ]
-        atomic_write_bytes(path, ("\n".join(kept) + "\n" if kept else "").encode())
+        rows, _ = read_jsonl(path)
+        rewrite_jsonl(path, [r for r in rows if int(r.get("epoch", 0)) <= self.epoch])
+
+    def _resume_changes(self) -> dict[str, tuple[Any, Any]]:
+        """The fields this resume changes against the run's config.json; refuses any change
+        that the restored state could not honour."""
+        changes = config_differences(RunConfig.of_run(self.run_dir), self.config)
+        refused = [k for k in changes if k not in RESUME_SETTABLE]
+        cfg = self.config.train
+        if "train.epochs" in changes and (
+            cfg.lr_schedule != "fixed"
+            or (self.config.policy.kind == "diffusion_2bc" and cfg.alpha.name != "fixed")
+        ):
+            refused.append("train.epochs (the lr or alpha schedule is planned over the epochs)")
+        if refused:
+            raise D2BCError(
+                f"{self.run_dir}: --resume cannot change {', '.join(refused)}: the restored "
+                "model, optimiser and schedules were built with the saved values; start a new "
+                f"run instead (changeable on resume: {', '.join(RESUME_SETTABLE)})"
+            )
+        return changes
+
+    def _restartable(self, present: list[str]) -> bool:
+        """A run killed before its first trainer state, with exactly this configuration: there
+        is nothing to resume and nothing to lose, so it may start over."""
+        if STATE_FILE in present or "config.json" not in present:
+            return False
+        try:
+            return not config_differences(RunConfig.of_run(self.run_dir), self.config)
+        except D2BCError:
+            return False
 
     def _log(self, row: dict[str, Any]) -> None:
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(row) + "\n")
+        append_jsonl(self.run_dir / "metrics.jsonl", [row])
         if self._tensorboard is not None:
             for key, value in row.items():
                 if isinstance(value, int | float) and key != "epoch":
@@ -214,15 +250,38 @@ class Trainer:
     def fit(self, resume: bool = False) -> Path:
         """Train to `train.epochs`; returns the final policy folder."""
         cfg = self.config.train
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        resumes: list[dict[str, Any]] = []
         if resume:
+            changes = self._resume_changes()
             self._load_state()
+            remove_leftovers(self.run_dir)
             self._trim_metrics()
-        elif (self.run_dir / STATE_FILE).exists():
-            raise D2BCError(
-                f"{self.run_dir}: already holds a training run; resume it or choose a new folder"
+            resumes = read_json(self.run_dir / "config.json").get("resumes", [])
+            if changes:
+                print(
+                    f"{self.run_dir}: resuming at epoch {self.epoch} with "
+                    + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()),
+                    flush=True,
+                )
+            resumes.append(
+                {"epoch": self.epoch, "changes": {k: list(v) for k, v in changes.items()}}
             )
-        self._write_manifest()
+        else:
+            present = [n for n in RUN_FILES if (self.run_dir / n).exists()]
+            if present and self._restartable(present):
+                print(f"{self.run_dir}: no epoch was saved; starting the same run over", flush=True)
+                rewrite_jsonl(self.run_dir / "metrics.jsonl", [])
+            elif present:
+                how = (
+                    "resume it (--resume) or choose a new folder"
+                    if (self.run_dir / STATE_FILE).is_file()
+                    else "it cannot be resumed (no trainer_state.pt): remove it or choose a new folder"
+                )
+                raise D2BCError(
+                    f"{self.run_dir}: already holds a training run ({', '.join(present)}); {how}"
+                )
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._write_manifest(resumes)
         if cfg.tensorboard:
             self._tensorboard = _tensorboard_writer(self.run_dir)
 
@@ -240,9 +299,11 @@ class Trainer:
                 )
                 if self.evaluate and cfg.eval_every and epoch % cfg.eval_every == 0:
                     row.update(self.evaluate(self.policy, epoch, ckpt))
+            # The metrics line first: a kill before the state is saved makes resume redo this
+            # epoch (and drop its line); the other order would lose the line for good.
+            self._log(row)
             if epoch % cfg.state_every == 0 or epoch == cfg.epochs:
                 self._save_state()
-            self._log(row)
         if self._tensorboard is not None:
             self._tensorboard.close()
         return save_policy(
@@ -286,11 +347,18 @@ class Trainer:
                 terms = self.loss_fn(batch, alpha)
             loss = terms["loss"]
             if not torch.isfinite(loss):
+                state = self.run_dir / STATE_FILE
                 raise D2BCError(
                     f"non-finite loss {loss.item()} at epoch {epoch}, batch {step} "
-                    f"({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())}); the last good "
-                    f"state is {self.run_dir / STATE_FILE} (epoch {self.epoch}). "
-                    "Lower train.lr or set train.grad_clip."
+                    f"({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())}): the learning "
+                    f"rate may be too high (lower train.lr = {cfg.lr:g} or set train.grad_clip) or "
+                    f"the data {self.store.path} may hold bad values (`d2bc info --check` reads "
+                    "it all); "
+                    + (
+                        f"the last good state is {state} (epoch {self.epoch})"
+                        if state.is_file()
+                        else "no trainer state was saved yet"
+                    )
                 )
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -302,7 +370,9 @@ class Trainer:
             for key, value in terms.items():
                 sums[key] = sums.get(key, 0.0) + value.item() * n
             bar.update(n)
-            bar.set_postfix({k: f"{v / count:.4f}" for k, v in sums.items()} | shown_alpha)
+            bar.set_postfix(
+                {k: f"{v / count:.4f}" for k, v in sums.items()} | shown_alpha, refresh=False
+            )
         bar.close()
         lr = self.optimizer.param_groups[0]["lr"]
         if self.scheduler:
@@ -337,6 +407,32 @@ class Trainer:
         if self.autocast_dtype is None:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+
+# Filled from the store by `resolve_config`, so not part of what a user configured.
+STORE_DERIVED = (
+    "policy.action_dim",
+    "policy.action_names",
+    "policy.action_low",
+    "policy.action_high",
+)
+
+
+def config_differences(saved: RunConfig, wanted: RunConfig) -> dict[str, tuple[Any, Any]]:
+    """field -> (saved, wanted) for every field that differs, store-derived fields aside."""
+    a, b = _flatten(saved.to_dict()), _flatten(wanted.to_dict())
+    keys = sorted((a.keys() | b.keys()) - set(STORE_DERIVED))
+    return {k: (a.get(k), b.get(k)) for k in keys if a.get(k) != b.get(k)}
+
+
+def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return flat
 
 
 def _tensorboard_writer(run_dir: Path):

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from tqdm.auto import tqdm
 
 from d2bc.data.store import EpisodeStore, EpisodeWriter, StoreSpec
 from d2bc.envs.carracing.env import (
@@ -28,6 +27,7 @@ from d2bc.envs.carracing.env import (
 )
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.errors import D2BCError
+from d2bc.progress import tqdm
 
 
 class StopRecording(Exception):
@@ -84,7 +84,10 @@ def collect_expert(
     """Keep the expert's first `episodes` episodes scoring above `min_score`, trying `seeds` in
     order; a resumed collection continues after the last seed it had tried."""
     path = Path(path)
-    store = open_store(path, {"expert": "CarRacingExpert", "min_score": min_score})
+    seeds = list(seeds)
+    meta = {"expert": "CarRacingExpert", "min_score": min_score, "first_seed": seeds[0]}
+    store = open_store(path, meta)
+    store.require_metadata(meta)
     tried = store.metadata.get("tried", [])
     env, expert = make_carracing(), CarRacingExpert()
     bar = tqdm(total=episodes, initial=store.num_episodes, desc="expert episodes",

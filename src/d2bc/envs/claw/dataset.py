@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from d2bc.data.store import EpisodeStore, StoreSpec
 from d2bc.envs.claw.generator import MASK_SIZE, OBS_SIZE, SHAPES, ClawGenerator, ClawScene
 from d2bc.errors import D2BCError
+from d2bc.progress import tqdm
 
 ENV_ID = "d2bc/Claw-v1"
 CHUNK = 500  # scenes per committed write; a crash loses at most the chunk in progress
@@ -44,6 +44,7 @@ def collect_claw(
         store = EpisodeStore.open(path, mode="a")
         if store.spec.env_id != ENV_ID:
             raise D2BCError(f"{path}: holds {store.spec.env_id!r} episodes, not {ENV_ID!r}")
+        store.require_metadata({"seed": seed, "objects_per_scene": list(objects)})
     else:
         store = EpisodeStore.create(
             path,
@@ -95,10 +96,19 @@ def save_scenes(path: Path, scenes: list[ClawScene]) -> None:
 
 
 def load_scenes(path: Path) -> list[ClawScene]:
-    data = np.load(path)
+    """The evaluation scenes `save_scenes` wrote, or an error naming the file."""
+    expected = ("images", "masks", "labels", "shapes")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in expected}
+    except (OSError, ValueError, KeyError, EOFError) as exc:
+        raise D2BCError(
+            f"{path}: not an evaluation-scene file ({exc}); expected a .npz with arrays "
+            f"{', '.join(expected)} (d2bc collect claw writes it)"
+        ) from exc
+    if len({len(v) for v in arrays.values()}) != 1 or arrays["images"].ndim != 4:
+        raise D2BCError(f"{path}: arrays {expected} must hold one entry per scene")
     return [
         ClawScene(img, mask, labels, tuple(str(shapes).split(",")))
-        for img, mask, labels, shapes in zip(
-            data["images"], data["masks"], data["labels"], data["shapes"], strict=True
-        )
+        for img, mask, labels, shapes in zip(*arrays.values(), strict=True)
     ]

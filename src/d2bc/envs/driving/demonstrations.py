@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from d2bc.data.store import EpisodeStore, EpisodeWriter, StoreSpec
 from d2bc.envs.driving.bev import BEVConfig
@@ -24,6 +23,7 @@ from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.routes import Route, leaderboard_routes, route_from_nodes
 from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
+from d2bc.progress import tqdm
 
 TRAINING_ROUTE = 7  # Leaderboard 1.0 Town01 route 7: 1,161 m, five turns
 ROUTE_STEPS = 1900  # the paper's "about 1,900 pairs"
@@ -175,6 +175,15 @@ def collect_driving(
                 f"{path}: holds {store.spec.env_id} frames of shape {store.spec.obs_shape}, "
                 f"expected {env_id} at {spec.obs_shape}; use another --out"
             )
+        store.require_metadata(metadata or {})
+        names, had = [r.name for r in routes], store.metadata.get("routes", [])
+        if names[: len(had)] != had[: len(names)]:
+            raise D2BCError(
+                f"{path}: holds episodes of routes {had[:3]}..., not {names[:3]}...; use another "
+                "--out (or delete the store to collect it again)"
+            )
+        if len(names) > len(had):
+            store.update_metadata({"routes": names})
     else:
         meta = {"expert": "PIDExpert", "routes": [r.name for r in routes], **(metadata or {})}
         store = EpisodeStore.create(path, spec, meta)

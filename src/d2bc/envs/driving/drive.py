@@ -14,7 +14,6 @@ import cv2
 import numpy as np
 import torch
 from PIL import Image
-from tqdm.auto import tqdm
 
 from d2bc.data.dataset import FrameStack, stack_start_of
 from d2bc.envs.driving.bev import BEVConfig
@@ -22,8 +21,10 @@ from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
+from d2bc.files import atomic_write_json
 from d2bc.policies import load_policy
-from d2bc.policies.io import atomic_write_json, read_policy_config
+from d2bc.policies.io import read_policy_config
+from d2bc.progress import tqdm
 
 MAX_GIF_FRAMES = 300
 
@@ -75,6 +76,18 @@ def drive(
     data_dir: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
+    if max_steps < 1:
+        raise D2BCError(
+            f"--max-steps {max_steps} is invalid: expected a horizon of at least 1 step"
+        )
+    if out.exists() and not out.is_dir():
+        raise D2BCError(
+            f"--out {out}: is a file; expected a folder for rollout.gif and summary.json"
+        )
+    if (out / "summary.json").exists():
+        raise D2BCError(
+            f"--out {out}: already holds a rollout (summary.json); choose another folder"
+        )
     size, frame_stack, grayscale, model, stack_start = 192, 4, True, None, "current"
     if policy != "expert":
         spec = read_policy_config(policy).get("observation", {})

@@ -1,0 +1,97 @@
+"""Files every stage writes and reads: atomic writes, JSON documents, append-only JSON lines.
+
+Writers replace a file in one rename, so a kill leaves the old file or the new one, plus at
+worst a `.<name>.tmp<PID>` leftover that the next writer of that folder removes. Readers turn
+unreadable files into one-line errors that name the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from d2bc.errors import D2BCError
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temporary file and rename, so a crash never leaves a half-written file."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, payload: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
+
+
+def read_json(path: Path, what: str = "JSON document") -> Any:
+    """A JSON file's content, or an error naming the file and what it should hold."""
+    if not path.is_file():
+        raise D2BCError(f"{path}: missing (expected a {what})")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise D2BCError(f"{path}: not valid JSON ({exc}); expected a {what}") from exc
+
+
+def read_jsonl(path: Path) -> tuple[list[dict[str, Any]], bool]:
+    """The rows of a JSON-lines file and whether its last line was torn (a kill mid-append:
+    that line is not returned). A bad line anywhere else is damage, and an error."""
+    if not path.is_file():
+        return [], False
+    text = path.read_text(errors="replace")
+    lines = text.split("\n")
+    rows = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            if not isinstance(row, dict):
+                raise ValueError("not an object")
+            rows.append(row)
+        except ValueError as exc:
+            if number == len(lines):  # the unterminated last line
+                return rows, True
+            raise D2BCError(
+                f"{path}: line {number} is not a JSON object ({exc}); expected one per line"
+            ) from exc
+    return rows, False
+
+
+def append_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Append rows, durably (fsync) before returning."""
+    with open(path, "a") as f:
+        f.write("".join(json.dumps(row) + "\n" for row in rows))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def rewrite_jsonl(path: Path, rows: list[dict[str, Any]]) -> None:
+    atomic_write_bytes(path, "".join(json.dumps(row) + "\n" for row in rows).encode())
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(2**20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def sha256_json(payload: Any) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def remove_leftovers(folder: Path) -> list[Path]:
+    """Delete the `.<name>.tmp<PID>` files a killed writer left directly in `folder`."""
+    found = [p for p in folder.glob(".*.tmp*") if p.is_file()] if folder.is_dir() else []
+    for path in found:
+        path.unlink(missing_ok=True)
+    return found
