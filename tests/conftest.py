@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import functools
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from d2bc.data.store import EpisodeStore, StoreSpec
+from d2bc.envs.driving.assets import ASSETS, resolve_asset
+from d2bc.errors import D2BCError
 from d2bc.policies import DiffusionConfig, PolicyConfig
 
 torch.set_num_threads(2)
@@ -61,3 +67,27 @@ def make_store(
 @pytest.fixture
 def store(tmp_path):
     return make_store(tmp_path / "store.zarr")
+
+
+@functools.cache
+def find_driving_data() -> tuple[Path | None, str]:
+    """The folder holding the CARLA maps and Leaderboard routes, found exactly as the commands
+    find them ($D2BC_DATA_DIR, then the user cache, filled by a sha256-checked download), or
+    None and the reason. D2BC_TEST_DOWNLOAD=0 forbids the download."""
+    download = os.environ.get("D2BC_TEST_DOWNLOAD", "1") != "0"
+    try:
+        paths = {name: resolve_asset(name, download=download) for name in ASSETS}
+    except D2BCError as exc:
+        return None, (
+            f"driving tests skipped: {exc}. Set D2BC_DATA_DIR to a folder with maps/ and "
+            "routes/ (the README says where to get them)."
+        )
+    return paths["Town01"].parents[1], ""
+
+
+def driving_data_or_skip() -> str:
+    """For modules that need the maps: their folder, or skip the whole module saying why."""
+    folder, reason = find_driving_data()
+    if folder is None:
+        pytest.skip(reason, allow_module_level=True)
+    return str(folder)

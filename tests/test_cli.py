@@ -29,9 +29,10 @@ def test_unknown_experiment(tmp_path, capsys):
 def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["reproduce", experiment, "--preset", "huge", "--out", str(out)]) == 2
-    presets = (
-        "['medium', 'paper', 'quick']" if experiment.startswith("carla-") else "['paper', 'quick']"
-    )
+    presets = {
+        "claw": "['paper', 'quick', 'quick-90']",
+        "carracing": "['paper', 'quick']",
+    }.get(experiment, "['medium', 'paper', 'quick']")
     assert f"{experiment} preset 'huge' is unknown: expected one of {presets}" in (
         capsys.readouterr().err
     )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -12,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from conftest import driving_data_or_skip
 from d2bc.envs.driving import ENV_IDS, DrivingConfig, DrivingEnv
 from d2bc.envs.driving.assets import resolve_asset
 from d2bc.envs.driving.bev import BEVConfig, BEVRenderer
@@ -27,10 +27,8 @@ from d2bc.envs.driving.routes import (
 from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, step_vehicle
 from d2bc.errors import D2BCError
 
-SHARED = Path(os.environ.get("D2BC_DATA_DIR", Path(__file__).resolve().parents[2] / "shared"))
-if not (SHARED / "maps" / "Town01.xodr").is_file():
-    pytest.skip(f"CARLA maps not found under {SHARED}", allow_module_level=True)
-DATA = str(SHARED)
+DATA = driving_data_or_skip()
+SHARED = Path(DATA)
 BLUE, MAGENTA, YELLOW, BLACK = (0, 0, 255), (255, 0, 255), (255, 255, 0), (0, 0, 0)
 
 
@@ -74,6 +72,18 @@ def test_missing_map_says_where_to_put_it(tmp_path, monkeypatch):
     monkeypatch.setenv("D2BC_CACHE_DIR", str(tmp_path / "cache"))
     with pytest.raises(D2BCError, match=r"Town02 not found.*maps/Town02\.xodr"):
         resolve_asset("Town02", data_dir=tmp_path, download=False)
+
+
+def test_maps_are_found_in_the_user_cache_as_users_find_them(tmp_path, monkeypatch):
+    monkeypatch.delenv("D2BC_DATA_DIR", raising=False)
+    monkeypatch.setenv("D2BC_CACHE_DIR", str(tmp_path / "cache"))
+    shutil.copytree(SHARED / "routes", tmp_path / "cache" / "routes")
+    path = resolve_asset("routes_training", download=False)
+    assert path == tmp_path / "cache" / "routes" / "leaderboard1_routes_training.xml"
+    with open(path, "ab") as f:
+        f.write(b"<!-- edited -->")
+    with pytest.raises(D2BCError, match=r"sha256 .* does not match"):
+        resolve_asset("routes_training", download=False)
 
 
 def test_lane_graph_is_strongly_connected(town01):

@@ -4,14 +4,13 @@ the paper's frame-stack start and batch-independent rollouts."""
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import find_driving_data
 from d2bc.data.dataset import FrameStack, StackedFrameDataset, stack_indices
 from d2bc.envs.driving import DrivingConfig, DrivingEnv, InfractionConfig
 from d2bc.envs.driving.env import load_town
@@ -22,11 +21,9 @@ from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, body_outline,
 from d2bc.evaluate.rollouts import rollout
 from d2bc.evaluate.sweep import top_checkpoints
 
-SHARED = Path(os.environ.get("D2BC_DATA_DIR", Path(__file__).resolve().parents[2] / "shared"))
-needs_maps = pytest.mark.skipif(
-    not (SHARED / "maps" / "Town01.xodr").is_file(), reason=f"CARLA maps not found under {SHARED}"
-)
-DATA = str(SHARED)
+_FOUND, _REASON = find_driving_data()
+needs_maps = pytest.mark.skipif(_FOUND is None, reason=_REASON)
+DATA = str(_FOUND)
 
 
 @pytest.fixture(scope="module")

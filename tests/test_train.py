@@ -177,3 +177,76 @@ def test_cli_reports_bad_config_before_work(tmp_path, store_path, capsys):
     assert code == 2
     assert "alpha.name = 'expo' is invalid" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def _epochs(run_dir) -> list[int]:
+    return [json.loads(x)["epoch"] for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("point", ["before_state", "torn_metrics_line"])
+def test_a_kill_between_metrics_and_state_loses_no_epoch(tmp_path, store_path, monkeypatch, point):
+    train(tiny_run(store_path, kind="mse_bc"), tmp_path / "full", progress=False)
+    original_save, original_log = Trainer._save_state, Trainer._log
+
+    def die_saving_epoch_2(self):
+        if self.epoch == 2:
+            raise KeyboardInterrupt  # metrics line of epoch 2 written, its state not
+        original_save(self)
+
+    def die_logging_epoch_2(self, row):
+        if row["epoch"] == 2:
+            with open(self.run_dir / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(row)[:15])  # killed mid-line
+            raise KeyboardInterrupt
+        original_log(self, row)
+
+    if point == "before_state":
+        monkeypatch.setattr(Trainer, "_save_state", die_saving_epoch_2)
+    else:
+        monkeypatch.setattr(Trainer, "_log", die_logging_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_run(store_path, kind="mse_bc"), tmp_path / "split", progress=False)
+    monkeypatch.undo()
+    train(tiny_run(store_path, kind="mse_bc"), tmp_path / "split", resume=True, progress=False)
+    assert _epochs(tmp_path / "split") == [1, 2, 3, 4]
+    full, split = weights(tmp_path / "full"), weights(tmp_path / "split")
+    assert all(torch.equal(full[k], split[k]) for k in full)
+
+
+def test_resume_applies_a_permitted_change_openly_and_refuses_the_rest(tmp_path, store_path):
+    run = tmp_path / "run"
+    cfg = tiny_run(store_path, kind="mse_bc", epochs=2)
+    train(cfg, run, progress=False)
+    cfg.train.lr = 0.5
+    with pytest.raises(D2BCError, match=r"--resume cannot change train\.lr"):
+        train(cfg, run, resume=True, progress=False)
+    cfg.train.lr, cfg.train.epochs = 1e-3, 3  # a fixed schedule may be extended
+    train(cfg, run, resume=True, progress=False)
+    assert _epochs(run) == [1, 2, 3]
+    manifest = json.loads((run / "config.json").read_text())
+    assert manifest["run"]["train"]["epochs"] == 3
+    assert manifest["resumes"] == [{"epoch": 2, "changes": {"train.epochs": [2, 3]}}]
+    cosine = tiny_run(store_path, kind="mse_bc", epochs=2, lr_schedule="cosine")
+    train(cosine, tmp_path / "cosine", progress=False)
+    cosine.train.epochs = 3
+    with pytest.raises(D2BCError, match="the lr or alpha schedule is planned over the epochs"):
+        train(cosine, tmp_path / "cosine", resume=True, progress=False)
+
+
+def test_a_run_killed_before_its_first_state_starts_over_only_if_unchanged(
+    tmp_path, store_path, monkeypatch
+):
+    run = tmp_path / "run"
+
+    def die(self, epoch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "_train_epoch", die)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_run(store_path, kind="mse_bc", epochs=1), run, progress=False)
+    monkeypatch.undo()
+    other = tiny_run(store_path, kind="diffusion_bc", epochs=1)
+    with pytest.raises(D2BCError, match=r"cannot be resumed .*: remove it or choose a new folder"):
+        train(other, run, progress=False)
+    train(tiny_run(store_path, kind="mse_bc", epochs=1), run, progress=False)
+    assert _epochs(run) == [1]

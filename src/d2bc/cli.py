@@ -288,6 +288,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except D2BCError as exc:
         print(f"d2bc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the file system refused (permissions, a full disk, ...)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"d2bc {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(
             f"d2bc {args.command}: interrupted; finished work is kept (use --resume)",

@@ -1,6 +1,9 @@
 """Claw (paper Sec. 5.2, Table 4): four methods x two data fractions, scored on 7 held-out scenes.
 
-d2bc reproduce claw --preset quick|paper --out DIR
+d2bc reproduce claw --preset quick|quick-90|paper --out DIR
+
+`quick` trains the four methods on all the data (about 10 minutes on 2 cores, a newcomer's
+first run); `quick-90` adds Table 4's 90% column (twice as long); `paper` is the paper's setup.
 
 DIR/data/train.zarr          the (image, valid point) pairs
 DIR/data/eval_scenes.npz     the 7 held-out scenes with their masks
@@ -86,7 +89,8 @@ class ClawPreset:
 
 PRESETS = {
     "paper": ClawPreset(num_pairs=20_000, run_preset="claw/paper"),
-    "quick": ClawPreset(num_pairs=8_000, run_preset="claw/quick"),
+    "quick": ClawPreset(num_pairs=8_000, run_preset="claw/quick", fractions=(1.0,)),
+    "quick-90": ClawPreset(num_pairs=8_000, run_preset="claw/quick"),
 }
 
 
@@ -323,5 +327,7 @@ def reproduce(args: argparse.Namespace) -> int:
     evaluate_stage(out, runs, scenes_path, exp.samples_per_scene, args.seed)
     page = report_stage(out, scenes_path)
     print(page.read_text().split("## Samples")[0])
-    print(f"[claw] finished in {time.perf_counter() - start:.0f} s; report: {page}")
+    print(f"[claw] finished in {time.perf_counter() - start:.0f} s")
+    print(f"[claw] results: {out / 'results.csv'} (per scene: {out / 'results_per_scene.csv'})")
+    print(f"[claw] report:  {page}; figures: {out / 'figures'}")
     return 0

@@ -302,7 +302,10 @@ class DrivingExperiment:
         self.evaluate_stage(out, runs, exp, args.seed, args.data_dir, progress)
         page = report_driving.write_report(out, self.name, self.route_conditioned, args.data_dir)
         print(page.read_text().split("## Figures")[0])
-        print(f"[{self.name}] finished in {time.perf_counter() - start:.0f} s; report: {page}")
+        print(f"[{self.name}] finished in {time.perf_counter() - start:.0f} s")
+        print(f"[{self.name}] rollouts: {out / 'rollouts.csv'}; per checkpoint: "
+              f"{out / 'checkpoints.csv'}")  # fmt: skip
+        print(f"[{self.name}] report: {page}; figures: {out / 'figures'}")
         return 0
 
 

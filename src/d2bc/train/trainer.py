@@ -95,6 +95,7 @@ class Trainer:
         run_dir: str | Path,
         evaluate: EvaluateHook | None = None,
         progress: bool = True,
+        resume: bool = False,
     ) -> None:
         config = copy.deepcopy(config).validate()
         if not config.data.store:
@@ -104,6 +105,9 @@ class Trainer:
         self.config = resolve_config(config, self.store)
         self.evaluate = evaluate
         self.progress = progress
+        self.resume = resume
+        # Decided before any data is loaded: what this run may do with its folder.
+        self._changes = self._resume_changes() if resume else self._check_new_folder()
         cfg = self.config
 
         episodes = choose_episodes(self.store.num_episodes, cfg.data.fraction, cfg.train.seed)
@@ -213,6 +217,10 @@ class Trainer:
     def _resume_changes(self) -> dict[str, tuple[Any, Any]]:
         """The fields this resume changes against the run's config.json; refuses any change
         that the restored state could not honour."""
+        if not (self.run_dir / STATE_FILE).is_file():
+            raise D2BCError(
+                f"{self.run_dir / STATE_FILE}: nothing to resume from (no trainer state in this run)"
+            )
         changes = config_differences(RunConfig.of_run(self.run_dir), self.config)
         refused = [k for k in changes if k not in RESUME_SETTABLE]
         cfg = self.config.train
@@ -228,6 +236,23 @@ class Trainer:
                 f"run instead (changeable on resume: {', '.join(RESUME_SETTABLE)})"
             )
         return changes
+
+    def _check_new_folder(self) -> dict:
+        """A new run needs a new folder, except one killed before its first trainer state
+        with exactly this configuration (nothing to resume, nothing to lose: start over)."""
+        present = [n for n in RUN_FILES if (self.run_dir / n).exists()]
+        if present and self._restartable(present):
+            print(f"{self.run_dir}: no epoch was saved; starting the same run over", flush=True)
+        elif present:
+            how = (
+                "resume it (--resume) or choose a new folder"
+                if (self.run_dir / STATE_FILE).is_file()
+                else "it cannot be resumed (no trainer_state.pt): remove it or choose a new folder"
+            )
+            raise D2BCError(
+                f"{self.run_dir}: already holds a training run ({', '.join(present)}); {how}"
+            )
+        return {}
 
     def _restartable(self, present: list[str]) -> bool:
         """A run killed before its first trainer state, with exactly this configuration: there
@@ -247,16 +272,16 @@ class Trainer:
                     self._tensorboard.add_scalar(key, value, row["epoch"])
 
     # ------------------------------------------------------------------ loop
-    def fit(self, resume: bool = False) -> Path:
-        """Train to `train.epochs`; returns the final policy folder."""
+    def fit(self) -> Path:
+        """Train to `train.epochs` (continuing the run if resuming); returns the final policy."""
         cfg = self.config.train
         resumes: list[dict[str, Any]] = []
-        if resume:
-            changes = self._resume_changes()
+        if self.resume:
             self._load_state()
             remove_leftovers(self.run_dir)
             self._trim_metrics()
             resumes = read_json(self.run_dir / "config.json").get("resumes", [])
+            changes = self._changes
             if changes:
                 print(
                     f"{self.run_dir}: resuming at epoch {self.epoch} with "
@@ -266,20 +291,8 @@ class Trainer:
             resumes.append(
                 {"epoch": self.epoch, "changes": {k: list(v) for k, v in changes.items()}}
             )
-        else:
-            present = [n for n in RUN_FILES if (self.run_dir / n).exists()]
-            if present and self._restartable(present):
-                print(f"{self.run_dir}: no epoch was saved; starting the same run over", flush=True)
-                rewrite_jsonl(self.run_dir / "metrics.jsonl", [])
-            elif present:
-                how = (
-                    "resume it (--resume) or choose a new folder"
-                    if (self.run_dir / STATE_FILE).is_file()
-                    else "it cannot be resumed (no trainer_state.pt): remove it or choose a new folder"
-                )
-                raise D2BCError(
-                    f"{self.run_dir}: already holds a training run ({', '.join(present)}); {how}"
-                )
+        elif (self.run_dir / "metrics.jsonl").exists():
+            rewrite_jsonl(self.run_dir / "metrics.jsonl", [])  # a restart: see _check_new_folder
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._write_manifest(resumes)
         if cfg.tensorboard:
@@ -453,4 +466,4 @@ def train(
     progress: bool = True,
 ) -> Path:
     """Train (or resume) one run; returns the final policy folder."""
-    return Trainer(config, run_dir, evaluate, progress).fit(resume=resume)
+    return Trainer(config, run_dir, evaluate, progress, resume).fit()

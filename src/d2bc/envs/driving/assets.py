@@ -38,11 +38,17 @@ ASSETS = {
         "953c05f17def231239ffcadba3307628a82d0d335b67b4e29c3098f7aed1dd7d",
         f"{_SCENIC}/Town02.xodr",
     ),
+    # Pinned to the copies the project ships beside the repository (shared/routes); a download
+    # that differs from them is refused rather than silently giving other routes.
     "routes_training": Asset(
-        "routes/leaderboard1_routes_training.xml", None, f"{_LEADERBOARD}/routes_training.xml"
+        "routes/leaderboard1_routes_training.xml",
+        "c0fea5c0af6057aa2c8576eaa90ccc87766ac858b0789666403a6fed7bb1af7d",
+        f"{_LEADERBOARD}/routes_training.xml",
     ),
     "routes_testing": Asset(
-        "routes/leaderboard1_routes_testing.xml", None, f"{_LEADERBOARD}/routes_testing.xml"
+        "routes/leaderboard1_routes_testing.xml",
+        "1426c948de84cd58bfbeb812be7fe7ec0af46ac1d751c894d7cef91cf38e8ee4",
+        f"{_LEADERBOARD}/routes_testing.xml",
     ),
 }
 

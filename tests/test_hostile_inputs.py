@@ -1,0 +1,284 @@
+"""Bad input through the real command line, one subprocess per case: each must exit 2 with a
+one-line message that names the problem, before any work starts (no traceback, nothing
+accepted silently). The table is the issue's list of what a hostile user tried."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import find_driving_data, make_store, tiny_policy_config
+from d2bc.config import DataConfig, RunConfig, TrainConfig
+from d2bc.train import train
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    argv: Callable[[Path, Path], list[str]]  # (fixtures, scratch folder) -> arguments
+    message: str  # must appear in the one error line
+    needs_maps: bool = False
+
+
+def _tiny_config(store: Path) -> RunConfig:
+    return RunConfig(
+        policy=tiny_policy_config("mse_bc", channels=2),
+        data=DataConfig(store=str(store), frame_stack=2),
+        train=TrainConfig(epochs=2, batch_size=4, lr=1e-3, checkpoint_every=1, device="cpu"),
+    )
+
+
+@pytest.fixture(scope="module")
+def fixtures(tmp_path_factory) -> Path:
+    """A tiny store and a tiny finished run (of a non-driving, non-Claw environment)."""
+    root = tmp_path_factory.mktemp("hostile")
+    make_store(root / "store.zarr", episode_lengths=(6, 5, 7))
+    train(_tiny_config(root / "store.zarr"), root / "run", progress=False)
+    return root
+
+
+def _copy_run(fx: Path, scratch: Path, edit: Callable[[Path], None] | None = None) -> str:
+    run = scratch / "run"
+    shutil.copytree(fx / "run", run)
+    if edit:
+        edit(run)
+    return str(run)
+
+
+def _edit_config(change: Callable[[dict], None]) -> Callable[[Path], None]:
+    def edit(run: Path) -> None:
+        payload = json.loads((run / "config.json").read_text())
+        change(payload)
+        (run / "config.json").write_text(json.dumps(payload))
+
+    return edit
+
+
+def _write(path: Path, data: bytes) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
+
+
+def _store_without_chunk(fx: Path, scratch: Path) -> str:
+    store = scratch / "store.zarr"
+    shutil.copytree(fx / "store.zarr", store)
+    (store / "data" / "obs" / "c" / "0" / "0" / "0").unlink()
+    return str(store)
+
+
+def _store_with_bad_chunk(fx: Path, scratch: Path) -> str:
+    store = scratch / "store.zarr"
+    shutil.copytree(fx / "store.zarr", store)
+    _write(store / "data" / "action" / "c" / "0" / "0", b"garbage")
+    return str(store)
+
+
+def _truncated_policy(fx: Path, scratch: Path) -> str:
+    policy = scratch / "policy"
+    shutil.copytree(fx / "run" / "policy", policy)
+    weights = policy / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:500])
+    return str(policy)
+
+
+def _claw_out_with_scenes(scratch: Path, data: bytes | None) -> str:
+    if data is not None:
+        _write(scratch / "out" / "data" / "eval_scenes.npz", data)
+    return str(scratch / "out")
+
+
+def _claw_store_seed0(scratch: Path) -> str:
+    from d2bc.envs.claw.dataset import collect_claw
+
+    collect_claw(scratch / "out" / "data" / "train.zarr", 8, seed=0, progress=False)
+    return str(scratch / "out")
+
+
+def _train(fx: Path, *extra: str) -> list[str]:
+    return ["train", str(fx / "store.zarr"), "--preset", "claw/quick", *extra]
+
+
+MAPS = find_driving_data()[0]
+
+
+def _drive(scratch: Path, *extra: str) -> list[str]:
+    return ["drive", "--data-dir", str(MAPS), "--out", str(scratch / "drive"), *extra]
+
+
+CASES = [
+    # ------------------------------------------------------------ configuration values
+    Case("set-int-text", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.epochs=abc"),
+         "train.epochs = 'abc' (str) is invalid: expected an integer"),
+    Case("set-int-float", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.epochs=2.5"),
+         "train.epochs = 2.5 (float) is invalid: expected an integer"),
+    Case("set-float-string", lambda f, s: _train(f, "--out", f"{s}/r", "--set", 'train.lr="0.001"'),
+         "train.lr = '0.001' (str) is invalid: expected a number"),
+    Case("set-int-bool", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.batch_size=true"),
+         "train.batch_size = True (bool) is invalid: expected an integer"),
+    Case("set-tuple-length",
+         lambda f, s: _train(f, "--out", f"{s}/r", "--set", "policy.encoder_channels=[8]"),
+         "policy.encoder_channels = [8] is invalid: expected 2 entries"),
+    Case("set-section-scalar", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train=3"),
+         "override.train: expected a mapping for TrainConfig"),
+    Case("set-unknown-field", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.lrate=1"),
+         "unknown field 'lrate'"),
+    Case("set-no-equals", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.lr"),
+         "expected section.field=value"),
+    Case("set-not-a-section", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "lr.x=1"),
+         "'lr' is not a configuration section"),
+    Case("epochs-zero", lambda f, s: _train(f, "--out", f"{s}/r", "--epochs", "0"),
+         "train.epochs = 0 is invalid"),
+    Case("fraction-range", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "data.fraction=1.5"),
+         "data.fraction = 1.5 is invalid"),
+    Case("device", lambda f, s: _train(f, "--out", f"{s}/r", "--device", "tpu"),
+         "train.device = 'tpu' is invalid"),
+    Case("alpha-name", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.alpha.name=x"),
+         "alpha.name = 'x' is invalid"),
+    Case("ddim-steps", lambda f, s: _train(f, "--out", f"{s}/r", "--set",
+                                           "policy.diffusion.ddim_steps=500"),
+         "diffusion.ddim_steps = 500 is invalid"),
+    Case("preset", lambda f, s: ["train", str(f / "store.zarr"), "--out", f"{s}/r", "--preset", "x"],
+         "preset 'x' is unknown"),
+    Case("policy-choice", lambda f, s: _train(f, "--out", f"{s}/r", "--policy", "gan"),
+         "argument --policy: invalid choice: 'gan'"),
+    # ------------------------------------------------------------ stores
+    Case("store-missing", lambda f, s: ["train", f"{s}/none.zarr", "--out", f"{s}/r"],
+         "none.zarr: no episode store here"),
+    Case("store-not-zarr", lambda f, s: ["train", str(_write(s / "x.zarr" / "a", b"").parent),
+                                         "--out", f"{s}/r"],
+         "not a zarr episode store"),
+    Case("store-shape", lambda f, s: _train(f, "--out", f"{s}/r"),
+         "policy.obs_shape = (3, 32, 32) does not match the store"),
+    Case("info-missing-chunk", lambda f, s: ["info", _store_without_chunk(f, s)],
+         "data/obs is missing chunk file(s) ['c/0/0/0']"),
+    Case("info-check-bad-chunk", lambda f, s: ["info", "--check", _store_with_bad_chunk(f, s)],
+         "data/action rows 0..17 cannot be decoded"),
+    Case("info-nothing", lambda f, s: ["info", f"{s}/nothing"], "no such file or folder"),
+    Case("info-other-folder", lambda f, s: ["info", str(_write(s / "d" / "notes.txt", b"").parent)],
+         "not an episode store, policy or run folder"),
+    Case("info-truncated-weights", lambda f, s: ["info", _truncated_policy(f, s)],
+         "unreadable or truncated safetensors file"),
+    Case("info-bad-json", lambda f, s: ["info", str(_write(s / "p" / "config.json", b"{x").parent)],
+         "config.json: not valid JSON"),
+    # ------------------------------------------------------------ run folders and resume
+    Case("resume-no-config", lambda f, s: ["train", "--resume", "--out", str(s)],
+         "cannot resume, the run folder has no config.json"),
+    Case("resume-bad-json",
+         lambda f, s: ["train", "--resume", "--out",
+                       _copy_run(f, s, lambda r: (r / "config.json").write_text("{oops"))],
+         "config.json: not valid JSON"),
+    Case("resume-missing-key",
+         lambda f, s: ["train", "--resume", "--out",
+                       _copy_run(f, s, _edit_config(lambda c: c["run"]["train"].pop("lr")))],
+         "missing field(s) ['lr'] of TrainConfig"),
+    Case("resume-unknown-key",
+         lambda f, s: ["train", "--resume", "--out",
+                       _copy_run(f, s, _edit_config(lambda c: c["run"]["train"].update(x=1)))],
+         "unknown field(s) ['x'] for TrainConfig"),
+    Case("resume-wrong-type",
+         lambda f, s: ["train", "--resume", "--out",
+                       _copy_run(f, s, _edit_config(lambda c: c["run"]["train"].update(lr="1")))],
+         "train.lr = '1' (str) is invalid: expected a number"),
+    Case("resume-architecture",
+         lambda f, s: ["train", "--resume", "--out", _copy_run(f, s), "--set",
+                       "policy.embed_dim=64"],
+         "--resume cannot change policy.embed_dim"),
+    Case("resume-lr", lambda f, s: ["train", "--resume", "--out", _copy_run(f, s), "--set",
+                                    "train.lr=0.5"],
+         "--resume cannot change train.lr"),
+    Case("resume-with-store", lambda f, s: ["train", str(f / "store.zarr"), "--resume", "--out",
+                                            _copy_run(f, s)],
+         "do not pass"),
+    Case("resume-torn-metrics-middle",
+         lambda f, s: ["train", "--resume", "--epochs", "3", "--out", _copy_run(
+             f, s, lambda r: (r / "metrics.jsonl").write_text('{"epoch": 1\n{"epoch": 2}\n'))],
+         "metrics.jsonl: line 1 is not a JSON object"),
+    Case("resume-no-state",
+         lambda f, s: ["train", "--resume", "--out",
+                       _copy_run(f, s, lambda r: (r / "trainer_state.pt").unlink())],
+         "nothing to resume from"),
+    Case("run-folder-taken", lambda f, s: ["train", str(f / "store.zarr"), "--out", _copy_run(
+        f, s, _edit_config(lambda c: c["run"]["train"].update(epochs=9))), "--preset",
+        "claw/quick", "--set", "policy.obs_shape=[2,16,16]", "--set", "data.frame_stack=2",
+        "--set", "data.grayscale=true"],
+         "already holds a training run"),
+    # ------------------------------------------------------------ evaluation
+    Case("evaluate-missing-run", lambda f, s: ["evaluate", "carla-free", f"{s}/none", "--out",
+                                               f"{s}/e"],
+         "no such run folder"),
+    Case("evaluate-empty-run", lambda f, s: ["evaluate", "carla-route", str(s), "--out", f"{s}/e"],
+         "config.json: missing (expected a training run's configuration"),
+    Case("evaluate-checkpoint", lambda f, s: ["evaluate", "carla-free",
+                                              str(f / "run" / "checkpoints" / "epoch_0001"),
+                                              "--out", f"{s}/e"],
+         "is a saved policy, not a training run"),
+    Case("evaluate-foreign-policy", lambda f, s: ["evaluate", "carla-route", str(f / "run"),
+                                                  "--out", f"{s}/e"],
+         "a policy trained on 'test-v0'; evaluate carla-route evaluates policies of"),
+    Case("evaluate-claw-no-scenes", lambda f, s: ["evaluate", "claw", str(f / "run"), "--out",
+                                                  _claw_out_with_scenes(s, None)],
+         "eval_scenes.npz: missing"),
+    Case("evaluate-claw-garbage-scenes", lambda f, s: ["evaluate", "claw", str(f / "run"),
+                                                       "--out", _claw_out_with_scenes(s, b"zz")],
+         "eval_scenes.npz: not an evaluation-scene file"),
+    Case("evaluate-claw-foreign-policy",
+         lambda f, s: ["evaluate", "claw", str(f / "run"), "--out", _claw_out_with_scenes(
+             s, (np.savez(s / "sc.npz", images=np.zeros((1, 4, 4, 3)), masks=np.zeros((1, 4, 4)),
+                          labels=np.zeros((1, 4, 4)), shapes=np.array(["a"])),
+                 (s / "sc.npz").read_bytes())[1])],
+         "evaluate claw evaluates policies of 'd2bc/Claw-v1'"),
+    Case("collect-other-seed", lambda f, s: ["collect", "claw", "--out", _claw_store_seed0(s),
+                                             "--seed", "5"],
+         "was collected with seed=0, not seed=5"),
+    Case("reproduce-preset", lambda f, s: ["reproduce", "claw", "--preset", "huge", "--out", str(s)],
+         "claw preset 'huge' is unknown"),
+    Case("experiment", lambda f, s: ["collect", "moon", "--out", str(s)],
+         "experiment 'moon' is unknown"),
+    # ------------------------------------------------------------ drive
+    Case("drive-zero-steps", lambda f, s: _drive(s, "--max-steps", "0"),
+         "--max-steps 0 is invalid", needs_maps=True),
+    Case("drive-negative-steps", lambda f, s: _drive(s, "--max-steps", "-5"),
+         "--max-steps -5 is invalid", needs_maps=True),
+    Case("drive-out-file", lambda f, s: ["drive", "--out", str(_write(s / "taken.txt", b"x"))],
+         "is a file; expected a folder"),
+    Case("drive-route-text", lambda f, s: _drive(s, "--route", "leaderboard:abc"),
+         "--route 'leaderboard:abc' is invalid", needs_maps=True),
+    Case("drive-route-index", lambda f, s: _drive(s, "--route", "leaderboard:99"),
+         "Town01 has 10 Leaderboard routes", needs_maps=True),
+    Case("drive-policy-missing", lambda f, s: _drive(s, "--policy", f"{s}/none"),
+         "no saved policy here", needs_maps=True),
+    Case("drive-policy-foreign", lambda f, s: _drive(s, "--policy", str(f / "run" / "policy")),
+         "trained on 'test-v0', not on the driving BEV", needs_maps=True),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_bad_input_gets_one_clear_line_and_exit_2(case: Case, fixtures: Path, tmp_path: Path):
+    if case.needs_maps and MAPS is None:
+        pytest.skip(find_driving_data()[1])
+    argv = case.argv(fixtures, tmp_path)
+    before = sorted(str(p) for p in fixtures.rglob("*"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "d2bc.cli", *argv], capture_output=True, text=True, env=env,
+        timeout=300,
+    )  # fmt: skip
+    err = result.stderr.strip().splitlines()
+    assert "Traceback" not in result.stderr, result.stderr
+    assert result.returncode == 2, (result.returncode, result.stdout[-500:], result.stderr)
+    assert err and case.message in err[-1], err  # the last line is the one message
+    assert sorted(str(p) for p in fixtures.rglob("*")) == before  # nothing written or lost
+
+
+def test_the_table_is_long_enough():
+    assert len(CASES) >= 40
