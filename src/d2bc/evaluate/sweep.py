@@ -8,6 +8,7 @@ a kill is dropped and redone).
 
 from __future__ import annotations
 
+import os
 from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ import numpy as np
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout
-from d2bc.files import append_jsonl, read_jsonl, rewrite_jsonl, sha256_json
+from d2bc.files import append_jsonl, read_jsonl, remove_leftovers, rewrite_jsonl, sha256_json
 from d2bc.policies.io import weights_digest
 from d2bc.progress import tqdm
 from d2bc.train.trainer import list_checkpoints
@@ -94,7 +95,7 @@ class RolloutLog:
         trajectories = self.out / "trajectories" / ckpt.run
         trajectories.mkdir(parents=True, exist_ok=True)
         name = f"{stage}-{town}-epoch_{ckpt.epoch:04d}.npz"
-        tmp = trajectories / f".{name}"
+        tmp = trajectories / f".{name}.tmp{os.getpid()}"
         with open(tmp, "wb") as f:
             np.savez_compressed(f, *[r.trajectory for r in rollouts])
         tmp.replace(trajectories / name)
@@ -164,6 +165,8 @@ def sweep(
 ) -> None:
     """Evaluate every (checkpoint, town) the log does not hold yet, recording each as it ends.
     A recorded result from other weights or settings is refused before any work starts."""
+    for folder in (log.out, *(log.out / "trajectories").glob("*")):
+        remove_leftovers(folder)  # what a killed sweep left half-written
     done = log.done()
     todo = []
     for ckpt in checkpoints:

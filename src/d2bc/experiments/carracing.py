@@ -21,14 +21,20 @@ import numpy as np
 import torch
 
 from d2bc.config import RunConfig, preset
-from d2bc.envs.carracing.env import MAX_STEPS, SUCCESS_SCORE, make_carracing, make_policy_env
+from d2bc.envs.carracing.env import (
+    ENV_ID,
+    MAX_STEPS,
+    SUCCESS_SCORE,
+    make_carracing,
+    make_policy_env,
+)
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.errors import D2BCError
 from d2bc.experiments.common import METHOD_NAMES, choose_preset, train_methods
 from d2bc.files import atomic_write_bytes, atomic_write_json
 from d2bc.policies import Policy, load_policy
-from d2bc.policies.io import read_policy_config
+from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.progress import tqdm
 from d2bc.report import carracing as figures
 from d2bc.report.tables import markdown_table, read_csv, write_csv
@@ -164,6 +170,7 @@ def evaluate_stage(
         policy_dir = run / "policy"
         if not (policy_dir / "model.safetensors").is_file():
             raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
+        check_policy_fits(policy_dir, (ENV_ID,), "evaluate carracing")
         config = read_policy_config(policy_dir)
         policy = load_policy(policy_dir, device)
         frame_stack = int(config["observation"]["frame_stack"])

@@ -31,14 +31,12 @@ from d2bc.data.store import EpisodeStore
 from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import ENV_ID, collect_claw, eval_scenes, load_scenes, save_scenes
 from d2bc.errors import D2BCError
-from d2bc.experiments.common import choose_preset
+from d2bc.experiments.common import choose_preset, train_or_reuse
 from d2bc.files import atomic_write_bytes, atomic_write_json
 from d2bc.policies import AlphaSchedule, Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.report.claw import plot_samples
 from d2bc.report.tables import markdown_table, read_csv, write_csv
-from d2bc.train import train
-from d2bc.train.trainer import STATE_FILE
 
 
 @dataclass(frozen=True)
@@ -144,16 +142,9 @@ def train_stage(out: Path, exp: ClawPreset, store: Path, seed: int, progress: bo
         for method in METHODS:
             run_dir = out / "runs" / f"{method.slug}-{round(fraction * 100)}"
             runs.append(run_dir)
-            if (run_dir / "policy" / "model.safetensors").is_file():
-                continue
             config = run_config(exp, method, fraction, store, seed)
-            start = time.perf_counter()
-            print(
-                f"[claw] training {method.name} on {fraction:.0%} of the data -> {run_dir}",
-                flush=True,
-            )
-            train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)
-            print(f"[claw]   done in {time.perf_counter() - start:.0f} s", flush=True)
+            label = f"{method.name} on {fraction:.0%} of the data"
+            train_or_reuse("claw", run_dir, config, label, progress)
     return runs
 
 

@@ -56,20 +56,24 @@ def train_methods(
             config.policy.kind = kind
             config.data.store = str(store)
             config.train.seed = seed + k
-            config.validate()
-            if (run_dir / "policy" / "model.safetensors").is_file():
-                differences = config_differences(RunConfig.of_run(run_dir), config)
-                if differences:
-                    raise D2BCError(
-                        f"{run_dir}: a finished run with another configuration ("
-                        + "; ".join(
-                            f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differences.items()
-                        )
-                        + "): use a new --out, or delete the run to retrain it"
-                    )
-                continue
-            print(f"[{name}] training {METHOD_NAMES[kind]} #{k} -> {run_dir}", flush=True)
-            start = time.perf_counter()
-            train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)
-            print(f"[{name}]   done in {time.perf_counter() - start:.0f} s", flush=True)
+            train_or_reuse(name, run_dir, config.validate(), f"{METHOD_NAMES[kind]} #{k}", progress)
     return runs
+
+
+def train_or_reuse(name: str, run_dir: Path, config: RunConfig, label: str, progress: bool) -> None:
+    """Keep a finished run whose recorded configuration is exactly `config`, resume an
+    interrupted one (the trainer refuses a changed configuration), else train it; a finished
+    run with another configuration is an error, never silently reused."""
+    if (run_dir / "policy" / "model.safetensors").is_file():
+        differences = config_differences(RunConfig.of_run(run_dir), config)
+        if differences:
+            raise D2BCError(
+                f"{run_dir}: a finished run with another configuration ("
+                + "; ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in differences.items())
+                + "): use a new --out, or delete the run to retrain it"
+            )
+        return
+    print(f"[{name}] training {label} -> {run_dir}", flush=True)
+    start = time.perf_counter()
+    train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)
+    print(f"[{name}]   done in {time.perf_counter() - start:.0f} s", flush=True)
