@@ -150,7 +150,7 @@ CASES = [
     Case("preset", lambda f, s: ["train", str(f / "store.zarr"), "--out", f"{s}/r", "--preset", "x"],
          "preset 'x' is unknown"),
     Case("policy-choice", lambda f, s: _train(f, "--out", f"{s}/r", "--policy", "gan"),
-         "argument --policy: invalid choice: 'gan'"),
+         "policy.kind = 'gan' is invalid: expected one of ('mse_bc', 'diffusion_bc'"),
     # ------------------------------------------------------------ stores
     Case("store-missing", lambda f, s: ["train", f"{s}/none.zarr", "--out", f"{s}/r"],
          "none.zarr: no episode store here"),

@@ -25,7 +25,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("store", nargs="?", help="episode store (zarr folder); omit with --resume")
     p.add_argument("--out", required=True, help="run folder (created; must be new unless --resume)")
-    p.add_argument("--policy", choices=["mse_bc", "diffusion_bc", "diffusion_2bc"])
+    p.add_argument(
+        "--policy", help="policy kind: mse_bc, diffusion_bc, diffusion_2bc or one you registered"
+    )
     p.add_argument("--preset", default="carla-route/paper", help="configuration preset")
     p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
     p.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")
@@ -102,6 +104,7 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
     from d2bc.data.store import EpisodeStore
     from d2bc.files import read_json, read_jsonl
     from d2bc.policies.io import check_weights_header, load_policy, read_policy_config
+    from d2bc.policies.registry import policy_class
 
     if not path.exists():
         raise D2BCError(f"{path}: no such file or folder")
@@ -153,7 +156,9 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
             "policy": policy["kind"],
             "observation": policy.get("observation"),
             "action": policy.get("action"),
-            "diffusion": policy["policy"].get("diffusion") if policy["kind"] != "mse_bc" else None,
+            "diffusion": None
+            if policy_class(policy["kind"]).deterministic
+            else policy["policy"].get("diffusion"),
             "weights_mb": round(weights.stat().st_size / 2**20, 2) if weights.is_file() else None,
             "metadata": policy.get("metadata"),
         }

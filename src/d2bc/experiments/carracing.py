@@ -31,10 +31,11 @@ from d2bc.envs.carracing.env import (
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.errors import D2BCError
-from d2bc.experiments.common import METHOD_NAMES, choose_preset, train_methods
+from d2bc.experiments.common import choose_preset, train_methods
 from d2bc.files import atomic_write_bytes, atomic_write_json
 from d2bc.policies import Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_policy_config
+from d2bc.policies.registry import method_name, method_order
 from d2bc.progress import tqdm
 from d2bc.report import carracing as figures
 from d2bc.report.tables import markdown_table, read_csv, write_csv
@@ -177,7 +178,7 @@ def evaluate_stage(
         rewards = rollout_policy(
             policy, seeds, frame_stack, seed, progress, f"evaluate {run.name}", exp.max_steps
         )
-        label = {"method": METHOD_NAMES[config["policy"]["kind"]], "run": run.name}
+        label = {"method": method_name(config["policy"]["kind"]), "run": run.name}
         _save_rewards(file, seeds, rewards, label)
     rows = []
     for file in sorted((out / "episodes").glob("*.npz")):
@@ -196,7 +197,7 @@ def report_stage(out: Path) -> Path:
     if not results.is_file():
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate carracing` first")
     rows = read_csv(results)
-    order = ["expert", "MSE-BC", "Diffusion-BC", "Diffusion-2BC"]
+    order = ["expert", *method_order()]
     methods = [m for m in order if any(r["method"] == m for r in rows)]
     table = []
     for method in methods:

@@ -35,6 +35,7 @@ from d2bc.experiments.common import choose_preset, train_or_reuse
 from d2bc.files import atomic_write_bytes, atomic_write_json
 from d2bc.policies import AlphaSchedule, Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_policy_config
+from d2bc.policies.registry import method_slug, policy_class, policy_kinds
 from d2bc.report.claw import plot_samples
 from d2bc.report.tables import markdown_table, read_csv, write_csv
 
@@ -47,22 +48,28 @@ class Method:
     alpha: AlphaSchedule | None = None
 
 
-METHODS = (
-    Method("MSE-BC", "mse-bc", "mse_bc"),
-    Method("Diffusion-BC", "diffusion-bc", "diffusion_bc"),
-    Method(
-        "Diffusion-2BC (exponential)",
-        "diffusion-2bc-exp",
-        "diffusion_2bc",
-        AlphaSchedule("exponential"),
-    ),
-    Method(
-        "Diffusion-2BC (fixed 0.3)",
-        "diffusion-2bc-fixed",
-        "diffusion_2bc",
-        AlphaSchedule("fixed", 0.3),
-    ),
-)
+# Table 4's two alpha schedules, for every policy trained with one (Diffusion-2BC).
+ALPHAS = (("exp", AlphaSchedule("exponential")), ("fixed", AlphaSchedule("fixed", 0.3)))
+
+
+def methods() -> tuple[Method, ...]:
+    """Table 4's rows: every registered policy, once per alpha schedule if it takes one."""
+    rows = []
+    for kind in policy_kinds():
+        cls, slug = policy_class(kind), method_slug(kind)
+        if not cls.uses_alpha:
+            rows.append(Method(cls.name, slug, kind))
+            continue
+        for suffix, alpha in ALPHAS:
+            rows.append(
+                Method(f"{cls.name} ({alpha_label(alpha)})", f"{slug}-{suffix}", kind, alpha)
+            )
+    return tuple(rows)
+
+
+def alpha_label(alpha: AlphaSchedule) -> str:
+    return "fixed " + format(alpha.value, "g") if alpha.name == "fixed" else alpha.name
+
 
 # Paper Table 4: mean distance, full data / 90% data.
 PAPER = {
@@ -94,11 +101,8 @@ PRESETS = {
 
 def method_of(config: RunConfig) -> str:
     """The table name of the method a run configuration trains."""
-    kind = config.policy.kind
-    if kind == "diffusion_2bc":
-        a = config.train.alpha
-        return f"Diffusion-2BC ({'fixed ' + format(a.value, 'g') if a.name == 'fixed' else a.name})"
-    return {"mse_bc": "MSE-BC", "diffusion_bc": "Diffusion-BC"}[kind]
+    cls = policy_class(config.policy.kind)
+    return f"{cls.name} ({alpha_label(config.train.alpha)})" if cls.uses_alpha else cls.name
 
 
 def run_config(
@@ -139,7 +143,7 @@ def train_stage(out: Path, exp: ClawPreset, store: Path, seed: int, progress: bo
     """Train every method on every fraction; finished runs are kept, interrupted ones resumed."""
     runs = []
     for fraction in exp.fractions:
-        for method in METHODS:
+        for method in methods():
             run_dir = out / "runs" / f"{method.slug}-{round(fraction * 100)}"
             runs.append(run_dir)
             config = run_config(exp, method, fraction, store, seed)

@@ -9,17 +9,9 @@ from typing import TypeVar
 
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
+from d2bc.policies.registry import method_name, method_slug, policy_kinds
 from d2bc.train import train
 from d2bc.train.trainer import STATE_FILE, config_differences
-
-# Run-folder slug -> policy kind, and the kind's name in the paper's tables.
-METHODS = {"mse-bc": "mse_bc", "diffusion-bc": "diffusion_bc", "diffusion-2bc": "diffusion_2bc"}
-METHOD_NAMES = {
-    "mse_bc": "MSE-BC",
-    "diffusion_bc": "Diffusion-BC",
-    "diffusion_2bc": "Diffusion-2BC",
-}
-
 
 P = TypeVar("P")
 
@@ -33,7 +25,7 @@ def choose_preset(experiment: str, presets: Mapping[str, P], name: str) -> P:
 
 
 def method_of(config: RunConfig) -> str:
-    return METHOD_NAMES[config.policy.kind]
+    return method_name(config.policy.kind)
 
 
 def train_methods(
@@ -49,14 +41,14 @@ def train_methods(
     finished runs are kept and interrupted ones resumed."""
     runs = []
     for k in range(trainings):
-        for slug, kind in METHODS.items():
-            run_dir = out / "runs" / f"{slug}-{k}"
+        for kind in policy_kinds():
+            run_dir = out / "runs" / f"{method_slug(kind)}-{k}"
             runs.append(run_dir)
             config = make_config()
             config.policy.kind = kind
             config.data.store = str(store)
             config.train.seed = seed + k
-            train_or_reuse(name, run_dir, config.validate(), f"{METHOD_NAMES[kind]} #{k}", progress)
+            train_or_reuse(name, run_dir, config.validate(), f"{method_name(kind)} #{k}", progress)
     return runs
 
 

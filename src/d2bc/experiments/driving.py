@@ -44,10 +44,11 @@ from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
-from d2bc.experiments.common import METHOD_NAMES, choose_preset, method_of, train_methods
+from d2bc.experiments.common import choose_preset, method_of, train_methods
 from d2bc.files import atomic_write_json, sha256_json
 from d2bc.policies import Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_policy_config
+from d2bc.policies.registry import method_name, policy_class
 from d2bc.report import driving as report_driving
 from d2bc.report.tables import write_csv
 from d2bc.train.hardware import describe
@@ -223,7 +224,7 @@ class DrivingExperiment:
                 sampled = _Evaluator(
                     self, exp, seed, data_dir, progress, termination=main, sampler=fields
                 )
-                diffusion = [c for c in best if c.method != "MSE-BC"]
+                diffusion = [c for c in best if not _deterministic(c)]
                 sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress)
         write_csv(out / "rollouts.csv", log.rows)
         self.compute_stage(out, runs, exp)
@@ -238,7 +239,7 @@ class DrivingExperiment:
             lines = (run / "metrics.jsonl").read_text().splitlines()
             seconds = [json.loads(x)["epoch_seconds"] for x in lines if x.strip()]
             policy_dir = run / "policy"
-            method = METHOD_NAMES[read_policy_config(policy_dir)["policy"]["kind"]]
+            method = method_name(read_policy_config(policy_dir)["policy"]["kind"])
             entry = table.setdefault(method, {"epoch_seconds": [], "policy": str(policy_dir)})
             entry["epoch_seconds"] += seconds
         for entry in table.values():
@@ -307,6 +308,11 @@ class DrivingExperiment:
               f"{out / 'checkpoints.csv'}")  # fmt: skip
         print(f"[{self.name}] report: {page}; figures: {out / 'figures'}")
         return 0
+
+
+def _deterministic(ckpt: Checkpoint) -> bool:
+    """A policy without sampling noise: no sampler to compare."""
+    return policy_class(read_policy_config(ckpt.path)["kind"]).deterministic
 
 
 class _Evaluator:
@@ -389,7 +395,7 @@ class _Evaluator:
             "testbed": self.exp.testbed,
             "termination": self.termination,
             "sampler": ""
-            if policy.kind == "mse_bc"
+            if policy.deterministic
             else (f"ddim-{d.ddim_steps}" if d.sampler == "ddim" else f"ddpm+x{d.extra_steps}"),
             "horizon": self.exp.horizon,
             "wall_s": round(time.perf_counter() - start, 2),

@@ -1,7 +1,7 @@
 """What every policy offers: `loss(batch, alpha)` for training, `act(obs, num_samples)` for control.
 
 Training and evaluation talk to policies only through these two methods, so a new policy is one
-new module. Networks work on actions normalised to [-1, 1]; `act` returns environment units,
+new module and its `@register_policy` (see `d2bc.policies.registry`). Networks work on actions normalised to [-1, 1]; `act` returns environment units,
 clipped to the environment's bounds.
 """
 
@@ -23,10 +23,19 @@ LossTerms = dict[str, torch.Tensor]
 class Policy(nn.Module):
     """Shared visual encoder, action normaliser and observation handling."""
 
-    kind: str = ""
+    kind: str = ""  # the configuration's policy.kind
+    name: str = ""  # the method's name in tables and figures
     # The same observation always gives the same action (no sampling noise): rollouts may then
-    # evaluate each distinct observation once.
+    # evaluate each distinct observation once, and no sampler applies.
     deterministic: bool = False
+    uses_alpha: bool = False  # trained with Diffusion-2BC's loss weight schedule train.alpha
+
+    @classmethod
+    def build(
+        cls, config: PolicyConfig, normalizer: ActionNormalizer | None, for_inference: bool
+    ) -> Policy:
+        """A fresh policy; `for_inference` may drop parts used only in training."""
+        return cls(config, normalizer)
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
         super().__init__()

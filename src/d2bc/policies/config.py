@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from d2bc.errors import D2BCError
+from d2bc.policies.registry import policy_kinds
 
-POLICY_KINDS = ("mse_bc", "diffusion_bc", "diffusion_2bc")
 SAMPLERS = ("ddpm", "ddim")
 
 
@@ -96,7 +96,8 @@ class PolicyConfig:
         return self.encoder_channels[1] * side_h * side_w
 
     def validate(self) -> None:
-        _check(self.kind in POLICY_KINDS, "policy.kind", self.kind, f"one of {POLICY_KINDS}")
+        kinds = policy_kinds()
+        _check(self.kind in kinds, "policy.kind", self.kind, f"one of {kinds}")
         _check(
             len(self.obs_shape) == 3 and all(int(s) > 0 for s in self.obs_shape),
             "policy.obs_shape",

@@ -10,11 +10,13 @@ from d2bc.policies.denoiser import TransformerDenoiser
 from d2bc.policies.encoder import mlp
 from d2bc.policies.mse_bc import regression_loss
 from d2bc.policies.normalizer import ActionNormalizer
+from d2bc.policies.registry import register_policy
 from d2bc.policies.schedule import NoiseSchedule
 
 
+@register_policy
 class DiffusionBCPolicy(Policy):
-    kind = "diffusion_bc"
+    kind, name = "diffusion_bc", "Diffusion-BC"
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
         super().__init__(config, normalizer)
@@ -93,6 +95,7 @@ class DiffusionBCPolicy(Policy):
         return sample.view(features.shape[0], num_samples, -1)
 
 
+@register_policy
 class Diffusion2BCPolicy(DiffusionBCPolicy):
     """Diffusion-BC plus an auxiliary regression head trained with weight alpha.
 
@@ -100,7 +103,14 @@ class Diffusion2BCPolicy(DiffusionBCPolicy):
     only: it is never executed by `act` and is left out of the saved inference artefact.
     """
 
-    kind = "diffusion_2bc"
+    kind, name = "diffusion_2bc", "Diffusion-2BC"
+    uses_alpha = True
+
+    @classmethod
+    def build(
+        cls, config: PolicyConfig, normalizer: ActionNormalizer | None, for_inference: bool
+    ) -> Diffusion2BCPolicy:
+        return cls(config, normalizer, with_aux_head=not for_inference)
 
     def __init__(
         self,

@@ -8,6 +8,7 @@ from d2bc.policies.base import LossTerms, Policy
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.encoder import mlp
 from d2bc.policies.normalizer import ActionNormalizer
+from d2bc.policies.registry import register_policy
 
 
 def regression_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -15,8 +16,9 @@ def regression_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Ten
     return (prediction - target).square().sum(dim=-1).mean()
 
 
+@register_policy
 class MSEBCPolicy(Policy):
-    kind = "mse_bc"
+    kind, name = "mse_bc", "MSE-BC"
     deterministic = True
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:

@@ -20,11 +20,12 @@ from d2bc.errors import D2BCError
 from d2bc.evaluate.diversity import diversity
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
 from d2bc.files import atomic_write_bytes
+from d2bc.policies.registry import method_order
 from d2bc.report.figures import save_figure
 from d2bc.report.tables import markdown_table, write_csv
 
-METHOD_ORDER = ("MSE-BC", "Diffusion-BC", "Diffusion-2BC")
-COLOURS = {"MSE-BC": "tab:blue", "Diffusion-BC": "tab:orange", "Diffusion-2BC": "tab:green"}
+METHOD_ORDER = method_order()
+COLOURS = {m: f"C{i}" for i, m in enumerate(METHOD_ORDER)}  # tab:blue, tab:orange, tab:green, ...
 # Paper Table 5: epoch, distance mean, std (m), completion mean, std.
 PAPER_ROUTE = {
     "MSE-BC": (200, 1430.05, 580.55, 0.83, 0.26),

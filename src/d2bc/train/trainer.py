@@ -41,6 +41,7 @@ from d2bc.files import (
 )
 from d2bc.policies import ActionNormalizer, Policy, build_policy, save_policy
 from d2bc.policies.base import evaluation_mode
+from d2bc.policies.registry import policy_class
 from d2bc.progress import tqdm
 from d2bc.train import hardware
 
@@ -106,6 +107,7 @@ class Trainer:
         self.evaluate = evaluate
         self.progress = progress
         self.resume = resume
+        self.policy_class = policy_class(self.config.policy.kind)
         # Decided before any data is loaded: what this run may do with its folder.
         self._changes = self._resume_changes() if resume else self._check_new_folder()
         cfg = self.config
@@ -226,7 +228,7 @@ class Trainer:
         cfg = self.config.train
         if "train.epochs" in changes and (
             cfg.lr_schedule != "fixed"
-            or (self.config.policy.kind == "diffusion_2bc" and cfg.alpha.name != "fixed")
+            or (self.policy_class.uses_alpha and cfg.alpha.name != "fixed")
         ):
             refused.append("train.epochs (the lr or alpha schedule is planned over the epochs)")
         if refused:
@@ -333,9 +335,10 @@ class Trainer:
         }
 
     def _alpha(self, epoch: int) -> float:
-        """Diffusion-2BC's loss weight for 1-based `epoch` (alpha_e with e = epoch - 1)."""
+        """The loss weight of an alpha-using policy (Diffusion-2BC) for 1-based `epoch`
+        (alpha_e with e = epoch - 1); 0 for the others."""
         cfg = self.config.train
-        return cfg.alpha(epoch - 1, cfg.epochs) if self.policy.kind == "diffusion_2bc" else 0.0
+        return cfg.alpha(epoch - 1, cfg.epochs) if self.policy.uses_alpha else 0.0
 
     def _train_epoch(self, epoch: int) -> dict[str, Any]:
         cfg = self.config.train
@@ -354,7 +357,7 @@ class Trainer:
             unit="sample",
             unit_scale=True,
         )
-        shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.kind == "diffusion_2bc" else {}
+        shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.uses_alpha else {}
         for step, batch in enumerate(self.train_set.batches(cfg.batch_size, order)):
             with self._autocast():
                 terms = self.loss_fn(batch, alpha)

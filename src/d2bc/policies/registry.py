@@ -1,0 +1,53 @@
+"""The one list of policies. A policy class declares what the rest of d2bc needs to know (kind,
+display name, whether it samples, whether it takes Diffusion-2BC's alpha) and registers itself;
+policy kinds, method names and order in tables, run-folder names and the trainer's alpha
+handling all come from here.
+
+    @register_policy
+    class MyPolicy(Policy):
+        kind, name = "my_policy", "My-Policy"
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from d2bc.errors import D2BCError
+
+_REGISTRY: dict[str, Any] = {}  # kind -> policy class, in registration order
+
+
+def register_policy(cls: Any) -> Any:
+    """Class decorator: make `cls` (a `Policy` subclass) trainable, loadable and reportable."""
+    for attribute in ("kind", "name"):
+        if not getattr(cls, attribute, ""):
+            raise D2BCError(f"{cls.__name__}: a registered policy must set `{attribute}`")
+    if cls.kind in _REGISTRY and _REGISTRY[cls.kind] is not cls:
+        raise D2BCError(f"policy kind {cls.kind!r} is registered twice")
+    _REGISTRY[cls.kind] = cls
+    return cls
+
+
+def policy_kinds() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def policy_class(kind: str) -> Any:
+    if kind not in _REGISTRY:
+        raise D2BCError(f"policy.kind = {kind!r} is invalid: expected one of {policy_kinds()}")
+    return _REGISTRY[kind]
+
+
+def method_name(kind: str) -> str:
+    """The name tables and figures use for `kind` (e.g. "Diffusion-2BC")."""
+    return policy_class(kind).name
+
+
+def method_slug(kind: str) -> str:
+    """The run-folder name of `kind` (e.g. "diffusion-2bc")."""
+    return kind.replace("_", "-")
+
+
+def method_order() -> tuple[str, ...]:
+    """Method names in registration order: the order of every table's rows."""
+    return tuple(cls.name for cls in _REGISTRY.values())
