@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import torch
 
-from d2bc.train.hardware import describe
+from d2bc.hardware import describe
 
 
 def sync(device: torch.device) -> None:

@@ -27,7 +27,6 @@ def main() -> None:
     parser.add_argument("--src", help="the src/ folder whose d2bc answers (default: this one)")
     args = parser.parse_args()
     import test_hostile_inputs as table
-
     from conftest import make_store
     from d2bc.train import train
 

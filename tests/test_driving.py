@@ -278,13 +278,13 @@ def test_drive_with_a_saved_policy_builds_its_stacked_input(tmp_path):
 
     from d2bc.cli import main
     from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy, save_policy
+    from d2bc.policies.observation import ObservationSpec
 
     torch.manual_seed(0)
     config = PolicyConfig(kind="diffusion_bc", obs_shape=(4, 48, 48), encoder_channels=(8, 16), encoder_pool=2,
                           num_heads=2, diffusion=DiffusionConfig(num_steps=4))  # fmt: skip
-    save_policy(
-        build_policy(config), tmp_path / "policy", observation={"frame_stack": 4, "grayscale": True}
-    )
+    spec = ObservationSpec(4, True, "current", "d2bc/BEVDriving-Town01-Route-v0", (4, 48, 48))
+    save_policy(build_policy(config), tmp_path / "policy", observation=spec)
     code = main(["drive", "--policy", str(tmp_path / "policy"), "--town", "Town01", "--max-steps", "12",
                  "--data-dir", DATA, "--out", str(tmp_path / "out"), "--no-progress"])  # fmt: skip
     assert code == 0

@@ -320,6 +320,7 @@ def test_deterministic_rollouts_do_not_depend_on_the_batch(town01):
     from d2bc.envs.driving.bev import BEVConfig
     from d2bc.experiments.driving import route_free_start
     from d2bc.policies import PolicyConfig, build_policy
+    from d2bc.policies.observation import ObservationSpec
 
     torch.manual_seed(0)
     config = PolicyConfig(kind="mse_bc", obs_shape=(4, 32, 32), encoder_channels=(8, 16),
@@ -328,8 +329,9 @@ def test_deterministic_rollouts_do_not_depend_on_the_batch(town01):
     env_config = DrivingConfig(data_dir=DATA, horizon=80, bev=BEVConfig().scaled(32))
     env_config = env_config.for_route_free()
     start = {"start": route_free_start("Town01", DATA)}
-    many, _ = rollout(policy, env_config, [start] * 5, 4, True, seed=0)
-    one, _ = rollout(policy, env_config, [start], 4, True, seed=0)
+    spec = ObservationSpec(4, True, "current", None, (4, 32, 32))
+    many, _ = rollout(policy, env_config, [start] * 5, spec, seed=0)
+    one, _ = rollout(policy, env_config, [start], spec, seed=0)
     for r in many:
         np.testing.assert_array_equal(r.trajectory, one[0].trajectory)
         assert (r.ending, r.steps, r.distance, r.steer_jitter) == (
@@ -341,8 +343,8 @@ def test_deterministic_rollouts_do_not_depend_on_the_batch(town01):
     # A stochastic policy padded to the same batch shape: the vehicle in row 0 draws the same
     # noise and computes the same numbers whether the other rows are vehicles or padding.
     stochastic = build_policy(replace(config, kind="diffusion_bc", num_heads=2)).eval()
-    crowd, _ = rollout(stochastic, env_config, [start] * 3, 4, True, seed=0)
-    alone, _ = rollout(stochastic, env_config, [start], 4, True, seed=0, batch_size=3)
+    crowd, _ = rollout(stochastic, env_config, [start] * 3, spec, seed=0)
+    alone, _ = rollout(stochastic, env_config, [start], spec, seed=0, batch_size=3)
     np.testing.assert_array_equal(crowd[0].trajectory, alone[0].trajectory)
 
 

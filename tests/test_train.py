@@ -13,8 +13,8 @@ from d2bc.cli import main
 from d2bc.config import DataConfig, RunConfig, TrainConfig
 from d2bc.errors import D2BCError
 from d2bc.policies import AlphaSchedule, load_policy
+from d2bc.runs import RunDir
 from d2bc.train import Trainer, train
-from d2bc.train.trainer import list_checkpoints
 
 
 def tiny_run(store_path, kind="diffusion_2bc", epochs=4, **train_kw) -> RunConfig:
@@ -86,7 +86,7 @@ def test_checkpoints_metrics_and_manifest(tmp_path, store_path):
     run = tmp_path / "run"
     trainer = Trainer(tiny_run(store_path, epochs=4, eval_every=2), run, hook, progress=False)
     trainer.fit()
-    assert [e for e, _ in list_checkpoints(run)] == [2, 4]
+    assert [e for e, _ in RunDir(run).checkpoints()] == [2, 4]
     assert calls == [(2, "epoch_0002", True), (4, "epoch_0004", True)]
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[0]["alpha"] == pytest.approx(1.0)
@@ -96,7 +96,7 @@ def test_checkpoints_metrics_and_manifest(tmp_path, store_path):
     manifest = json.loads((run / "config.json").read_text())
     assert manifest["data"]["train_steps"] == 22
     assert manifest["run"]["policy"]["action_names"] == ["a0"]
-    policy = load_policy(list_checkpoints(run)[0][1])
+    policy = load_policy(RunDir(run).checkpoints()[0][1])
     assert policy.act(torch.zeros(1, 2, 16, 16, dtype=torch.uint8)).shape == (1, 1, 1)
 
 

@@ -118,12 +118,12 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
     if config_file.is_file():
         payload = read_json(config_file, "d2bc run or policy configuration")
         if isinstance(payload, dict) and "run" in payload:
-            from d2bc.config import RunConfig
-            from d2bc.train.trainer import STATE_FILE, list_checkpoints
+            from d2bc.runs import RunDir
 
-            config = RunConfig.of_run(path)
-            rows, torn = read_jsonl(path / "metrics.jsonl")
-            checkpoints = list_checkpoints(path)
+            run = RunDir(path)
+            config = run.config()
+            rows, torn = read_jsonl(run.metrics_file)
+            checkpoints = run.checkpoints()
             summary = {
                 "kind": "training run",
                 "path": str(path),
@@ -138,11 +138,11 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
             }
             if check:
                 folders = [p for _, p in checkpoints]
-                folders += [path / "policy"] if (path / "policy").is_dir() else []
+                folders += [run.policy_dir] if run.policy_dir.is_dir() else []
                 for folder in folders:
                     load_policy(folder)
-                if (path / STATE_FILE).is_file():
-                    _check_trainer_state(path / STATE_FILE)
+                if run.resumable:
+                    _check_trainer_state(run.state_file)
                 summary["checked_weights"] = len(folders)
             else:
                 for _, folder in checkpoints:
@@ -223,7 +223,7 @@ def _add_drive(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_drive(args: argparse.Namespace) -> int:
-    from d2bc.envs.driving.drive import drive
+    from d2bc.evaluate.drive import drive
 
     summary = drive(
         args.policy,

@@ -152,12 +152,6 @@ def action_range(actions: np.ndarray) -> tuple[list[float], list[float]]:
     return actions.min(axis=0).tolist(), actions.max(axis=0).tolist()
 
 
-def stack_start_of(observation: dict) -> str:
-    """The stack start a saved policy was trained with; policies saved before `stack_start`
-    was recorded were trained with the episode's first frame repeated."""
-    return str(observation.get("stack_start", "first"))
-
-
 class FrameStack:
     """The online twin of `stack_indices`: builds the policy input step by step in a rollout.
 

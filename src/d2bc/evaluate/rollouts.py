@@ -12,6 +12,7 @@ from d2bc.data.dataset import FrameStack
 from d2bc.envs.driving.env import DrivingConfig
 from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.policies import Policy
+from d2bc.policies.observation import ObservationSpec
 from d2bc.progress import tqdm
 
 
@@ -50,17 +51,16 @@ def rollout(
     policy: Policy,
     config: DrivingConfig,
     options: list[dict],
-    frame_stack: int,
-    grayscale: bool,
+    spec: ObservationSpec,
     seed: int,
     progress: bool = False,
     desc: str = "rollouts",
-    stack_start: str = "current",
     batch_size: int | None = None,
 ) -> tuple[list[Rollout], float]:
     """Drive every `options` entry ({"route": ...} or {"start": ...}) to its end.
 
-    Returns the rollouts and the seconds spent in policy calls. Sampling noise comes from one
+    `spec` says how frames become the policy's input (as in its training). Returns the
+    rollouts and the seconds spent in policy calls. Sampling noise comes from one
     generator seeded with `seed`, so the same checkpoint and seed give the same rollouts. The
     policy sees all N vehicles at every step, finished ones included (their actions are
     dropped), so a rollout's actions never depend on how many others are still running; the
@@ -73,7 +73,7 @@ def rollout(
     rows = max(batch_size or n, n)
     envs = DrivingVectorEnv(n, config)
     frames = envs.reset(options)
-    stacks = [FrameStack(frame_stack, grayscale, stack_start) for _ in options]
+    stacks = [FrameStack(spec.frame_stack, spec.grayscale, spec.stack_start) for _ in options]
     obs = np.stack([s.reset(f) for s, f in zip(stacks, frames, strict=True)])
     generator = torch.Generator(device=policy.device).manual_seed(seed)
     previous = np.zeros(n, np.float32)

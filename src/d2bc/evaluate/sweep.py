@@ -8,7 +8,6 @@ a kill is dropped and redone).
 
 from __future__ import annotations
 
-import os
 from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -20,10 +19,17 @@ import numpy as np
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout
-from d2bc.files import append_jsonl, read_jsonl, remove_leftovers, rewrite_jsonl, sha256_json
+from d2bc.files import (
+    append_jsonl,
+    atomic_path,
+    read_jsonl,
+    remove_leftovers,
+    rewrite_jsonl,
+    sha256_json,
+)
 from d2bc.policies.io import weights_digest
 from d2bc.progress import tqdm
-from d2bc.train.trainer import list_checkpoints
+from d2bc.runs import RunDir
 
 
 @dataclass(frozen=True)
@@ -43,8 +49,9 @@ def run_checkpoints(run_dir: Path, method_of: Callable[[RunConfig], str]) -> lis
             f"{run_dir}: is a saved policy, not a training run; give the run folder that "
             "holds config.json and checkpoints/"
         )
-    method = method_of(RunConfig.of_run(run_dir))
-    found = [Checkpoint(method, run_dir.name, e, p) for e, p in list_checkpoints(run_dir)]
+    run = RunDir(run_dir)
+    method = method_of(run.config())
+    found = [Checkpoint(method, run.name, e, p) for e, p in run.checkpoints()]
     if not found:
         raise D2BCError(f"{run_dir / 'checkpoints'}: no saved checkpoints in this run yet")
     return found
@@ -95,10 +102,8 @@ class RolloutLog:
         trajectories = self.out / "trajectories" / ckpt.run
         trajectories.mkdir(parents=True, exist_ok=True)
         name = f"{stage}-{town}-epoch_{ckpt.epoch:04d}.npz"
-        tmp = trajectories / f".{name}.tmp{os.getpid()}"
-        with open(tmp, "wb") as f:
+        with atomic_path(trajectories / name) as tmp, open(tmp, "wb") as f:
             np.savez_compressed(f, *[r.trajectory for r in rollouts])
-        tmp.replace(trajectories / name)
         rows = [
             {
                 "stage": stage,

@@ -32,13 +32,15 @@ from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.errors import D2BCError
 from d2bc.experiments.common import choose_preset, train_methods
-from d2bc.files import atomic_write_bytes, atomic_write_json
+from d2bc.files import atomic_path, atomic_write_bytes, atomic_write_json
+from d2bc.hardware import resolve_device
 from d2bc.policies import Policy, load_policy
-from d2bc.policies.io import check_policy_fits, read_policy_config
+from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
 from d2bc.policies.registry import method_name, method_order
 from d2bc.progress import tqdm
 from d2bc.report import carracing as figures
 from d2bc.report.tables import markdown_table, read_csv, write_csv
+from d2bc.runs import RunDir
 
 # Paper Table S1 (and the expert's demonstrations): mean, std, % above 900.
 PAPER = {
@@ -127,14 +129,12 @@ def expert_rewards(
 
 def _save_rewards(path: Path, seeds: list[int], rewards: np.ndarray, label: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}")
-    with open(tmp, "wb") as f:
-        steps = rewards.shape[1] - np.argmax(~np.isnan(rewards)[:, ::-1], axis=1)
+    steps = rewards.shape[1] - np.argmax(~np.isnan(rewards)[:, ::-1], axis=1)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez_compressed(
             f, seeds=np.array(seeds), rewards=np.nan_to_num(rewards), steps=steps,
             label=json.dumps(label),
         )  # fmt: skip
-    tmp.replace(path)
 
 
 # ---------------------------------------------------------------------- stages
@@ -155,7 +155,7 @@ def evaluate_stage(
 ) -> list[dict]:
     """Every model (and the expert) on the same held-out tracks; finished models are kept."""
     seeds = evaluation_seeds(seed, exp.eval_tracks)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device("auto")
     expert_file = out / "episodes" / "expert.npz"
     if not expert_file.is_file():
         _save_rewards(
@@ -168,13 +168,13 @@ def evaluate_stage(
         file = out / "episodes" / f"{run.name}.npz"
         if file.is_file():
             continue
-        policy_dir = run / "policy"
-        if not (policy_dir / "model.safetensors").is_file():
+        policy_dir = RunDir(run).policy_dir
+        if not RunDir(run).finished:
             raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate carracing")
         config = read_policy_config(policy_dir)
         policy = load_policy(policy_dir, device)
-        frame_stack = int(config["observation"]["frame_stack"])
+        frame_stack = read_observation_spec(policy_dir).frame_stack
         rewards = rollout_policy(
             policy, seeds, frame_stack, seed, progress, f"evaluate {run.name}", exp.max_steps
         )

@@ -32,12 +32,14 @@ from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import ENV_ID, collect_claw, eval_scenes, load_scenes, save_scenes
 from d2bc.errors import D2BCError
 from d2bc.experiments.common import choose_preset, train_or_reuse
-from d2bc.files import atomic_write_bytes, atomic_write_json
+from d2bc.files import atomic_path, atomic_write_bytes, atomic_write_json
+from d2bc.hardware import resolve_device
 from d2bc.policies import AlphaSchedule, Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.policies.registry import method_slug, policy_class, policy_kinds
 from d2bc.report.claw import plot_samples
 from d2bc.report.tables import markdown_table, read_csv, write_csv
+from d2bc.runs import RunDir
 
 
 @dataclass(frozen=True)
@@ -133,9 +135,8 @@ def collect_stage(out: Path, exp: ClawPreset, seed: int, progress: bool) -> tupl
     ]
     if leaked:
         raise D2BCError(f"evaluation scenes {leaked} also occur in the training data")
-    tmp = scenes_path.with_name(".eval_scenes.tmp.npz")
-    save_scenes(tmp, scenes)
-    tmp.replace(scenes_path)
+    with atomic_path(scenes_path) as tmp:
+        save_scenes(tmp, scenes)
     return store_path, scenes_path
 
 
@@ -159,11 +160,13 @@ def sample_actions(policy: Policy, scenes, samples: int, seed: int) -> np.ndarra
     return policy.act(obs, samples, generator).cpu().numpy()
 
 
-def resolve_policy_dir(path: Path) -> Path:
+def resolve_policy_dir(path: Path) -> tuple[RunDir, Path]:
+    """(run, policy folder) for a finished run folder or one of its checkpoints."""
     if (path / "model.safetensors").is_file():
-        return path
-    if (path / "policy" / "model.safetensors").is_file():
-        return path / "policy"
+        run = RunDir(path.parent if path.name == "policy" else path.parent.parent)
+        return run, path
+    if RunDir(path).finished:
+        return RunDir(path), RunDir(path).policy_dir
     raise D2BCError(f"{path}: neither a saved policy nor a finished training run")
 
 
@@ -174,11 +177,10 @@ def evaluate_stage(
     rows, scene_rows = [], []
     (out / "samples").mkdir(parents=True, exist_ok=True)
     for run in runs:
-        policy_dir = resolve_policy_dir(run)
-        run_dir = policy_dir.parent if policy_dir.name == "policy" else policy_dir.parent.parent
+        run_dir, policy_dir = resolve_policy_dir(run)
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate claw")
-        config = RunConfig.of_run(run_dir)
-        policy = load_policy(policy_dir, "cuda" if torch.cuda.is_available() else "cpu")
+        config = run_dir.config()
+        policy = load_policy(policy_dir, resolve_device("auto"))
         actions = sample_actions(policy, scenes, samples, seed)
         # A run's final policy is named after the run; a checkpoint also after its epoch.
         label = run_dir.name if policy_dir.name == "policy" else f"{run_dir.name}-{policy_dir.name}"

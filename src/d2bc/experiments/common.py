@@ -10,8 +10,9 @@ from typing import TypeVar
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
 from d2bc.policies.registry import method_name, method_slug, policy_kinds
+from d2bc.runs import RunDir
 from d2bc.train import train
-from d2bc.train.trainer import STATE_FILE, config_differences
+from d2bc.train.trainer import config_differences
 
 P = TypeVar("P")
 
@@ -56,8 +57,9 @@ def train_or_reuse(name: str, run_dir: Path, config: RunConfig, label: str, prog
     """Keep a finished run whose recorded configuration is exactly `config`, resume an
     interrupted one (the trainer refuses a changed configuration), else train it; a finished
     run with another configuration is an error, never silently reused."""
-    if (run_dir / "policy" / "model.safetensors").is_file():
-        differences = config_differences(RunConfig.of_run(run_dir), config)
+    run = RunDir(run_dir)
+    if run.finished:
+        differences = config_differences(run.config(), config)
         if differences:
             raise D2BCError(
                 f"{run_dir}: a finished run with another configuration ("
@@ -67,5 +69,5 @@ def train_or_reuse(name: str, run_dir: Path, config: RunConfig, label: str, prog
         return
     print(f"[{name}] training {label} -> {run_dir}", flush=True)
     start = time.perf_counter()
-    train(config, run_dir, resume=(run_dir / STATE_FILE).is_file(), progress=progress)
+    train(config, run_dir, resume=run.resumable, progress=progress)
     print(f"[{name}]   done in {time.perf_counter() - start:.0f} s", flush=True)

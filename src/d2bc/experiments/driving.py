@@ -18,7 +18,6 @@ DIR/report.md, DIR/figures/          the tables beside the paper's and all figur
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -27,7 +26,6 @@ import numpy as np
 import torch
 
 from d2bc.config import RunConfig, preset
-from d2bc.data.dataset import stack_start_of
 from d2bc.data.store import EpisodeStore
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.demonstrations import (
@@ -46,12 +44,13 @@ from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
 from d2bc.experiments.common import choose_preset, method_of, train_methods
 from d2bc.files import atomic_write_json, sha256_json
+from d2bc.hardware import describe, resolve_device
 from d2bc.policies import Policy, load_policy
-from d2bc.policies.io import check_policy_fits, read_policy_config
+from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
 from d2bc.policies.registry import method_name, policy_class
 from d2bc.report import driving as report_driving
 from d2bc.report.tables import write_csv
-from d2bc.train.hardware import describe
+from d2bc.runs import RunDir
 
 
 @dataclass(frozen=True)
@@ -233,12 +232,11 @@ class DrivingExperiment:
     def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
         """Measured cost per method: training seconds per 10 epochs (mean over its runs' epochs)
         and inference seconds per 100 single-vehicle steps (final policy, after a warm-up)."""
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = resolve_device("auto")
         table: dict[str, dict] = {}
         for run in map(Path, runs):
-            lines = (run / "metrics.jsonl").read_text().splitlines()
-            seconds = [json.loads(x)["epoch_seconds"] for x in lines if x.strip()]
-            policy_dir = run / "policy"
+            seconds = [row["epoch_seconds"] for row in RunDir(run).metrics()]
+            policy_dir = RunDir(run).policy_dir
             method = method_name(read_policy_config(policy_dir)["policy"]["kind"])
             entry = table.setdefault(method, {"epoch_seconds": [], "policy": str(policy_dir)})
             entry["epoch_seconds"] += seconds
@@ -334,7 +332,7 @@ class _Evaluator:
         self.rollouts = rollouts or exp.rollouts
         self.termination = termination or exp.terminations[0]
         self.sampler = sampler
-        self.device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = resolve_device("auto")
         self._options: dict[str, list[dict]] = {}
 
     def options(self, town: str) -> list[dict]:
@@ -373,7 +371,7 @@ class _Evaluator:
         policy: Policy = load_policy(ckpt.path, self.device)
         if self.sampler is not None:
             policy.config.diffusion = replace(policy.config.diffusion, **self.sampler)
-        spec = read_policy_config(ckpt.path)["observation"]
+        spec = read_observation_spec(ckpt.path)
         config = DrivingConfig(
             town=town,
             bev=BEVConfig().scaled(int(policy.config.obs_shape[-1])),
@@ -384,10 +382,9 @@ class _Evaluator:
             config = config.for_route_free()
         options = self.options(town)
         start = time.perf_counter()
-        stack_start = stack_start_of(spec)
         results, policy_seconds = rollout(
-            policy, config, options, int(spec["frame_stack"]), bool(spec["grayscale"]),
-            self.seed, self.progress, f"{ckpt.run} epoch {ckpt.epoch} {town}", stack_start,
+            policy, config, options, spec, self.seed, self.progress,
+            f"{ckpt.run} epoch {ckpt.epoch} {town}",
         )  # fmt: skip
         steps = max(r.steps for r in results)
         d = policy.config.diffusion

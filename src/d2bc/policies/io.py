@@ -7,7 +7,6 @@ policy_dir/
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -17,9 +16,10 @@ from safetensors.torch import load_file, save_file
 
 import d2bc
 from d2bc.errors import D2BCError
-from d2bc.files import atomic_write_json, read_json, sha256_file
+from d2bc.files import atomic_path, atomic_write_json, read_json, sha256_file
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.normalizer import ActionNormalizer
+from d2bc.policies.observation import ObservationSpec
 
 FORMAT = "d2bc-policy"
 FORMAT_VERSION = 1
@@ -31,19 +31,18 @@ def save_policy(
     policy,
     path: str | Path,
     metadata: dict[str, Any] | None = None,
-    observation: dict[str, Any] | None = None,
+    observation: ObservationSpec | None = None,
 ) -> Path:
     """Write the inference artefact of `policy` into directory `path`.
 
-    `observation` records how frames become the policy input (frame_stack, grayscale, env_id),
-    so that a rollout can build the same input from the environment.
+    `observation` records how frames become the policy input, so that a rollout can build the
+    same input from the environment.
     """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.inference_state_dict().items()}
-    tmp = path / f".{WEIGHTS_FILE}.tmp{os.getpid()}"
-    save_file(tensors, str(tmp), metadata={"format": FORMAT})
-    os.replace(tmp, path / WEIGHTS_FILE)
+    with atomic_path(path / WEIGHTS_FILE) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": FORMAT})
     atomic_write_json(
         path / CONFIG_FILE,
         {
@@ -56,7 +55,7 @@ def save_policy(
             "observation": {
                 "shape_chw": list(policy.config.obs_shape),
                 "dtype": "uint8 in [0, 255] or float in [0, 1]",
-                **(observation or {}),
+                **(observation.to_dict() if observation else {}),
             },
             "action": {
                 "names": list(policy.config.action_names),
@@ -147,11 +146,17 @@ def weights_digest(path: str | Path) -> str:
     return sha256_file(weights)
 
 
+def read_observation_spec(path: str | Path) -> ObservationSpec:
+    """How a saved policy's input is built from environment frames."""
+    directory = Path(path) if Path(path).is_dir() else Path(path).parent
+    payload = read_policy_config(directory)
+    return ObservationSpec.from_saved(payload.get("observation"), str(directory / CONFIG_FILE))
+
+
 def check_policy_fits(path: str | Path, env_ids: tuple[str, ...], task: str) -> None:
     """Refuse a policy trained for another environment before any rollout: its recorded
     environment (the training store's env_id) must be one that `task` evaluates."""
-    payload = read_policy_config(path)
-    env_id = (payload.get("observation") or {}).get("env_id")
+    env_id = read_observation_spec(path).env_id
     if env_id is not None and env_id not in env_ids:
         raise D2BCError(
             f"{path}: a policy trained on {env_id!r}; {task} evaluates policies of "

@@ -1,11 +1,6 @@
 """The training loop, read top to bottom: data -> policy -> epochs -> checkpoints.
 
-Run folder:
-    config.json            resolved configuration, versions, hardware, data summary
-    metrics.jsonl          one JSON line per epoch (loss terms, alpha, lr, throughput, eval)
-    trainer_state.pt       latest resumable state (model incl. training-only parts, optimiser)
-    checkpoints/epoch_NNNN saved inference policies (config.json + model.safetensors), all kept
-    policy/                the final inference policy
+The run folder's layout is `d2bc.runs.RunDir`.
 
 Every epoch reseeds torch from (seed, epoch), so a run resumed at an epoch boundary continues
 exactly as an uninterrupted one would.
@@ -15,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import platform
 import time
 from collections.abc import Callable
@@ -27,46 +21,32 @@ import numpy as np
 import torch
 
 import d2bc
+from d2bc import hardware
 from d2bc.config import RunConfig
 from d2bc.data.dataset import StackedFrameDataset, action_range, choose_episodes, split_episodes
 from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
 from d2bc.files import (
     append_jsonl,
+    atomic_path,
     atomic_write_json,
     read_json,
-    read_jsonl,
     remove_leftovers,
     rewrite_jsonl,
 )
 from d2bc.policies import ActionNormalizer, Policy, build_policy, save_policy
 from d2bc.policies.base import evaluation_mode
+from d2bc.policies.observation import ObservationSpec
 from d2bc.policies.registry import policy_class
 from d2bc.progress import tqdm
-from d2bc.train import hardware
+from d2bc.runs import RunDir
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
-STATE_FILE = "trainer_state.pt"
-RUN_FILES = ("config.json", "metrics.jsonl", STATE_FILE, "checkpoints", "policy")
 # What `--resume` may change: how the run is watched and saved, never what it computes.
 RESUME_SETTABLE = (
     "train.epochs", "train.device", "train.tensorboard", "train.compile",
     "train.checkpoint_every", "train.state_every", "train.eval_every",
 )  # fmt: skip
-
-
-def checkpoint_dir(run_dir: Path, epoch: int) -> Path:
-    return run_dir / "checkpoints" / f"epoch_{epoch:04d}"
-
-
-def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
-    """(epoch, folder) of every saved inference checkpoint, in epoch order."""
-    root = Path(run_dir) / "checkpoints"
-    found = []
-    for path in root.glob("epoch_*"):
-        if (path / "model.safetensors").is_file() and path.name[6:].isdigit():
-            found.append((int(path.name[6:]), path))
-    return sorted(found)
 
 
 def resolve_config(config: RunConfig, store: EpisodeStore) -> RunConfig:
@@ -101,7 +81,8 @@ class Trainer:
         config = copy.deepcopy(config).validate()
         if not config.data.store:
             raise D2BCError("data.store is empty: pass the episode store to train on")
-        self.run_dir = Path(run_dir)
+        self.run = RunDir(run_dir)
+        self.run_dir = self.run.path
         self.store = EpisodeStore.open(config.data.store)
         self.config = resolve_config(config, self.store)
         self.evaluate = evaluate
@@ -163,12 +144,11 @@ class Trainer:
         }
 
     def _save_state(self) -> None:
-        tmp = self.run_dir / f".{STATE_FILE}.tmp{os.getpid()}"
-        torch.save(self._state(), tmp)
-        os.replace(tmp, self.run_dir / STATE_FILE)
+        with atomic_path(self.run.state_file) as tmp:
+            torch.save(self._state(), tmp)
 
     def _load_state(self) -> None:
-        path = self.run_dir / STATE_FILE
+        path = self.run.state_file
         if not path.is_file():
             raise D2BCError(f"{path}: nothing to resume from (no trainer state in this run)")
         try:
@@ -183,7 +163,7 @@ class Trainer:
 
     def _write_manifest(self, resumes: list[dict[str, Any]]) -> None:
         atomic_write_json(
-            self.run_dir / "config.json",
+            self.run.config_file,
             {
                 "run": self.config.to_dict(),
                 "resumes": resumes,
@@ -212,18 +192,17 @@ class Trainer:
     def _trim_metrics(self) -> None:
         """After a resume, drop metric lines of epochs that the restored state did not keep
         (and a line torn by a kill)."""
-        path = self.run_dir / "metrics.jsonl"
-        rows, _ = read_jsonl(path)
-        rewrite_jsonl(path, [r for r in rows if int(r.get("epoch", 0)) <= self.epoch])
+        kept = [r for r in self.run.metrics() if int(r.get("epoch", 0)) <= self.epoch]
+        rewrite_jsonl(self.run.metrics_file, kept)
 
     def _resume_changes(self) -> dict[str, tuple[Any, Any]]:
         """The fields this resume changes against the run's config.json; refuses any change
         that the restored state could not honour."""
-        if not (self.run_dir / STATE_FILE).is_file():
+        if not self.run.resumable:
             raise D2BCError(
-                f"{self.run_dir / STATE_FILE}: nothing to resume from (no trainer state in this run)"
+                f"{self.run.state_file}: nothing to resume from (no trainer state in this run)"
             )
-        changes = config_differences(RunConfig.of_run(self.run_dir), self.config)
+        changes = config_differences(self.run.config(), self.config)
         refused = [k for k in changes if k not in RESUME_SETTABLE]
         cfg = self.config.train
         if "train.epochs" in changes and (
@@ -242,13 +221,13 @@ class Trainer:
     def _check_new_folder(self) -> dict:
         """A new run needs a new folder, except one killed before its first trainer state
         with exactly this configuration (nothing to resume, nothing to lose: start over)."""
-        present = [n for n in RUN_FILES if (self.run_dir / n).exists()]
+        present = self.run.present()
         if present and self._restartable(present):
             print(f"{self.run_dir}: no epoch was saved; starting the same run over", flush=True)
         elif present:
             how = (
                 "resume it (--resume) or choose a new folder"
-                if (self.run_dir / STATE_FILE).is_file()
+                if self.run.resumable
                 else "it cannot be resumed (no trainer_state.pt): remove it or choose a new folder"
             )
             raise D2BCError(
@@ -259,15 +238,15 @@ class Trainer:
     def _restartable(self, present: list[str]) -> bool:
         """A run killed before its first trainer state, with exactly this configuration: there
         is nothing to resume and nothing to lose, so it may start over."""
-        if STATE_FILE in present or "config.json" not in present:
+        if self.run.resumable or "config.json" not in present:
             return False
         try:
-            return not config_differences(RunConfig.of_run(self.run_dir), self.config)
+            return not config_differences(self.run.config(), self.config)
         except D2BCError:
             return False
 
     def _log(self, row: dict[str, Any]) -> None:
-        append_jsonl(self.run_dir / "metrics.jsonl", [row])
+        append_jsonl(self.run.metrics_file, [row])
         if self._tensorboard is not None:
             for key, value in row.items():
                 if isinstance(value, int | float) and key != "epoch":
@@ -282,7 +261,7 @@ class Trainer:
             self._load_state()
             remove_leftovers(self.run_dir)
             self._trim_metrics()
-            resumes = read_json(self.run_dir / "config.json").get("resumes", [])
+            resumes = read_json(self.run.config_file).get("resumes", [])
             changes = self._changes
             if changes:
                 print(
@@ -293,8 +272,8 @@ class Trainer:
             resumes.append(
                 {"epoch": self.epoch, "changes": {k: list(v) for k, v in changes.items()}}
             )
-        elif (self.run_dir / "metrics.jsonl").exists():
-            rewrite_jsonl(self.run_dir / "metrics.jsonl", [])  # a restart: see _check_new_folder
+        elif self.run.metrics_file.exists():
+            rewrite_jsonl(self.run.metrics_file, [])  # a restart: see _check_new_folder
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._write_manifest(resumes)
         if cfg.tensorboard:
@@ -308,7 +287,7 @@ class Trainer:
             if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
                 ckpt = save_policy(
                     self.policy,
-                    checkpoint_dir(self.run_dir, epoch),
+                    self.run.checkpoint(epoch),
                     {"epoch": epoch, **row},
                     self._observation_spec(),
                 )
@@ -322,17 +301,18 @@ class Trainer:
         if self._tensorboard is not None:
             self._tensorboard.close()
         return save_policy(
-            self.policy, self.run_dir / "policy", {"epoch": self.epoch}, self._observation_spec()
+            self.policy, self.run.policy_dir, {"epoch": self.epoch}, self._observation_spec()
         )
 
-    def _observation_spec(self) -> dict[str, Any]:
+    def _observation_spec(self) -> ObservationSpec:
         data = self.config.data
-        return {
-            "frame_stack": data.frame_stack,
-            "grayscale": data.grayscale,
-            "stack_start": data.stack_start,
-            "env_id": self.store.spec.env_id,
-        }
+        return ObservationSpec(
+            frame_stack=data.frame_stack,
+            grayscale=data.grayscale,
+            stack_start=data.stack_start,
+            env_id=self.store.spec.env_id,
+            shape_chw=tuple(self.config.policy.obs_shape),
+        )
 
     def _alpha(self, epoch: int) -> float:
         """The loss weight of an alpha-using policy (Diffusion-2BC) for 1-based `epoch`
@@ -363,7 +343,7 @@ class Trainer:
                 terms = self.loss_fn(batch, alpha)
             loss = terms["loss"]
             if not torch.isfinite(loss):
-                state = self.run_dir / STATE_FILE
+                state = self.run.state_file
                 raise D2BCError(
                     f"non-finite loss {loss.item()} at epoch {epoch}, batch {step} "
                     f"({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())}): the learning "

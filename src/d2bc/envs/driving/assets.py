@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from d2bc.errors import D2BCError
+from d2bc.files import atomic_path
 
 
 @dataclass(frozen=True)
@@ -101,11 +102,10 @@ def resolve_asset(
     if download:
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_name(f".{target.name}.part")
-            with urllib.request.urlopen(asset.url, timeout=30) as response, open(tmp, "wb") as f:
-                f.write(response.read())
-            _check(tmp, asset)
-            tmp.replace(target)
+            with atomic_path(target) as tmp:
+                with urllib.request.urlopen(asset.url, timeout=30) as response:
+                    tmp.write_bytes(response.read())
+                _check(tmp, asset)  # a mismatch leaves nothing behind
             return target
         except OSError as exc:
             searched.append(f"download from {asset.url} failed ({exc})")

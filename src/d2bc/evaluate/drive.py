@@ -15,18 +15,23 @@ import numpy as np
 import torch
 from PIL import Image
 
-from d2bc.data.dataset import FrameStack, stack_start_of
+from d2bc.data.dataset import FrameStack
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.files import atomic_write_json
+from d2bc.hardware import resolve_device
 from d2bc.policies import load_policy
-from d2bc.policies.io import read_policy_config
+from d2bc.policies.io import read_observation_spec
+from d2bc.policies.observation import ObservationSpec
 from d2bc.progress import tqdm
 
 MAX_GIF_FRAMES = 300
+
+
+EXPERT_VIEW = ObservationSpec(4, True, "current", None, (4, 192, 192))
 
 
 def pick_route(env: DrivingEnv, spec: str, seed: int, data_dir: str | None) -> Route:
@@ -88,18 +93,15 @@ def drive(
         raise D2BCError(
             f"--out {out}: already holds a rollout (summary.json); choose another folder"
         )
-    size, frame_stack, grayscale, model, stack_start = 192, 4, True, None, "current"
+    # The expert drives the paper's input (192 px, 4 gray frames) for the GIF.
+    spec, model = EXPERT_VIEW, None
     if policy != "expert":
-        spec = read_policy_config(policy).get("observation", {})
-        if not str(spec.get("env_id", "d2bc/BEVDriving")).startswith("d2bc/BEVDriving"):
-            raise D2BCError(f"{policy}: trained on {spec['env_id']!r}, not on the driving BEV")
-        shape = spec.get("shape_chw")
-        frame_stack, grayscale = int(spec.get("frame_stack", 4)), bool(spec.get("grayscale", True))
-        size = int(shape[-1]) if shape else 192
-        stack_start = stack_start_of(spec)
-        model = load_policy(policy, "cuda" if torch.cuda.is_available() else "cpu")
+        spec = read_observation_spec(policy)
+        if not str(spec.env_id or "d2bc/BEVDriving").startswith("d2bc/BEVDriving"):
+            raise D2BCError(f"{policy}: trained on {spec.env_id!r}, not on the driving BEV")
+        model = load_policy(policy, resolve_device("auto"))
     config = DrivingConfig(
-        town=town, bev=BEVConfig().scaled(size), horizon=max_steps, data_dir=data_dir
+        town=town, bev=BEVConfig().scaled(spec.size), horizon=max_steps, data_dir=data_dir
     )
     if route_free:
         config = config.for_route_free()
@@ -107,7 +109,7 @@ def drive(
     chosen = pick_route(env, route, seed, data_dir)
     obs, info = env.reset(seed=seed, options={"route": chosen})
     expert = PIDExpert(chosen.xy)
-    stack = FrameStack(frame_stack, grayscale, stack_start)
+    stack = FrameStack(spec.frame_stack, spec.grayscale, spec.stack_start)
     policy_obs = stack.reset(obs)
     generator = torch.Generator(device=model.device if model else "cpu").manual_seed(seed)
     zoom = max(1, 384 // env.config.bev.size)  # GIF frames at least 384 px high
