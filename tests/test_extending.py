@@ -41,3 +41,30 @@ def test_a_policy_registered_in_a_test_file_runs_through_an_experiment(tmp_path,
     assert policy.act(torch.zeros(1, 3, 32, 32, dtype=torch.uint8)).shape == (1, 1, 2)
     report = (tmp_path / "claw" / "results.md").read_text()
     assert "| Nearest-Corner | 100% |" in report
+
+
+def test_the_command_line_finds_a_policy_named_in_d2bc_plugins(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import make_store
+
+    make_store(tmp_path / "s.zarr")
+    tests = Path(__file__).parent
+    (tmp_path / "toy_plugin.py").write_text(
+        f"import sys\nsys.path.insert(0, {str(tests)!r})\n"
+        "from test_extending import NearestCornerPolicy\n"
+        "from d2bc.policies import register_policy\n"
+        "register_policy(NearestCornerPolicy)\n"
+    )
+    env = {**os.environ, "D2BC_PLUGINS": "toy_plugin", "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
+    command = [sys.executable, "-m", "d2bc.cli", "train", str(tmp_path / "s.zarr"), "--out",
+               str(tmp_path / "run"), "--preset", "claw/quick", "--policy", "nearest_corner",
+               "--epochs", "1", "--set", "policy.obs_shape=[1,16,16]", "--set",
+               "data.frame_stack=1", "--set", "data.grayscale=true", "--no-progress"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "trained nearest_corner for 1 epochs" in result.stdout

@@ -10,6 +10,7 @@ from d2bc.policies.io import load_policy, save_policy
 from d2bc.policies.mse_bc import MSEBCPolicy
 from d2bc.policies.normalizer import ActionNormalizer
 from d2bc.policies.registry import (
+    load_plugins,
     method_name,
     method_order,
     method_slug,
@@ -17,6 +18,8 @@ from d2bc.policies.registry import (
     policy_kinds,
     register_policy,
 )
+
+load_plugins()  # policies registered by installed packages or $D2BC_PLUGINS, after the built-ins
 
 
 def build_policy(

@@ -10,9 +10,15 @@ handling all come from here.
 
 from __future__ import annotations
 
+import importlib
+import os
+from importlib.metadata import entry_points
 from typing import Any
 
 from d2bc.errors import D2BCError
+
+PLUGIN_GROUP = "d2bc.policies"  # entry points of installed packages that register policies
+PLUGIN_ENV = "D2BC_PLUGINS"  # or: comma-separated module names to import
 
 _REGISTRY: dict[str, Any] = {}  # kind -> policy class, in registration order
 
@@ -51,3 +57,15 @@ def method_slug(kind: str) -> str:
 def method_order() -> tuple[str, ...]:
     """Method names in registration order: the order of every table's rows."""
     return tuple(cls.name for cls in _REGISTRY.values())
+
+
+def load_plugins() -> None:
+    """Import the modules that register policies from outside the package: every entry point
+    in the `d2bc.policies` group, and the modules named in $D2BC_PLUGINS."""
+    for point in entry_points(group=PLUGIN_GROUP):
+        point.load()
+    for name in filter(None, (m.strip() for m in os.environ.get(PLUGIN_ENV, "").split(","))):
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            raise D2BCError(f"{PLUGIN_ENV}: cannot import {name!r} ({exc})") from exc
