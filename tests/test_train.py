@@ -250,3 +250,17 @@ def test_a_run_killed_before_its_first_state_starts_over_only_if_unchanged(
         train(other, run, progress=False)
     train(tiny_run(store_path, kind="mse_bc", epochs=1), run, progress=False)
     assert _epochs(run) == [1]
+
+
+def test_a_finished_run_is_reused_only_with_its_own_configuration(tmp_path, store_path, capsys):
+    from d2bc.experiments.common import train_or_reuse
+
+    cfg = tiny_run(store_path, kind="mse_bc", epochs=1)
+    train_or_reuse("t", tmp_path / "run", cfg, "MSE-BC", progress=False)
+    before = weights(tmp_path / "run")
+    cfg.data.store = str(store_path.parent / "." / store_path.name)  # the same store
+    train_or_reuse("t", tmp_path / "run", cfg, "MSE-BC", progress=False)
+    assert all(torch.equal(before[k], weights(tmp_path / "run")[k]) for k in before)
+    cfg.train.lr = 0.5
+    with pytest.raises(D2BCError, match=r"another configuration \(train\.lr: 0\.001 there, 0\.5"):
+        train_or_reuse("t", tmp_path / "run", cfg, "MSE-BC", progress=False)

@@ -418,7 +418,13 @@ def config_differences(saved: RunConfig, wanted: RunConfig) -> dict[str, tuple[A
     """field -> (saved, wanted) for every field that differs, store-derived fields aside."""
     a, b = _flatten(saved.to_dict()), _flatten(wanted.to_dict())
     keys = sorted((a.keys() | b.keys()) - set(STORE_DERIVED))
-    return {k: (a.get(k), b.get(k)) for k in keys if a.get(k) != b.get(k)}
+    differ = {k: (a.get(k), b.get(k)) for k in keys if a.get(k) != b.get(k)}
+    if (
+        "data.store" in differ
+        and Path(a["data.store"]).resolve() == Path(b["data.store"]).resolve()
+    ):
+        del differ["data.store"]  # the same store, spelled another way
+    return differ
 
 
 def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
