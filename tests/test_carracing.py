@@ -13,6 +13,7 @@ from d2bc.data.store import EpisodeStore
 from d2bc.envs.carracing.env import make_carracing, make_policy_env
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import Keyboard, collect_expert, teleop
+from d2bc.errors import D2BCError
 from d2bc.experiments import carracing
 from d2bc.report.tables import read_csv
 
@@ -113,6 +114,13 @@ def test_tiny_end_to_end(tmp_path, monkeypatch):
     assert "Table S1" in page and "638.79" in page
     assert (out / "figures" / "reward_histograms.png").is_file()
     assert (out / "figures" / "cumulative_reward.png").is_file()
+    # A rerun reuses every model's episodes; another model in a folder of the same name is refused.
+    assert carracing.reproduce(args) == 0
+    assert read_csv(out / "results.csv") == rows
+    weights = out / "runs" / "mse-bc-0" / "policy" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-4] + b"\0\0\0\0")
+    with pytest.raises(D2BCError, match=r"mse-bc-0\.npz: holds episodes of other weights"):
+        carracing.evaluate_stage(out, [out / "runs" / "mse-bc-0"], tiny, 0, False)
 
 
 @pytest.mark.parametrize("preset", ["paper", "quick"])

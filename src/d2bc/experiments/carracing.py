@@ -32,10 +32,15 @@ from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.errors import D2BCError
 from d2bc.experiments.common import choose_preset, train_methods
-from d2bc.files import atomic_path, atomic_write_bytes, atomic_write_json
+from d2bc.files import atomic_path, atomic_write_bytes, atomic_write_json, sha256_json
 from d2bc.hardware import resolve_device
 from d2bc.policies import Policy, load_policy
-from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
+from d2bc.policies.io import (
+    check_policy_fits,
+    read_observation_spec,
+    read_policy_config,
+    weights_digest,
+)
 from d2bc.policies.registry import method_name, method_order
 from d2bc.progress import tqdm
 from d2bc.report import carracing as figures
@@ -127,6 +132,21 @@ def expert_rewards(
     return rewards
 
 
+def _reusable(file: Path, fingerprint: str) -> bool:
+    """Whether `file` holds episodes of exactly this model and these settings; episodes of
+    anything else are an error, never reused or silently replaced."""
+    if not file.is_file():
+        return False
+    with np.load(file) as data:
+        recorded = json.loads(str(data["label"])).get("fingerprint")
+    if recorded != fingerprint:
+        raise D2BCError(
+            f"{file}: holds episodes of other weights or evaluation settings (seed, tracks, "
+            "steps); evaluate into another --out, or delete the file to redo it"
+        )
+    return True
+
+
 def _save_rewards(path: Path, seeds: list[int], rewards: np.ndarray, label: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     steps = rewards.shape[1] - np.argmax(~np.isnan(rewards)[:, ::-1], axis=1)
@@ -153,32 +173,42 @@ def collect_stage(out: Path, exp: CarRacingPreset, seed: int, progress: bool) ->
 def evaluate_stage(
     out: Path, runs: list[Path], exp: CarRacingPreset, seed: int, progress: bool
 ) -> list[dict]:
-    """Every model (and the expert) on the same held-out tracks; finished models are kept."""
+    """Every model (and the expert) on the same held-out tracks. A model's episodes are kept
+    and reused only for the same weights and settings (its fingerprint); another model in a
+    run folder of the same name is refused before any work."""
     seeds = evaluation_seeds(seed, exp.eval_tracks)
     device = resolve_device("auto")
+    settings = {"tracks": seeds, "max_steps": exp.max_steps, "seed": seed}
     expert_file = out / "episodes" / "expert.npz"
-    if not expert_file.is_file():
+    if not _reusable(expert_file, sha256_json(settings)):
         _save_rewards(
             expert_file,
             seeds,
             expert_rewards(seeds, progress, exp.max_steps),
-            {"method": "expert", "run": "expert"},
+            {"method": "expert", "run": "expert", "fingerprint": sha256_json(settings)},
         )
+    todo = []
     for run in map(Path, runs):
-        file = out / "episodes" / f"{run.name}.npz"
-        if file.is_file():
-            continue
-        policy_dir = RunDir(run).policy_dir
         if not RunDir(run).finished:
             raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
+        policy_dir = RunDir(run).policy_dir
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate carracing")
+        fingerprint = sha256_json({**settings, "weights": weights_digest(policy_dir)})
+        file = out / "episodes" / f"{run.name}.npz"
+        if not _reusable(file, fingerprint):
+            todo.append((run, policy_dir, file, fingerprint))
+    for run, policy_dir, file, fingerprint in todo:
         config = read_policy_config(policy_dir)
         policy = load_policy(policy_dir, device)
         frame_stack = read_observation_spec(policy_dir).frame_stack
         rewards = rollout_policy(
             policy, seeds, frame_stack, seed, progress, f"evaluate {run.name}", exp.max_steps
         )
-        label = {"method": method_name(config["policy"]["kind"]), "run": run.name}
+        label = {
+            "method": method_name(config["policy"]["kind"]),
+            "run": run.name,
+            "fingerprint": fingerprint,
+        }
         _save_rewards(file, seeds, rewards, label)
     rows = []
     for file in sorted((out / "episodes").glob("*.npz")):
