@@ -42,6 +42,7 @@ from d2bc.progress import tqdm
 from d2bc.runs import RunDir
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
+GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
 # What `--resume` may change: how the run is watched and saved, never what it computes.
 RESUME_SETTABLE = (
     "train.epochs", "train.device", "train.tensorboard", "train.compile",
@@ -327,7 +328,12 @@ class Trainer:
         torch.manual_seed(seed)
         order = torch.Generator().manual_seed(seed)
         self.policy.train()
-        sums: dict[str, float] = {}
+        # Loss sums stay on the device (float64: the same numbers as Python floats); reading
+        # them, the finiteness check and the progress bar synchronise with the device only
+        # every `sync_every` steps (every step on CPU, where a sync costs nothing).
+        sums: dict[str, torch.Tensor] = {}
+        nonfinite = torch.zeros((), dtype=torch.bool, device=self.device)
+        sync_every = 1 if self.device.type == "cpu" else GPU_SYNC_EVERY
         count, start = 0, time.perf_counter()
         bar = tqdm(
             total=len(self.train_set),
@@ -338,24 +344,15 @@ class Trainer:
             unit_scale=True,
         )
         shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.uses_alpha else {}
-        for step, batch in enumerate(self.train_set.batches(cfg.batch_size, order)):
+        batches = self.train_set.batches(cfg.batch_size, order)
+        last = -(-len(self.train_set) // cfg.batch_size) - 1
+        for step, batch in enumerate(batches):
             with self._autocast():
                 terms = self.loss_fn(batch, alpha)
             loss = terms["loss"]
-            if not torch.isfinite(loss):
-                state = self.run.state_file
-                raise D2BCError(
-                    f"non-finite loss {loss.item()} at epoch {epoch}, batch {step} "
-                    f"({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())}): the learning "
-                    f"rate may be too high (lower train.lr = {cfg.lr:g} or set train.grad_clip) or "
-                    f"the data {self.store.path} may hold bad values (`d2bc info --check` reads "
-                    "it all); "
-                    + (
-                        f"the last good state is {state} (epoch {self.epoch})"
-                        if state.is_file()
-                        else "no trainer state was saved yet"
-                    )
-                )
+            nonfinite |= ~torch.isfinite(loss.detach())
+            if (step % sync_every == 0 or step == last) and bool(nonfinite):
+                self._non_finite(epoch, step, terms)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -364,11 +361,13 @@ class Trainer:
             n = batch["action"].shape[0]
             count += n
             for key, value in terms.items():
-                sums[key] = sums.get(key, 0.0) + value.item() * n
+                sums[key] = sums.get(key, 0.0) + value.detach().double() * n
             bar.update(n)
-            bar.set_postfix(
-                {k: f"{v / count:.4f}" for k, v in sums.items()} | shown_alpha, refresh=False
-            )
+            if step % sync_every == 0:
+                bar.set_postfix(
+                    {k: f"{v.item() / count:.4f}" for k, v in sums.items()} | shown_alpha,
+                    refresh=False,
+                )
         bar.close()
         lr = self.optimizer.param_groups[0]["lr"]
         if self.scheduler:
@@ -376,12 +375,28 @@ class Trainer:
         elapsed = time.perf_counter() - start
         return {
             "epoch": epoch,
-            **{k: v / max(count, 1) for k, v in sums.items()},
+            **{k: v.item() / max(count, 1) for k, v in sums.items()},
             "alpha": alpha,
             "lr": lr,
             "samples_per_s": count / elapsed if elapsed > 0 else math.inf,
             "epoch_seconds": elapsed,
         }
+
+    def _non_finite(self, epoch: int, step: int, terms: dict[str, torch.Tensor]) -> None:
+        state = self.run.state_file
+        cfg = self.config.train
+        raise D2BCError(
+            f"non-finite loss at epoch {epoch}, batch {step} or before "
+            f"({', '.join(f'{k}={v.item():.4g}' for k, v in terms.items())}): the learning "
+            f"rate may be too high (lower train.lr = {cfg.lr:g} or set train.grad_clip) or "
+            f"the data {self.store.path} may hold bad values (`d2bc info --check` reads "
+            "it all); "
+            + (
+                f"the last good state is {state} (epoch {self.epoch})"
+                if state.is_file()
+                else "no trainer state was saved yet"
+            )
+        )
 
     @torch.no_grad()
     def _validation_loss(self, epoch: int) -> float:
