@@ -101,9 +101,13 @@ def sha256_json(payload: Any) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
-def remove_leftovers(folder: Path) -> list[Path]:
-    """Delete the `.<name>.tmp<PID>` files a killed writer left directly in `folder`."""
-    found = [p for p in folder.glob(".*.tmp*") if p.is_file()] if folder.is_dir() else []
+def remove_leftovers(
+    folder: Path, patterns: tuple[str, ...] = (".*.tmp*",), recursive: bool = False
+) -> list[Path]:
+    """Delete the `.<name>.tmp<PID>` files (or other `patterns`) a killed writer left in
+    `folder` (and below it, if `recursive`); returns what was removed."""
+    search = folder.rglob if recursive else folder.glob
+    found = [p for pat in patterns for p in search(pat) if p.is_file()] if folder.is_dir() else []
     for path in found:
         path.unlink(missing_ok=True)
     return found

@@ -31,6 +31,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from d2bc.errors import D2BCError
+from d2bc.files import remove_leftovers
 
 FORMAT = "d2bc-episodes"
 FORMAT_VERSION = 1
@@ -164,7 +165,7 @@ class EpisodeStore:
             )
         spec = StoreSpec.from_dict(attrs.get("spec", {}), str(path))
         if mode != "r":
-            remove_temporary_files(path)
+            remove_leftovers(path, TEMPORARY_PATTERNS, recursive=True)
         store = cls(path, group, spec)
         store._validate()
         return store
@@ -421,14 +422,6 @@ def _append_after(arr: zarr.Array, committed: int, values: np.ndarray) -> None:
     if arr.shape[0] != committed:
         arr.resize((committed, *arr.shape[1:]))
     arr.append(values, axis=0)
-
-
-def remove_temporary_files(root: Path) -> list[Path]:
-    """Delete what a killed writer left half-written under `root`; returns what was removed."""
-    found = [p for pattern in TEMPORARY_PATTERNS for p in root.rglob(pattern) if p.is_file()]
-    for path in found:
-        path.unlink(missing_ok=True)
-    return found
 
 
 class EpisodeWriter:
