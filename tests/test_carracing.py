@@ -8,7 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from d2bc.data.dataset import FrameStack, StackedFrameDataset
+from d2bc.data.dataset import StackedFrameDataset
+from d2bc.data.frames import FrameStack
 from d2bc.data.store import EpisodeStore
 from d2bc.envs.carracing.env import make_carracing, make_policy_env
 from d2bc.envs.carracing.expert import CarRacingExpert
@@ -102,7 +103,7 @@ def test_tiny_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setitem(carracing.PRESETS, "tiny", tiny)
     out = tmp_path / "cr"
     args = argparse.Namespace(out=str(out), preset="tiny", seed=0, data_dir=None, no_progress=True)
-    assert carracing.reproduce(args) == 0
+    assert carracing.EXPERIMENT.reproduce(args) == 0
     assert EpisodeStore.open(out / "data" / "train.zarr").num_episodes == 1
     rows = read_csv(out / "results.csv")
     assert {r["method"] for r in rows} == {"expert", "MSE-BC", "Diffusion-BC", "Diffusion-2BC"}
@@ -115,7 +116,7 @@ def test_tiny_end_to_end(tmp_path, monkeypatch):
     assert (out / "figures" / "reward_histograms.png").is_file()
     assert (out / "figures" / "cumulative_reward.png").is_file()
     # A rerun reuses every model's episodes; another model in a folder of the same name is refused.
-    assert carracing.reproduce(args) == 0
+    assert carracing.EXPERIMENT.reproduce(args) == 0
     assert read_csv(out / "results.csv") == rows
     weights = out / "runs" / "mse-bc-0" / "policy" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:-4] + b"\0\0\0\0")
@@ -127,3 +128,31 @@ def test_tiny_end_to_end(tmp_path, monkeypatch):
 def test_presets_resolve(preset):
     config = carracing.PRESETS[preset].run_config().validate()
     assert config.policy.obs_shape == (4, 96, 96) and config.policy.action_dim == 3
+
+
+def test_a_tracks_episode_does_not_depend_on_the_other_tracks():
+    """Through the shared runner every track is in every policy call: a deterministic policy's
+    rewards on a track are the same alone and beside another track, and a stochastic policy's
+    episodes repeat exactly for the same seed."""
+    from dataclasses import replace
+
+    import torch
+
+    from d2bc.policies import PolicyConfig, build_policy
+    from d2bc.policies.observation import ObservationSpec
+
+    spec = ObservationSpec(4, True, "first", "CarRacing-v3", (4, 96, 96))
+    config = PolicyConfig(kind="mse_bc", obs_shape=(4, 96, 96), action_dim=3,
+                          action_low=(-1.0, 0.0, 0.0), action_high=(1.0, 1.0, 1.0),
+                          action_names=("steer", "gas", "brake"), encoder_channels=(8, 16),
+                          encoder_pool=2, mse_hidden=(32,), num_heads=2)  # fmt: skip
+    torch.manual_seed(0)
+    policy = build_policy(config).eval()
+    pair = carracing.rollout_policy(policy, [5, 6], spec, 0, False, "pair", max_steps=25)
+    alone = carracing.rollout_policy(policy, [5], spec, 0, False, "alone", max_steps=25)
+    np.testing.assert_array_equal(pair[0], alone[0])
+    assert not np.array_equal(pair[0], pair[1])  # two tracks, two reward sequences
+    stochastic = build_policy(replace(config, kind="diffusion_bc")).eval()
+    first = carracing.rollout_policy(stochastic, [5, 6], spec, 3, False, "s", max_steps=25)
+    again = carracing.rollout_policy(stochastic, [5, 6], spec, 3, False, "s", max_steps=25)
+    np.testing.assert_array_equal(first, again)

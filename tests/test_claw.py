@@ -132,7 +132,7 @@ def run_tiny(out, monkeypatch, seed=0):
 
     monkeypatch.setitem(claw.PRESETS, "tiny", claw.ClawPreset(**TINY))
     args = argparse.Namespace(out=str(out), preset="tiny", seed=seed, no_progress=True)
-    assert claw.reproduce(args) == 0
+    assert claw.EXPERIMENT.reproduce(args) == 0
     with open(out / "results.csv") as f:
         return list(csv.DictReader(f))
 

@@ -6,13 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import make_store
-from d2bc.data.dataset import (
-    StackedFrameDataset,
-    choose_episodes,
-    split_episodes,
-    stack_indices,
-    to_grayscale,
-)
+from d2bc.data.dataset import StackedFrameDataset, choose_episodes, split_episodes
+from d2bc.data.frames import stack_indices, to_grayscale
 from d2bc.data.store import EpisodeStore, EpisodeWriter, StoreSpec
 from d2bc.errors import D2BCError
 

@@ -239,6 +239,8 @@ def test_gymnasium_env_checker_and_registry():
 
 def test_vector_env_steps_all_vehicles_with_one_call(town01):
     from d2bc.envs.driving.vector import DrivingVectorEnv
+    from d2bc.evaluate.runner import run_episodes
+    from d2bc.policies.observation import ObservationSpec
 
     town, _ = town01
     routes = [random_route(town, np.random.default_rng(i), 50, 80) for i in range(3)]
@@ -246,13 +248,16 @@ def test_vector_env_steps_all_vehicles_with_one_call(town01):
     experts = [PIDExpert(r.xy) for r in routes]
     calls = []
 
-    def policy(obs, running):
+    def decide(obs):
         calls.append(obs.shape)
         return np.stack([ex.act(env.state) for ex, env in zip(experts, venv.envs, strict=True)])
 
-    infos = venv.run(policy, [{"route": r} for r in routes])
-    assert all(shape == (3, 64, 64, 3) for shape in calls) and len(calls) == 40
-    assert [i["ending"] for i in infos] == ["horizon"] * 3
+    spec = ObservationSpec(4, True, "current", None, (4, 64, 64))
+    episodes = run_episodes(decide, venv, [{"route": r} for r in routes], spec, max_steps=100)
+    assert all(shape == (3, 4, 64, 64) for shape in calls) and len(calls) == 40
+    assert [i["ending"] for i in episodes.infos] == ["horizon"] * 3
+    assert episodes.steps.tolist() == [40] * 3 and episodes.action_jitter.shape == (3, 2)
+    assert np.isnan(episodes.rewards[:, 40:]).all() and np.isfinite(episodes.rewards[:, :40]).all()
 
 
 def test_drive_command_writes_gif_and_summary(tmp_path):

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from conftest import find_driving_data
-from d2bc.data.dataset import FrameStack, StackedFrameDataset, stack_indices
+from d2bc.data.dataset import StackedFrameDataset
+from d2bc.data.frames import FrameStack, stack_indices
 from d2bc.envs.driving import DrivingConfig, DrivingEnv, InfractionConfig
 from d2bc.envs.driving.env import load_town
 from d2bc.envs.driving.expert import PIDExpert

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from d2bc.data.dataset import STACK_STARTS
+from d2bc.data.frames import STACK_STARTS
 from d2bc.errors import D2BCError
 from d2bc.files import read_json
 from d2bc.policies.alpha import AlphaSchedule

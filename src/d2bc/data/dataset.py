@@ -1,11 +1,9 @@
 """The training view of a store: stacked frames in memory, gathered a batch at a time.
 
 Frames are loaded once as uint8 (grayscale converted once, at load), and a precomputed
-(steps, k) index table holds each step's frame stack, so a batch is one numpy gather. The
-stack is [t-k+1, ..., t] (oldest first) and never crosses episodes; for the first k - 1 steps
-of an episode the current frame fills the whole stack (paper Sec. 5.3: "for the first three
-indices, the current frame is repeated four times"; SPEC section 4). Observations reach the policy as uint8; the policy
-scales them to [0, 1].
+(steps, k) index table (`frames.stack_indices`) holds each step's frame stack, so a batch is
+one numpy gather; stacks never cross episodes. Observations reach the policy as uint8; the
+policy scales them to [0, 1].
 """
 
 from __future__ import annotations
@@ -15,36 +13,9 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import torch
 
+from d2bc.data.frames import stack_indices, to_grayscale
 from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
-
-STACK_STARTS = ("current", "first")
-
-# ITU-R BT.601 luma, the weights of OpenCV's RGB2GRAY and PIL's "L" conversion.
-LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-
-
-def to_grayscale(frames: np.ndarray) -> np.ndarray:
-    """(..., 3) uint8 RGB -> (...) uint8 luma, rounded to nearest."""
-    gray = frames[..., :3].astype(np.float32) @ LUMA
-    return np.clip(np.rint(gray), 0, 255).astype(np.uint8)
-
-
-def stack_indices(episode_ends: np.ndarray, frame_stack: int, start: str = "current") -> np.ndarray:
-    """(N, k) global frame indices: row t holds t - k + 1 + j for j < k. While t is among the
-    first k - 1 steps of its episode, `start="current"` repeats t, `"first"` clamps to the
-    episode's first frame."""
-    ends = np.asarray(episode_ends, dtype=np.int64)
-    starts = np.concatenate([[0], ends[:-1]])
-    steps = np.arange(int(ends[-1]) if ends.size else 0, dtype=np.int64)
-    episode_of_step = np.searchsorted(ends, steps, side="right")
-    offsets = np.arange(-frame_stack + 1, 1, dtype=np.int64)
-    table = steps[:, None] + offsets[None, :]
-    if start == "first":
-        return np.maximum(table, starts[episode_of_step][:, None])
-    early = steps - starts[episode_of_step] < frame_stack - 1
-    table[early] = steps[early, None]
-    return table
 
 
 def choose_episodes(num_episodes: int, fraction: float = 1.0, seed: int = 0) -> np.ndarray:
@@ -150,39 +121,3 @@ def load_frames(store: EpisodeStore, grayscale: bool) -> np.ndarray:
 def action_range(actions: np.ndarray) -> tuple[list[float], list[float]]:
     """Per-dimension min and max of a dataset's actions (for normalising from statistics)."""
     return actions.min(axis=0).tolist(), actions.max(axis=0).tolist()
-
-
-class FrameStack:
-    """The online twin of `stack_indices`: builds the policy input step by step in a rollout.
-
-    Frames are converted exactly as in training (luma if `grayscale`, channels first); the
-    first k - 1 steps of an episode follow `start`, as `stack_indices` does.
-    """
-
-    def __init__(self, frame_stack: int, grayscale: bool, start: str = "current") -> None:
-        self.frame_stack = frame_stack
-        self.grayscale = grayscale
-        self.start = start
-        self.frames: list[np.ndarray] = []
-        self.step = 0
-
-    def _convert(self, frame: np.ndarray) -> np.ndarray:
-        if frame.ndim == 3 and self.grayscale:
-            frame = to_grayscale(frame)
-        return frame[None] if frame.ndim == 2 else frame.transpose(2, 0, 1)
-
-    def reset(self, frame: np.ndarray) -> np.ndarray:
-        self.frames = [self._convert(frame)] * self.frame_stack
-        self.step = 0
-        return self.observation()
-
-    def push(self, frame: np.ndarray) -> np.ndarray:
-        self.frames = [*self.frames[1:], self._convert(frame)]
-        self.step += 1
-        return self.observation()
-
-    def observation(self) -> np.ndarray:
-        """(frame_stack x channels, H, W) uint8, oldest frame first."""
-        if self.start == "current" and self.step < self.frame_stack - 1:
-            return np.concatenate([self.frames[-1]] * self.frame_stack, axis=0)
-        return np.concatenate(self.frames, axis=0)

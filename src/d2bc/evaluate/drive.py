@@ -12,21 +12,20 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 from PIL import Image
 
-from d2bc.data.dataset import FrameStack
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
+from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.errors import D2BCError
+from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.files import atomic_write_json
 from d2bc.hardware import resolve_device
 from d2bc.policies import load_policy
 from d2bc.policies.io import read_observation_spec
 from d2bc.policies.observation import ObservationSpec
-from d2bc.progress import tqdm
 
 MAX_GIF_FRAMES = 300
 
@@ -105,35 +104,32 @@ def drive(
     )
     if route_free:
         config = config.for_route_free()
-    env = DrivingEnv(config)
+    envs = DrivingVectorEnv(1, config)
+    env = envs.envs[0]
     chosen = pick_route(env, route, seed, data_dir)
-    obs, info = env.reset(seed=seed, options={"route": chosen})
-    expert = PIDExpert(chosen.xy)
-    stack = FrameStack(spec.frame_stack, spec.grayscale, spec.stack_start)
-    policy_obs = stack.reset(obs)
-    generator = torch.Generator(device=model.device if model else "cpu").manual_seed(seed)
+    if model is None:
+        expert = PIDExpert(chosen.xy)
+
+        def decide(obs: np.ndarray) -> np.ndarray:
+            return expert.act(env.state)[None]
+    else:
+        decide = policy_decider(model, seed, 1)
     zoom = max(1, 384 // env.config.bev.size)  # GIF frames at least 384 px high
     inset = MapInset(env, env.config.bev.size * zoom)
     # At most MAX_GIF_FRAMES frames, each kept palettised (1 byte per pixel) until saved.
     gif_stride = max(gif_stride, -(-max_steps // MAX_GIF_FRAMES))
     frames: list[Image.Image] = []
-    bar = tqdm(total=max_steps, desc=f"drive {town}", disable=not progress, unit="step")
-    while True:
-        if model is None:
-            action = expert.act(env.state)
-        else:
-            action = model.act(torch.from_numpy(policy_obs)[None], 1, generator)[0, 0].cpu().numpy()
-        obs, _, terminated, truncated, info = env.step(action)
-        policy_obs = stack.push(obs)
-        if env.steps % gif_stride == 0 or terminated or truncated:
-            trajectory = np.array(env.trajectory)
-            view = np.repeat(np.repeat(obs, zoom, 0), zoom, 1)
-            frame = np.concatenate([view, inset.draw(trajectory, chosen.xy)], axis=1)
+
+    def record(t: int, obs: np.ndarray, done: np.ndarray) -> None:
+        if (t + 1) % gif_stride == 0 or done[0]:
+            view = np.repeat(np.repeat(obs[0], zoom, 0), zoom, 1)
+            frame = np.concatenate([view, inset.draw(np.array(env.trajectory), chosen.xy)], axis=1)
             frames.append(Image.fromarray(frame).quantize(64, method=Image.Quantize.FASTOCTREE))
-        bar.update(1)
-        if terminated or truncated:
-            break
-    bar.close()
+
+    episodes = run_episodes(
+        decide, envs, [{"route": chosen}], spec, max_steps, progress, f"drive {town}", record
+    )
+    info = episodes.infos[0]
     out.mkdir(parents=True, exist_ok=True)
     gif = out / "rollout.gif"
     frames[0].save(

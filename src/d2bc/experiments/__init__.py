@@ -1,7 +1,7 @@
 """Experiments of the paper: presets plus the wiring of collect -> train -> evaluate -> report.
 
-Each experiment is one module exposing `collect`, `evaluate`, `report` and `reproduce`
-functions, or an `EXPERIMENT` object with those methods; the command line finds them through
+Each experiment is one module whose `EXPERIMENT` is a `protocol.Experiment` (presets plus the
+collect, train, evaluate and report stages); the command line finds them through
 `EXPERIMENTS`.
 """
 
@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-from types import ModuleType
+from typing import TYPE_CHECKING
 
 from d2bc.errors import D2BCError
+
+if TYPE_CHECKING:
+    from d2bc.experiments.protocol import Experiment
 
 EXPERIMENTS: dict[str, str] = {
     "claw": "d2bc.experiments.claw",
@@ -21,19 +24,17 @@ EXPERIMENTS: dict[str, str] = {
 }
 
 
-def load_experiment(name: str) -> ModuleType:
+def load_experiment(name: str) -> Experiment:
     if name not in EXPERIMENTS:
         raise D2BCError(
             f"experiment {name!r} is unknown: expected one of {sorted(EXPERIMENTS) or '(none yet)'}"
         )
-    return importlib.import_module(EXPERIMENTS[name])
+    return importlib.import_module(EXPERIMENTS[name]).EXPERIMENT
 
 
 def _run(stage: str):
     def run(args: argparse.Namespace) -> int:
-        module = load_experiment(args.experiment)
-        experiment = getattr(module, "EXPERIMENT", module)
-        return int(getattr(experiment, stage)(args) or 0)
+        return int(getattr(load_experiment(args.experiment), stage)(args) or 0)
 
     return run
 

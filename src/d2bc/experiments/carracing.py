@@ -11,28 +11,20 @@ DIR/report.md, DIR/figures/   Table S1 beside the paper, reward histograms, cumu
 
 from __future__ import annotations
 
-import argparse
 import json
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from d2bc.config import RunConfig, preset
-from d2bc.envs.carracing.env import (
-    ENV_ID,
-    MAX_STEPS,
-    SUCCESS_SCORE,
-    make_carracing,
-    make_policy_env,
-)
+from d2bc.envs.carracing.env import ENV_ID, MAX_STEPS, SUCCESS_SCORE, make_carracing
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.errors import D2BCError
-from d2bc.experiments.common import choose_preset, train_methods
-from d2bc.files import atomic_path, atomic_write_bytes, atomic_write_json, sha256_json
+from d2bc.evaluate.runner import GymVectorEnv, policy_decider, run_episodes
+from d2bc.experiments.protocol import Context, Experiment
+from d2bc.files import atomic_path, atomic_write_bytes, sha256_json
 from d2bc.hardware import resolve_device
 from d2bc.policies import Policy, load_policy
 from d2bc.policies.io import (
@@ -41,6 +33,7 @@ from d2bc.policies.io import (
     read_policy_config,
     weights_digest,
 )
+from d2bc.policies.observation import ObservationSpec
 from d2bc.policies.registry import method_name, method_order
 from d2bc.progress import tqdm
 from d2bc.report import carracing as figures
@@ -87,31 +80,21 @@ def evaluation_seeds(seed: int, count: int) -> list[int]:
 def rollout_policy(
     policy: Policy,
     seeds: list[int],
-    frame_stack: int,
+    spec: ObservationSpec,
     seed: int,
     progress: bool,
     desc: str,
     max_steps: int = MAX_STEPS,
 ) -> np.ndarray:
-    """Rewards (tracks, MAX_STEPS) of one policy on every track at once, one batched call per
-    step; steps after an episode's end hold NaN."""
-    envs = [make_policy_env(frame_stack) for _ in seeds]
-    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)])
-    rewards = np.full((len(seeds), max_steps), np.nan, np.float32)
-    running = np.ones(len(seeds), bool)
-    generator = torch.Generator(device=policy.device).manual_seed(seed)
-    for t in tqdm(range(max_steps), desc=desc, disable=not progress, leave=False):
-        idx = np.flatnonzero(running)
-        if not idx.size:
-            break
-        actions = policy.act(torch.from_numpy(obs[idx]).to(policy.device), 1, generator)
-        for i, action in zip(idx, actions[:, 0].float().cpu().numpy(), strict=True):
-            o, r, terminated, truncated, _ = envs[i].step(action)
-            obs[i], rewards[i, t] = o, r
-            running[i] = not (terminated or truncated)
-    for env in envs:
-        env.close()
-    return rewards
+    """Rewards (tracks, max_steps) of one policy on every track at once, one batched call per
+    step (every track in every call, finished ones included); NaN after an episode's end."""
+    envs = GymVectorEnv([make_carracing() for _ in seeds])
+    decide = policy_decider(policy, seed, len(seeds))
+    try:
+        options = [{"seed": s} for s in seeds]
+        return run_episodes(decide, envs, options, spec, max_steps, progress, desc).rewards
+    finally:
+        envs.close()
 
 
 def expert_rewards(
@@ -178,7 +161,10 @@ def evaluate_stage(
     run folder of the same name is refused before any work."""
     seeds = evaluation_seeds(seed, exp.eval_tracks)
     device = resolve_device("auto")
+    # "rollouts": how policy episodes are run (batch-independent since the shared runner), so
+    # episodes of the earlier variable-batch loop are evaluated again, never mixed in.
     settings = {"tracks": seeds, "max_steps": exp.max_steps, "seed": seed}
+    policy_settings = {**settings, "rollouts": "batch-independent"}
     expert_file = out / "episodes" / "expert.npz"
     if not _reusable(expert_file, sha256_json(settings)):
         _save_rewards(
@@ -193,16 +179,16 @@ def evaluate_stage(
             raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
         policy_dir = RunDir(run).policy_dir
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate carracing")
-        fingerprint = sha256_json({**settings, "weights": weights_digest(policy_dir)})
+        fingerprint = sha256_json({**policy_settings, "weights": weights_digest(policy_dir)})
         file = out / "episodes" / f"{run.name}.npz"
         if not _reusable(file, fingerprint):
             todo.append((run, policy_dir, file, fingerprint))
     for run, policy_dir, file, fingerprint in todo:
         config = read_policy_config(policy_dir)
         policy = load_policy(policy_dir, device)
-        frame_stack = read_observation_spec(policy_dir).frame_stack
+        spec = read_observation_spec(policy_dir)
         rewards = rollout_policy(
-            policy, seeds, frame_stack, seed, progress, f"evaluate {run.name}", exp.max_steps
+            policy, seeds, spec, seed, progress, f"evaluate {run.name}", exp.max_steps
         )
         label = {
             "method": method_name(config["policy"]["kind"]),
@@ -274,41 +260,22 @@ def report_stage(out: Path) -> Path:
     return page
 
 
-# ---------------------------------------------------------------------- command line
-def _preset(args: argparse.Namespace) -> CarRacingPreset:
-    return choose_preset("carracing", PRESETS, args.preset)
+# ---------------------------------------------------------------------- the protocol
+class CarRacingExperiment(Experiment[CarRacingPreset]):
+    summary_ends_at = "!["
+
+    def collect_stage(self, ctx: Context, exp: CarRacingPreset) -> Path:
+        return collect_stage(ctx.out, exp, ctx.seed, ctx.progress)
+
+    def evaluate_stage(self, ctx: Context, exp: CarRacingPreset, runs: list[Path]) -> str:
+        rows = evaluate_stage(ctx.out, runs, exp, ctx.seed, ctx.progress)
+        return f"{len(rows)} episodes in {ctx.out / 'results.csv'}"
+
+    def report_stage(self, ctx: Context) -> Path:
+        return report_stage(ctx.out)
+
+    def results_files(self, out: Path) -> list[Path]:
+        return [out / "results.csv"]
 
 
-def collect(args: argparse.Namespace) -> int:
-    collect_stage(Path(args.out), _preset(args), args.seed, not args.no_progress)
-    return 0
-
-
-def evaluate(args: argparse.Namespace) -> int:
-    rows = evaluate_stage(Path(args.out), [Path(r) for r in args.runs], _preset(args), args.seed,
-                          not args.no_progress)  # fmt: skip
-    print(f"{len(rows)} episodes in {Path(args.out) / 'results.csv'}")
-    return 0
-
-
-def report(args: argparse.Namespace) -> int:
-    print(f"report: {report_stage(Path(args.out))}")
-    return 0
-
-
-def reproduce(args: argparse.Namespace) -> int:
-    out, exp, progress = Path(args.out), _preset(args), not args.no_progress
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "experiment.json",
-                      {"experiment": "carracing", "preset": args.preset, "seed": args.seed,
-                       "settings": asdict(exp)})  # fmt: skip
-    start = time.perf_counter()
-    store = collect_stage(out, exp, args.seed, progress)
-    runs = train_methods(
-        "carracing", out, exp.run_config, store, exp.trainings, args.seed, progress
-    )
-    evaluate_stage(out, runs, exp, args.seed, progress)
-    page = report_stage(out)
-    print(page.read_text().split("![")[0])
-    print(f"[carracing] finished in {time.perf_counter() - start:.0f} s; report: {page}")
-    return 0
+EXPERIMENT = CarRacingExperiment("carracing", PRESETS)

@@ -17,9 +17,7 @@ DIR/figures/samples_<run>.png
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -27,12 +25,12 @@ import numpy as np
 import torch
 
 from d2bc.config import RunConfig, preset
-from d2bc.data.store import EpisodeStore
 from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import ENV_ID, collect_claw, eval_scenes, load_scenes, save_scenes
 from d2bc.errors import D2BCError
-from d2bc.experiments.common import choose_preset, train_or_reuse
-from d2bc.files import atomic_path, atomic_write_bytes, atomic_write_json
+from d2bc.experiments.common import Training, train_all
+from d2bc.experiments.protocol import Context, Experiment
+from d2bc.files import atomic_path, atomic_write_bytes
 from d2bc.hardware import resolve_device
 from d2bc.policies import AlphaSchedule, Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_policy_config
@@ -101,6 +99,9 @@ PRESETS = {
 }
 
 
+SCENES = "data/eval_scenes.npz"  # the held-out scenes, under the experiment folder
+
+
 def method_of(config: RunConfig) -> str:
     """The table name of the method a run configuration trains."""
     cls = policy_class(config.policy.kind)
@@ -124,7 +125,7 @@ def run_config(
 def collect_stage(out: Path, exp: ClawPreset, seed: int, progress: bool) -> tuple[Path, Path]:
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
-    store_path, scenes_path = data / "train.zarr", data / "eval_scenes.npz"
+    store_path, scenes_path = data / "train.zarr", out / SCENES
     store = collect_claw(store_path, exp.num_pairs, seed, progress, exp.objects_per_scene)
     if store.num_episodes < exp.num_pairs:
         raise D2BCError(f"{store_path}: holds {store.num_episodes} pairs, expected {exp.num_pairs}")
@@ -140,17 +141,17 @@ def collect_stage(out: Path, exp: ClawPreset, seed: int, progress: bool) -> tupl
     return store_path, scenes_path
 
 
-def train_stage(out: Path, exp: ClawPreset, store: Path, seed: int, progress: bool) -> list[Path]:
-    """Train every method on every fraction; finished runs are kept, interrupted ones resumed."""
-    runs = []
-    for fraction in exp.fractions:
-        for method in methods():
-            run_dir = out / "runs" / f"{method.slug}-{round(fraction * 100)}"
-            runs.append(run_dir)
-            config = run_config(exp, method, fraction, store, seed)
-            label = f"{method.name} on {fraction:.0%} of the data"
-            train_or_reuse("claw", run_dir, config, label, progress)
-    return runs
+def trainings(exp: ClawPreset, store: Path, seed: int) -> list[Training]:
+    """Every method of Table 4 on every data fraction, as <method>-<percent>."""
+    return [
+        Training(
+            f"{method.slug}-{round(fraction * 100)}",
+            f"{method.name} on {fraction:.0%} of the data",
+            run_config(exp, method, fraction, store, seed),
+        )
+        for fraction in exp.fractions
+        for method in methods()
+    ]
 
 
 def sample_actions(policy: Policy, scenes, samples: int, seed: int) -> np.ndarray:
@@ -280,51 +281,34 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
     return page
 
 
-# ---------------------------------------------------------------------- command-line stages
-def _preset(args: argparse.Namespace) -> ClawPreset:
-    return choose_preset("claw", PRESETS, args.preset)
+# ---------------------------------------------------------------------- the protocol
+class ClawExperiment(Experiment[ClawPreset]):
+    summary_ends_at = "## Samples"
+
+    def collect_stage(self, ctx: Context, exp: ClawPreset) -> Path:
+        return collect_stage(ctx.out, exp, ctx.seed, ctx.progress)[0]
+
+    def train_stage(self, ctx: Context, exp: ClawPreset, store: Path) -> list[Path]:
+        return train_all(self.name, ctx.out, trainings(exp, store, ctx.seed), ctx.progress)
+
+    def evaluate_stage(self, ctx: Context, exp: ClawPreset, runs: list[Path]) -> str:
+        scenes_path = ctx.out / SCENES
+        if not scenes_path.is_file():
+            raise D2BCError(
+                f"{scenes_path}: missing; run `d2bc collect claw --out {ctx.out}` first"
+            )
+        rows = evaluate_stage(ctx.out, runs, scenes_path, exp.samples_per_scene, ctx.seed)
+        return "\n".join(
+            f"{row['method']:<30} {row['data_fraction']:.0%}  distance "
+            f"{row['mean_distance']:.3f} px  coverage {row['mode_coverage']:.3f}"
+            for row in rows
+        )
+
+    def report_stage(self, ctx: Context) -> Path:
+        return report_stage(ctx.out, ctx.out / SCENES)
+
+    def results_files(self, out: Path) -> list[Path]:
+        return [out / "results.csv", out / "results_per_scene.csv"]
 
 
-def collect(args: argparse.Namespace) -> int:
-    store, scenes = collect_stage(Path(args.out), _preset(args), args.seed, not args.no_progress)
-    print(f"claw data: {store} ({EpisodeStore.open(store).num_episodes} pairs), {scenes}")
-    return 0
-
-
-def evaluate(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    scenes_path = out / "data" / "eval_scenes.npz"
-    if not scenes_path.is_file():
-        raise D2BCError(f"{scenes_path}: missing; run `d2bc collect claw --out {out}` first")
-    rows = evaluate_stage(
-        out, [Path(r) for r in args.runs], scenes_path, _preset(args).samples_per_scene, args.seed
-    )
-    for row in rows:
-        print(f"{row['method']:<30} {row['data_fraction']:.0%}  distance {row['mean_distance']:.3f} px  "
-              f"coverage {row['mode_coverage']:.3f}")  # fmt: skip
-    return 0
-
-
-def report(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    print(f"report: {report_stage(out, out / 'data' / 'eval_scenes.npz')}")
-    return 0
-
-
-def reproduce(args: argparse.Namespace) -> int:
-    out, exp, progress = Path(args.out), _preset(args), not args.no_progress
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(
-        out / "experiment.json",
-        {"experiment": "claw", "preset": args.preset, "seed": args.seed, "settings": asdict(exp)},
-    )
-    start = time.perf_counter()
-    store, scenes_path = collect_stage(out, exp, args.seed, progress)
-    runs = train_stage(out, exp, store, args.seed, progress)
-    evaluate_stage(out, runs, scenes_path, exp.samples_per_scene, args.seed)
-    page = report_stage(out, scenes_path)
-    print(page.read_text().split("## Samples")[0])
-    print(f"[claw] finished in {time.perf_counter() - start:.0f} s")
-    print(f"[claw] results: {out / 'results.csv'} (per scene: {out / 'results_per_scene.csv'})")
-    print(f"[claw] report:  {page}; figures: {out / 'figures'}")
-    return 0
+EXPERIMENT = ClawExperiment("claw", PRESETS)

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
@@ -29,28 +30,39 @@ def method_of(config: RunConfig) -> str:
     return method_name(config.policy.kind)
 
 
-def train_methods(
-    name: str,
-    out: Path,
-    make_config: Callable[[], RunConfig],
-    store: Path,
-    trainings: int,
-    seed: int,
-    progress: bool,
-) -> list[Path]:
-    """Train every method `trainings` times (seeds seed, seed + 1, ...) into out/runs/<slug>-<k>;
-    finished runs are kept and interrupted ones resumed."""
+@dataclass(frozen=True)
+class Training:
+    """One training run of an experiment: its folder under out/runs, log label and config."""
+
+    run: str
+    label: str
+    config: RunConfig
+
+
+def train_all(name: str, out: Path, trainings: Iterable[Training], progress: bool) -> list[Path]:
+    """Train each run into out/runs/<run>; finished runs are kept and interrupted ones resumed."""
     runs = []
+    for training in trainings:
+        run_dir = out / "runs" / training.run
+        train_or_reuse(name, run_dir, training.config, training.label, progress)
+        runs.append(run_dir)
+    return runs
+
+
+def method_trainings(
+    make_config: Callable[[], RunConfig], store: Path, trainings: int, seed: int
+) -> list[Training]:
+    """Every registered method `trainings` times (seeds seed, seed + 1, ...) as <slug>-<k>."""
+    plan = []
     for k in range(trainings):
         for kind in policy_kinds():
-            run_dir = out / "runs" / f"{method_slug(kind)}-{k}"
-            runs.append(run_dir)
             config = make_config()
             config.policy.kind = kind
             config.data.store = str(store)
             config.train.seed = seed + k
-            train_or_reuse(name, run_dir, config.validate(), f"{method_name(kind)} #{k}", progress)
-    return runs
+            label = f"{method_name(kind)} #{k}"
+            plan.append(Training(f"{method_slug(kind)}-{k}", label, config.validate()))
+    return plan
 
 
 def train_or_reuse(name: str, run_dir: Path, config: RunConfig, label: str, progress: bool) -> None:

@@ -17,16 +17,14 @@ DIR/report.md, DIR/figures/          the tables beside the paper's and all figur
 
 from __future__ import annotations
 
-import argparse
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from d2bc.config import RunConfig, preset
-from d2bc.data.store import EpisodeStore
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.demonstrations import (
     ROUTE_FREE_COUNT,
@@ -42,7 +40,8 @@ from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
-from d2bc.experiments.common import choose_preset, method_of, train_methods
+from d2bc.experiments.common import method_of
+from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_write_json, sha256_json
 from d2bc.hardware import describe, resolve_device
 from d2bc.policies import Policy, load_policy
@@ -124,18 +123,18 @@ def route_free_start(town_name: str, data_dir: str | None) -> tuple[float, float
     return float(first.xy[0, 0]), float(first.xy[0, 1]), float(first.yaw[0])
 
 
-class DrivingExperiment:
+class DrivingExperiment(Experiment[DrivingPreset]):
     """One protocol (route-conditioned or route-free) with its presets and paper values."""
 
+    summary_ends_at = "## Figures"
+
     def __init__(self, name: str, route_conditioned: bool, presets: dict[str, DrivingPreset]):
-        self.name = name
+        super().__init__(name, presets)
         self.route_conditioned = route_conditioned
-        self.presets = presets
 
     # ------------------------------------------------------------------ stages
-    def collect_stage(
-        self, out: Path, exp: DrivingPreset, seed: int, data_dir: str | None, progress: bool
-    ) -> Path:
+    def collect_stage(self, ctx: Context, exp: DrivingPreset) -> Path:
+        out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         town, raster = load_town("Town01", data_dir)
         if self.route_conditioned:
             routes, max_steps = [training_route(town, data_dir)], exp.episode_steps or ROUTE_STEPS
@@ -155,20 +154,13 @@ class DrivingExperiment:
         )
         return path
 
-    def train_stage(
-        self, out: Path, exp: DrivingPreset, store: Path, seed: int, progress: bool
-    ) -> list[Path]:
-        return train_methods(self.name, out, exp.run_config, store, exp.trainings, seed, progress)
+    def evaluate_stage(self, ctx: Context, exp: DrivingPreset, runs: list[Path]) -> str:
+        log = self.sweep_stage(ctx, exp, runs)
+        return f"{len(log.rows)} rollouts in {ctx.out / 'rollouts.csv'}"
 
-    def evaluate_stage(
-        self,
-        out: Path,
-        runs: list[Path],
-        exp: DrivingPreset,
-        seed: int,
-        data_dir: str | None,
-        progress: bool,
-    ) -> RolloutLog:
+    def sweep_stage(self, ctx: Context, exp: DrivingPreset, runs: list[Path]) -> RolloutLog:
+        """Every stage of the sweep (see the module docstring), resumable, into rollouts.jsonl."""
+        out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
@@ -255,57 +247,11 @@ class DrivingExperiment:
         atomic_write_json(out / "compute.json", result)
         return result
 
-    # ------------------------------------------------------------------ command line
-    def _preset(self, args: argparse.Namespace) -> DrivingPreset:
-        return choose_preset(self.name, self.presets, args.preset)
+    def report_stage(self, ctx: Context) -> Path:
+        return report_driving.write_report(ctx.out, self.name, self.route_conditioned, ctx.data_dir)
 
-    def collect(self, args: argparse.Namespace) -> int:
-        path = self.collect_stage(
-            Path(args.out), self._preset(args), args.seed, args.data_dir, not args.no_progress
-        )
-        store = EpisodeStore.open(path)
-        print(f"{self.name} data: {path} ({store.num_episodes} episodes, {store.num_steps} pairs)")
-        return 0
-
-    def evaluate(self, args: argparse.Namespace) -> int:
-        out = Path(args.out)
-        log = self.evaluate_stage(
-            out, [Path(r) for r in args.runs], self._preset(args), args.seed, args.data_dir,
-            not args.no_progress,
-        )  # fmt: skip
-        print(f"{len(log.rows)} rollouts in {out / 'rollouts.csv'}")
-        return 0
-
-    def report(self, args: argparse.Namespace) -> int:
-        page = report_driving.write_report(
-            Path(args.out), self.name, self.route_conditioned, args.data_dir
-        )
-        print(f"report: {page}")
-        return 0
-
-    def reproduce(self, args: argparse.Namespace) -> int:
-        out, exp, progress = Path(args.out), self._preset(args), not args.no_progress
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(
-            out / "experiment.json",
-            {
-                "experiment": self.name,
-                "preset": args.preset,
-                "seed": args.seed,
-                "settings": asdict(exp),
-            },
-        )
-        start = time.perf_counter()
-        store = self.collect_stage(out, exp, args.seed, args.data_dir, progress)
-        runs = self.train_stage(out, exp, store, args.seed, progress)
-        self.evaluate_stage(out, runs, exp, args.seed, args.data_dir, progress)
-        page = report_driving.write_report(out, self.name, self.route_conditioned, args.data_dir)
-        print(page.read_text().split("## Figures")[0])
-        print(f"[{self.name}] finished in {time.perf_counter() - start:.0f} s")
-        print(f"[{self.name}] rollouts: {out / 'rollouts.csv'}; per checkpoint: "
-              f"{out / 'checkpoints.csv'}")  # fmt: skip
-        print(f"[{self.name}] report: {page}; figures: {out / 'figures'}")
-        return 0
+    def results_files(self, out: Path) -> list[Path]:
+        return [out / "rollouts.csv", out / "checkpoints.csv"]
 
 
 def _deterministic(ckpt: Checkpoint) -> bool:

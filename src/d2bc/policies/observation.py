@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from d2bc.data.frames import FrameStack
 from d2bc.errors import D2BCError
 
 
@@ -23,6 +24,11 @@ class ObservationSpec:
     @property
     def size(self) -> int:
         return int(self.shape_chw[-1])
+
+    def frame_stack_for_rollout(self) -> FrameStack:
+        """A fresh online stack that builds this policy's input from raw frames, exactly as
+        its training data was built (one per environment)."""
+        return FrameStack(self.frame_stack, self.grayscale, self.stack_start)
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "shape_chw": list(self.shape_chw)}

@@ -11,7 +11,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from d2bc.data.dataset import to_grayscale
+from d2bc.data.frames import to_grayscale
 
 ENV_ID = "CarRacing-v3"
 FRAME_STACK = 4

@@ -1,12 +1,11 @@
 """N vehicles stepped together so that a policy acts for all of them in one batched call.
 
-Unlike gymnasium's auto-resetting vector envs, each vehicle here gets its own route or start
-and stops when its episode ends (the evaluation protocols need exactly one episode each).
+A `d2bc.evaluate.runner.VectorEnv`: unlike gymnasium's auto-resetting vector envs, each
+vehicle gets its own route or start and stops when its episode ends (the evaluation protocols
+need exactly one episode each).
 """
 
 from __future__ import annotations
-
-from collections.abc import Callable
 
 import numpy as np
 
@@ -32,23 +31,16 @@ class DrivingVectorEnv:
         self.done[:] = False
         return np.stack(observations)
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-        """Step the vehicles still running; finished ones keep their last frame and info."""
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """Step the vehicles still running: (frames, rewards, done, infos); finished ones keep
+        their last frame and info and earn no reward."""
         observations = []
+        rewards = np.zeros(self.num_envs, np.float32)
         for i, env in enumerate(self.envs):
             if not self.done[i]:
-                obs, _, terminated, truncated, self.infos[i] = env.step(actions[i])
+                obs, rewards[i], terminated, truncated, self.infos[i] = env.step(actions[i])
                 self.done[i] = terminated or truncated
                 observations.append(obs)
             else:
                 observations.append(env.render())
-        return np.stack(observations), self.done.copy(), list(self.infos)
-
-    def run(
-        self, policy_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], options: list[dict | None]
-    ) -> list[dict]:
-        """Roll every vehicle to the end of its episode; `policy_fn(obs, running)` -> (N, 2)."""
-        obs = self.reset(options)
-        while not self.done.all():
-            obs, _, _ = self.step(policy_fn(obs, ~self.done))
-        return list(self.infos)
+        return np.stack(observations), rewards, self.done.copy(), list(self.infos)

@@ -1,0 +1,120 @@
+"""The protocol every experiment follows: collect -> train -> evaluate -> report.
+
+An experiment is one `Experiment` object (each module's `EXPERIMENT`) with its presets and
+four stages; the command line (`d2bc collect|evaluate|report|reproduce NAME`) and `reproduce`'s
+bookkeeping (experiment.json, timing, the closing summary) are written once, here.
+
+    DIR/experiment.json     name, preset, seed and the preset's settings of the last reproduce
+    DIR/data/               collect_stage: the training store (and what the task needs beside it)
+    DIR/runs/<run>/         train_stage: one RunDir per training (common.train_all)
+    DIR/...                 evaluate_stage: the task's results files (`results_files`)
+    DIR/<report>.md         report_stage: tables beside the paper's, figures under DIR/figures
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+from d2bc.data.store import EpisodeStore
+from d2bc.experiments.common import choose_preset, method_trainings, train_all
+from d2bc.files import atomic_write_json
+
+P = TypeVar("P")
+
+
+@dataclass(frozen=True)
+class Context:
+    """Where and how one command runs an experiment."""
+
+    out: Path
+    preset: str
+    seed: int
+    data_dir: str | None = None
+    progress: bool = True
+
+    @classmethod
+    def of(cls, args: argparse.Namespace) -> Context:
+        return cls(Path(args.out), args.preset, int(args.seed), getattr(args, "data_dir", None),
+                   not getattr(args, "no_progress", False))  # fmt: skip
+
+
+class Experiment(ABC, Generic[P]):
+    """One experiment of the paper: its presets (P: the experiment-level settings) and stages.
+
+    `train_stage` trains every registered method `exp.trainings` times from `exp.run_config()`;
+    an experiment with another training plan (Claw's data fractions and alpha schedules)
+    overrides it and still trains through `common.train_all`.
+    """
+
+    summary_ends_at = "## "  # reproduce prints the report page up to this marker
+
+    def __init__(self, name: str, presets: Mapping[str, P]) -> None:
+        self.name = name
+        self.presets = presets
+
+    def preset(self, name: str) -> P:
+        return choose_preset(self.name, self.presets, name)
+
+    # ------------------------------------------------------------------ stages
+    @abstractmethod
+    def collect_stage(self, ctx: Context, exp: P) -> Path:
+        """Collect (or extend) the expert data; returns the training store."""
+
+    def train_stage(self, ctx: Context, exp: P, store: Path) -> list[Path]:
+        plan = method_trainings(exp.run_config, store, exp.trainings, ctx.seed)  # type: ignore[attr-defined]
+        return train_all(self.name, ctx.out, plan, ctx.progress)
+
+    @abstractmethod
+    def evaluate_stage(self, ctx: Context, exp: P, runs: list[Path]) -> str:
+        """Evaluate the runs (or checkpoints); returns one line saying what was written."""
+
+    @abstractmethod
+    def report_stage(self, ctx: Context) -> Path:
+        """Write the report page from the results on disk; returns its path."""
+
+    @abstractmethod
+    def results_files(self, out: Path) -> list[Path]:
+        """The tidy results a researcher reads first."""
+
+    # ------------------------------------------------------------------ command line
+    def collect(self, args: argparse.Namespace) -> int:
+        ctx = Context.of(args)
+        store = EpisodeStore.open(self.collect_stage(ctx, self.preset(ctx.preset)))
+        print(f"{self.name} data: {store.path} ({store.num_episodes} episodes, "
+              f"{store.num_steps} steps)")  # fmt: skip
+        return 0
+
+    def evaluate(self, args: argparse.Namespace) -> int:
+        ctx = Context.of(args)
+        print(self.evaluate_stage(ctx, self.preset(ctx.preset), [Path(r) for r in args.runs]))
+        return 0
+
+    def report(self, args: argparse.Namespace) -> int:
+        print(f"report: {self.report_stage(Context.of(args))}")
+        return 0
+
+    def reproduce(self, args: argparse.Namespace) -> int:
+        ctx = Context.of(args)
+        exp = self.preset(ctx.preset)
+        ctx.out.mkdir(parents=True, exist_ok=True)
+        record: dict[str, Any] = {"experiment": self.name, "preset": ctx.preset,
+                                  "seed": ctx.seed, "settings": asdict(exp)}  # type: ignore[call-overload]  # fmt: skip
+        atomic_write_json(ctx.out / "experiment.json", record)
+        start = time.perf_counter()
+        store = self.collect_stage(ctx, exp)
+        runs = self.train_stage(ctx, exp, store)
+        self.evaluate_stage(ctx, exp, runs)
+        page = self.report_stage(ctx)
+        text = page.read_text()
+        cut = text.find(self.summary_ends_at, 1)
+        print(text if cut < 0 else text[:cut])
+        print(f"[{self.name}] finished in {time.perf_counter() - start:.0f} s")
+        print(f"[{self.name}] results: " + ", ".join(map(str, self.results_files(ctx.out))))
+        print(f"[{self.name}] report: {page}; figures: {ctx.out / 'figures'}")
+        return 0
