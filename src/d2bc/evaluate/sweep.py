@@ -18,6 +18,7 @@ import numpy as np
 
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
+from d2bc.evaluate.executors import Executor, LocalExecutor
 from d2bc.evaluate.rollouts import Rollout
 from d2bc.files import (
     append_jsonl,
@@ -167,9 +168,11 @@ def sweep(
     towns: Iterable[str],
     evaluate: Evaluator,
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> None:
-    """Evaluate every (checkpoint, town) the log does not hold yet, recording each as it ends.
-    A recorded result from other weights or settings is refused before any work starts."""
+    """Evaluate every (checkpoint, town) the log does not hold yet, recording each as it ends
+    (the `executor` runs them: in this process by default, or on Ray). A recorded result from
+    other weights or settings is refused before any work starts."""
     for folder in (log.out, *(log.out / "trajectories").glob("*")):
         remove_leftovers(folder)  # what a killed sweep left half-written
     done = log.done()
@@ -186,11 +189,14 @@ def sweep(
                     f"{town} from other weights or evaluation settings (seed, preset, horizon, "
                     "routes, sampler); evaluate into a new --out, or delete that folder to redo it"
                 )
-    bar = tqdm(todo, desc=f"{stage} sweep", disable=not progress, unit="ckpt")
-    for ckpt, town, wanted in bar:
+    wanted_of = {(ckpt, town): wanted for ckpt, town, wanted in todo}
+    bar = tqdm(total=len(todo), desc=f"{stage} sweep", disable=not progress, unit="ckpt")
+    items = [(ckpt, town) for ckpt, town, _ in todo]
+    for (ckpt, town), (rollouts, extra) in (executor or LocalExecutor()).run(evaluate, items):
+        log.add(stage, ckpt, town, rollouts, extra, wanted_of[(ckpt, town)])
         bar.set_postfix_str(f"{ckpt.run} epoch {ckpt.epoch} {town}", refresh=False)
-        rollouts, extra = evaluate(ckpt, town)
-        log.add(stage, ckpt, town, rollouts, extra, wanted)
+        bar.update(1)
+    bar.close()
 
 
 def checkpoint_means(rows: Iterable[dict], metric: str = "distance_m") -> dict[tuple, list[float]]:

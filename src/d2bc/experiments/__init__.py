@@ -58,5 +58,18 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         )
         if stage == "evaluate":
             p.add_argument("runs", nargs="+", help="training run folders or checkpoints")
+        if stage in ("evaluate", "reproduce"):
+            p.add_argument(
+                "--executor",
+                choices=("local", "ray"),
+                default="local",
+                help="where the checkpoint evaluations run (driving sweeps: ray too)",
+            )
+            p.add_argument(
+                "--address",
+                help="--executor ray: the cluster, e.g. auto (default: start a local Ray instance)",
+            )
+            p.add_argument("--workers", type=int, help="--executor ray: worker actors "
+                           "(default: one per CPU)")  # fmt: skip
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         p.set_defaults(func=_run(stage))

@@ -38,6 +38,7 @@ from d2bc.envs.driving.env import TESTBEDS, DrivingConfig, load_town
 from d2bc.envs.driving.infractions import TERMINATIONS
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
+from d2bc.evaluate.executors import make_executor
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
 from d2bc.experiments.common import method_of
@@ -127,6 +128,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
     """One protocol (route-conditioned or route-free) with its presets and paper values."""
 
     summary_ends_at = "## Figures"
+    executors = ("local", "ray")
 
     def __init__(self, name: str, route_conditioned: bool, presets: dict[str, DrivingPreset]):
         super().__init__(name, presets)
@@ -161,6 +163,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
     def sweep_stage(self, ctx: Context, exp: DrivingPreset, runs: list[Path]) -> RolloutLog:
         """Every stage of the sweep (see the module docstring), resumable, into rollouts.jsonl."""
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
+        executor = make_executor(ctx.executor, ctx.address, ctx.workers)
         checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
@@ -174,7 +177,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         log = RolloutLog(out)
         main = exp.terminations[0]
         evaluator = _Evaluator(self, exp, seed, data_dir, progress, termination=main)
-        sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress)
+        sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress, executor)
         by_key = {(c.run, c.epoch): c for c in checkpoints}
         towns = ["Town01"] if self.route_conditioned else ["Town01", "Town02"]
         if not self.route_conditioned:
@@ -185,13 +188,13 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             atomic_write_json(
                 out / "selection.json", {m: [list(k) for k in v] for m, v in top.items()}
             )
-            sweep(log, "transfer", chosen, ["Town02"], evaluator, progress)
+            sweep(log, "transfer", chosen, ["Town02"], evaluator, progress, executor)
             # Fig. 6: more rollouts from the start, at each method's Town01 peak and at its best
             # transferred checkpoint in Town02.
             best02 = top_checkpoints(log.select("transfer", "Town02"), 1)
             overlay = _Evaluator(self, exp, seed, data_dir, progress, exp.overlay_rollouts)
             peaks = [by_key[keys[0]] for keys in top.values()]
-            sweep(log, "overlay", peaks, ["Town01"], overlay, progress)
+            sweep(log, "overlay", peaks, ["Town01"], overlay, progress, executor)
             sweep(
                 log,
                 "overlay",
@@ -199,6 +202,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 ["Town02"],
                 overlay,
                 progress,
+                executor,
             )
         # Each method's best Town01 checkpoint under the other variants and samplers.
         best = [
@@ -206,7 +210,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         ]
         for variant in exp.terminations[1:]:
             other = _Evaluator(self, exp, seed, data_dir, progress, termination=variant)
-            sweep(log, f"variant-{variant}", best, towns, other, progress)
+            sweep(log, f"variant-{variant}", best, towns, other, progress, executor)
         if exp.samplers:
             own = exp.run_config().policy.diffusion
             for name, fields in SAMPLERS.items():
@@ -216,7 +220,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                     self, exp, seed, data_dir, progress, termination=main, sampler=fields
                 )
                 diffusion = [c for c in best if not _deterministic(c)]
-                sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress)
+                sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress, executor)
         write_csv(out / "rollouts.csv", log.rows)
         self.compute_stage(out, runs, exp)
         return log
@@ -280,6 +284,15 @@ class _Evaluator:
         self.sampler = sampler
         self.device = resolve_device("auto")
         self._options: dict[str, list[dict]] = {}
+
+    def __getstate__(self) -> dict:
+        """Pickled for a Ray worker: without the built routes (they hold towns; the worker
+        builds its own) and choosing its own device there."""
+        return {**self.__dict__, "_options": {}, "device": None, "progress": False}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.device = resolve_device("auto")
 
     def options(self, town: str) -> list[dict]:
         """The protocol's routes or starts for `town`: built once, the same for every checkpoint."""

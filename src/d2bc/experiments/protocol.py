@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 from d2bc.data.store import EpisodeStore
+from d2bc.errors import D2BCError
+from d2bc.evaluate.executors import check_executor
 from d2bc.experiments.common import choose_preset, method_trainings, train_all
 from d2bc.files import atomic_write_json
 
@@ -37,11 +39,22 @@ class Context:
     seed: int
     data_dir: str | None = None
     progress: bool = True
+    executor: str = "local"  # where evaluations run: evaluate.executors.EXECUTORS
+    address: str | None = None  # --executor ray: the cluster (None: a local instance)
+    workers: int | None = None  # --executor ray: actors (None: one per CPU)
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
-        return cls(Path(args.out), args.preset, int(args.seed), getattr(args, "data_dir", None),
-                   not getattr(args, "no_progress", False))  # fmt: skip
+        return cls(
+            Path(args.out),
+            args.preset,
+            int(args.seed),
+            getattr(args, "data_dir", None),
+            not getattr(args, "no_progress", False),
+            getattr(args, "executor", None) or "local",
+            getattr(args, "address", None),
+            getattr(args, "workers", None),
+        )
 
 
 class Experiment(ABC, Generic[P]):
@@ -53,6 +66,7 @@ class Experiment(ABC, Generic[P]):
     """
 
     summary_ends_at = "## "  # reproduce prints the report page up to this marker
+    executors: tuple[str, ...] = ("local",)  # where its evaluations can run
 
     def __init__(self, name: str, presets: Mapping[str, P]) -> None:
         self.name = name
@@ -60,6 +74,17 @@ class Experiment(ABC, Generic[P]):
 
     def preset(self, name: str) -> P:
         return choose_preset(self.name, self.presets, name)
+
+    def check(self, ctx: Context) -> P:
+        """The preset, once the command's choices are known to be valid (before any work)."""
+        exp = self.preset(ctx.preset)
+        if ctx.executor not in self.executors:
+            raise D2BCError(
+                f"--executor {ctx.executor!r}: {self.name} evaluates with one of "
+                f"{list(self.executors)} (Ray runs the driving checkpoint sweeps)"
+            )
+        check_executor(ctx.executor, ctx.address, ctx.workers)
+        return exp
 
     # ------------------------------------------------------------------ stages
     @abstractmethod
@@ -85,14 +110,14 @@ class Experiment(ABC, Generic[P]):
     # ------------------------------------------------------------------ command line
     def collect(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
-        store = EpisodeStore.open(self.collect_stage(ctx, self.preset(ctx.preset)))
+        store = EpisodeStore.open(self.collect_stage(ctx, self.check(ctx)))
         print(f"{self.name} data: {store.path} ({store.num_episodes} episodes, "
               f"{store.num_steps} steps)")  # fmt: skip
         return 0
 
     def evaluate(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
-        print(self.evaluate_stage(ctx, self.preset(ctx.preset), [Path(r) for r in args.runs]))
+        print(self.evaluate_stage(ctx, self.check(ctx), [Path(r) for r in args.runs]))
         return 0
 
     def report(self, args: argparse.Namespace) -> int:
@@ -101,7 +126,7 @@ class Experiment(ABC, Generic[P]):
 
     def reproduce(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
-        exp = self.preset(ctx.preset)
+        exp = self.check(ctx)
         ctx.out.mkdir(parents=True, exist_ok=True)
         record: dict[str, Any] = {"experiment": self.name, "preset": ctx.preset,
                                   "seed": ctx.seed, "settings": asdict(exp)}  # type: ignore[call-overload]  # fmt: skip
