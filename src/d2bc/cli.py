@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -41,6 +42,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="override a configuration field, e.g. --set train.alpha.name=cosine (repeatable)",
     )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument(
+        "--nproc",
+        type=int,
+        help="train on N local processes with DistributedDataParallel (the same as torchrun "
+        "--nproc-per-node N -m d2bc train ...): gloo on CPU, NCCL on GPU",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_train)
 
@@ -77,9 +84,26 @@ def _cmd_train(args: argparse.Namespace) -> int:
         if value is not None:
             overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
     config = config.with_overrides(overrides).validate()
+    if args.nproc is not None and "WORLD_SIZE" not in os.environ:
+        from d2bc.train.distributed import launch
+
+        return launch(args.nproc, _without_nproc(args.argv))
     final = train(config, out, resume=args.resume, progress=not args.no_progress)
     print(f"trained {config.policy.kind} for {config.train.epochs} epochs -> {final}")
     return 0
+
+
+def _without_nproc(argv: list[str]) -> list[str]:
+    """The command line without its --nproc option (what each launched process runs)."""
+    kept, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--nproc":
+            skip = True
+        elif not arg.startswith("--nproc="):
+            kept.append(arg)
+    return kept
 
 
 def _add_info(sub: argparse._SubParsersAction) -> None:
@@ -287,7 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     try:
         return int(args.func(args) or 0)
     except D2BCError as exc:

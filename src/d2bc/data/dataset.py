@@ -96,13 +96,28 @@ class StackedFrameDataset:
         }
 
     def batches(
-        self, batch_size: int, generator: torch.Generator | None = None, shuffle: bool = True
+        self,
+        batch_size: int,
+        generator: torch.Generator | None = None,
+        shuffle: bool = True,
+        part: tuple[int, int] = (0, 1),
     ) -> Iterator[dict[str, torch.Tensor]]:
-        """One epoch of batches; the last may be smaller. Shuffled with a torch generator."""
+        """One epoch of batches; the last may be smaller. Shuffled with a torch generator.
+
+        `part=(rank, ranks)`: this process's contiguous share of every batch (distributed
+        training: the same order whatever the number of processes); a last batch with fewer
+        samples than processes is dropped by every process.
+        """
+        rank, ranks = part
         n = len(self)
         order = torch.randperm(n, generator=generator).numpy() if shuffle else np.arange(n)
         for start in range(0, n, batch_size):
-            yield self.get_batch(np.sort(order[start : start + batch_size]))
+            chosen = np.sort(order[start : start + batch_size])
+            if ranks > 1:
+                if len(chosen) < ranks:
+                    return
+                chosen = np.array_split(chosen, ranks)[rank]
+            yield self.get_batch(chosen)
 
     def num_batches(self, batch_size: int) -> int:
         return -(-len(self) // batch_size)

@@ -1,6 +1,8 @@
 """The training loop, read top to bottom: data -> policy -> epochs -> checkpoints.
 
-The run folder's layout is `d2bc.runs.RunDir`.
+The run folder's layout is `d2bc.runs.RunDir`. Under torchrun (or `d2bc train --nproc N`) the
+same loop runs on every process with DistributedDataParallel (`d2bc.train.distributed`); rank 0
+alone writes the run folder.
 
 Every epoch reseeds torch from (seed, epoch), so a run resumed at an epoch boundary continues
 exactly as an uninterrupted one would.
@@ -40,6 +42,7 @@ from d2bc.policies.observation import ObservationSpec
 from d2bc.policies.registry import policy_class
 from d2bc.progress import tqdm
 from d2bc.runs import RunDir
+from d2bc.train import distributed
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
@@ -87,7 +90,8 @@ class Trainer:
         self.store = EpisodeStore.open(config.data.store)
         self.config = resolve_config(config, self.store)
         self.evaluate = evaluate
-        self.progress = progress
+        self.world = distributed.World.from_env()
+        self.progress = progress and self.world.main
         self.resume = resume
         self.policy_class = policy_class(self.config.policy.kind)
         # Decided before any data is loaded: what this run may do with its folder.
@@ -117,12 +121,14 @@ class Trainer:
         else:
             low, high = list(cfg.policy.action_low), list(cfg.policy.action_high)
 
-        self.device = hardware.resolve_device(cfg.train.device)
+        self.device = distributed.start(self.world, hardware.resolve_device(cfg.train.device))
         self.autocast_dtype = hardware.resolve_precision(cfg.train.precision, self.device)
         torch.manual_seed(cfg.train.seed)
         self.policy = build_policy(cfg.policy, ActionNormalizer(low, high)).to(self.device)
         if cfg.train.channels_last:
             self.policy.use_channels_last()
+        if self.world.distributed:
+            distributed.synchronise_batchnorm(self.policy, self.device)
         self.optimizer = torch.optim.Adam(
             self.policy.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay
         )
@@ -131,9 +137,12 @@ class Trainer:
             if cfg.train.lr_schedule == "cosine"
             else None
         )
-        self.loss_fn = torch.compile(self.policy.loss) if cfg.train.compile else self.policy.loss
+        # The training step calls the loss through a module (under DDP when distributed).
+        loss_module = distributed.wrap(self.policy, self.world, self.device)
+        self.loss_fn = torch.compile(loss_module) if cfg.train.compile else loss_module
         self.epoch = 0
         self._tensorboard = None
+        distributed.barrier(self.world)  # every rank has checked the folder before rank 0 writes
 
     # ------------------------------------------------------------------ state
     def _state(self) -> dict[str, Any]:
@@ -176,6 +185,7 @@ class Trainer:
                 },
                 "hardware": {
                     "device": str(self.device),
+                    "processes": self.world.size,
                     "name": hardware.describe(self.device),
                     "autocast": str(self.autocast_dtype) if self.autocast_dtype else "fp32",
                 },
@@ -258,13 +268,15 @@ class Trainer:
         """Train to `train.epochs` (continuing the run if resuming); returns the final policy."""
         cfg = self.config.train
         resumes: list[dict[str, Any]] = []
+        main = self.world.main
         if self.resume:
             self._load_state()
-            remove_leftovers(self.run_dir)
-            self._trim_metrics()
+            if main:
+                remove_leftovers(self.run_dir)
+                self._trim_metrics()
             resumes = read_json(self.run.config_file).get("resumes", [])
             changes = self._changes
-            if changes:
+            if changes and main:
                 print(
                     f"{self.run_dir}: resuming at epoch {self.epoch} with "
                     + ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()),
@@ -273,16 +285,19 @@ class Trainer:
             resumes.append(
                 {"epoch": self.epoch, "changes": {k: list(v) for k, v in changes.items()}}
             )
-        elif self.run.metrics_file.exists():
+        elif self.run.metrics_file.exists() and main:
             rewrite_jsonl(self.run.metrics_file, [])  # a restart: see _check_new_folder
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._write_manifest(resumes)
-        if cfg.tensorboard:
+        if main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            self._write_manifest(resumes)
+        if cfg.tensorboard and main:
             self._tensorboard = _tensorboard_writer(self.run_dir)
 
         for epoch in range(self.epoch + 1, cfg.epochs + 1):
             row = self._train_epoch(epoch)
             self.epoch = epoch
+            if not main:
+                continue  # rank 0 validates, saves and logs
             if self.val_set is not None:
                 row["val_loss"] = self._validation_loss(epoch)
             if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
@@ -301,9 +316,12 @@ class Trainer:
                 self._save_state()
         if self._tensorboard is not None:
             self._tensorboard.close()
-        return save_policy(
-            self.policy, self.run.policy_dir, {"epoch": self.epoch}, self._observation_spec()
-        )
+        if main:
+            save_policy(
+                self.policy, self.run.policy_dir, {"epoch": self.epoch}, self._observation_spec()
+            )
+        distributed.barrier(self.world)
+        return self.run.policy_dir
 
     def _observation_spec(self) -> ObservationSpec:
         data = self.config.data
@@ -325,8 +343,9 @@ class Trainer:
         cfg = self.config.train
         alpha = self._alpha(epoch)
         seed = cfg.seed * 1_000_003 + epoch
-        torch.manual_seed(seed)
-        order = torch.Generator().manual_seed(seed)
+        world = self.world
+        torch.manual_seed(seed + world.rank * 7_919)  # each rank its own noise; rank 0 = 1 process
+        order = torch.Generator().manual_seed(seed)  # the same data order on every rank
         self.policy.train()
         # Loss sums stay on the device (float64: the same numbers as Python floats); reading
         # them, the finiteness check and the progress bar synchronise with the device only
@@ -344,15 +363,18 @@ class Trainer:
             unit_scale=True,
         )
         shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.uses_alpha else {}
-        batches = self.train_set.batches(cfg.batch_size, order)
+        batches = self.train_set.batches(cfg.batch_size, order, part=(world.rank, world.size))
         last = -(-len(self.train_set) // cfg.batch_size) - 1
         for step, batch in enumerate(batches):
             with self._autocast():
                 terms = self.loss_fn(batch, alpha)
             loss = terms["loss"]
             nonfinite |= ~torch.isfinite(loss.detach())
-            if (step % sync_every == 0 or step == last) and bool(nonfinite):
-                self._non_finite(epoch, step, terms)
+            if step % sync_every == 0 or step == last:
+                if world.distributed:  # one rank's bad loss stops every rank
+                    nonfinite = distributed.all_reduce_sum(nonfinite.float(), world) > 0
+                if bool(nonfinite):
+                    self._non_finite(epoch, step, terms)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -362,13 +384,19 @@ class Trainer:
             count += n
             for key, value in terms.items():
                 sums[key] = sums.get(key, 0.0) + value.detach().double() * n
-            bar.update(n)
+            bar.update(n * world.size)
             if step % sync_every == 0:
                 bar.set_postfix(
                     {k: f"{v.item() / count:.4f}" for k, v in sums.items()} | shown_alpha,
                     refresh=False,
                 )
         bar.close()
+        if world.distributed:  # the epoch's means over every rank's samples
+            keys = sorted(sums)
+            total = torch.stack([*(sums[k] for k in keys), torch.tensor(float(count),
+                                 dtype=torch.float64, device=self.device)])  # fmt: skip
+            total = distributed.all_reduce_sum(total, world)
+            sums, count = dict(zip(keys, total[:-1], strict=True)), int(total[-1].item())
         lr = self.optimizer.param_groups[0]["lr"]
         if self.scheduler:
             self.scheduler.step()
@@ -470,4 +498,11 @@ def train(
     progress: bool = True,
 ) -> Path:
     """Train (or resume) one run; returns the final policy folder."""
-    return Trainer(config, run_dir, evaluate, progress, resume).fit()
+    world = distributed.World.from_env()
+    try:
+        final = Trainer(config, run_dir, evaluate, progress, resume).fit()
+    except BaseException:
+        distributed.abort(world)
+        raise
+    distributed.stop(world)
+    return final
