@@ -175,6 +175,29 @@ def test_fused_inference_attention_matches_reference_layout():
     torch.testing.assert_close(fused2, reference2, atol=1e-5, rtol=1e-4)
 
 
+def test_inference_denoising_step_matches_the_reference_network_after_training():
+    """`denoise_step` (fused attention, BatchNorm folded to scale and shift, cached position)
+    equals the module layout in eval mode, also once BatchNorm has running statistics."""
+    torch.manual_seed(0)
+    policy = build_policy(PolicyConfig(kind="diffusion_bc"))
+    denoiser = policy.denoiser
+    features = torch.randn(6, policy.config.feature_dim)
+    for _ in range(3):  # training-mode passes move the running statistics off their init
+        denoiser(features, torch.randn(6, 2), torch.rand(6, 1))
+    denoiser.eval()
+    noisy, time_input = torch.randn(6, 2), torch.rand(6, 1)
+    reference = denoiser(features, noisy, time_input)  # grad enabled -> module layout
+    with torch.no_grad():
+        fused = denoiser(features, noisy, time_input)
+        bn = denoiser.blocks[0].norm1
+        bn.running_mean.add_(0.5)  # a changed buffer must rebuild the folded tensors
+        moved = denoiser(features, noisy, time_input)
+    torch.testing.assert_close(fused, reference, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(moved, denoiser(features, noisy, time_input).detach(), atol=1e-5,
+                               rtol=1e-4)  # fmt: skip
+    assert not torch.allclose(moved, fused)
+
+
 @pytest.mark.parametrize(
     "options",
     [

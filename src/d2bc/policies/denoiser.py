@@ -55,51 +55,58 @@ class TransformerBlock(nn.Module):
             q, k, v = self.to_qkv(x).chunk(3, dim=-1)
             attn, _ = self.attn(q, k, v, need_weights=False)
             attn = self.attn_to_token(attn)
-        else:
-            attn = self._fused_attention(x)
-        h = self._norm(self.norm1, (attn + x) / RESIDUAL_SCALE)
-        return self._norm(self.norm2, (self.ff(h) + h) / RESIDUAL_SCALE)
-
-    def _fused_attention(self, x: torch.Tensor) -> torch.Tensor:
-        """Inference path, equal to the reference layout up to float rounding.
-
-        Linear(64 -> 3x1024) followed by the attention module's own Linear(1024 -> 1024) per
-        q, k, v is one affine map 64 -> 1024 each; likewise out_proj then 1024 -> 64. Folding
-        them reads 0.8 MB of weights per block instead of 17 MB: the denoising loop becomes
-        cheap next to the encoder.
-        """
-        w_qkv, b_qkv, w_out, b_out = self._fused_weights()
-        batch, tokens, _ = x.shape
-        heads = self.attn.num_heads
-        qkv = F.linear(x, w_qkv, b_qkv).view(batch, tokens, 3, heads, -1).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
-        return F.linear(out.transpose(1, 2).reshape(batch, tokens, -1), w_out, b_out)
+            h = self._norm(self.norm1, (attn + x) / RESIDUAL_SCALE)
+            return self._norm(self.norm2, (self.ff(h) + h) / RESIDUAL_SCALE)
+        return block_step(x, self.inference_tensors(), self.attn.num_heads)
 
     @torch.no_grad()
-    def _fused_weights(self) -> tuple[torch.Tensor, ...]:
-        params = (
-            self.to_qkv.weight,
-            self.to_qkv.bias,
-            self.attn.in_proj_weight,
-            self.attn.in_proj_bias,
-            self.attn.out_proj.weight,
-            self.attn.out_proj.bias,
-            self.attn_to_token.weight,
-            self.attn_to_token.bias,
-        )
+    def inference_tensors(self) -> tuple[torch.Tensor, ...]:
+        """The block as plain tensors for `block_step`, rebuilt when a weight changes.
+
+        Linear(64 -> 3x1024) followed by the attention module's own Linear(1024 -> 1024) per
+        q, k, v is one affine map 64 -> 1024 each; likewise out_proj then 1024 -> 64: 0.8 MB
+        of weights per block instead of 17 MB. BatchNorm with running statistics after the
+        1 / 1.414 is one affine map per channel, y * scale + shift.
+        """
+        params = [self.to_qkv.weight, self.to_qkv.bias, self.attn.in_proj_weight,
+                  self.attn.in_proj_bias, self.attn.out_proj.weight, self.attn.out_proj.bias,
+                  self.attn_to_token.weight, self.attn_to_token.bias,
+                  *self.ff.parameters(), *self.norm1.parameters(), *self.norm1.buffers(),
+                  *self.norm2.parameters(), *self.norm2.buffers()]  # fmt: skip
         # Tensor versions change on every in-place update (optimiser step, load_state_dict).
         key = tuple((p.data_ptr(), p._version, p.dtype) for p in params)
-        if getattr(self, "_fused_key", None) != key:
-            w1, b1, w_in, b_in, w_o, b_o, w_t, b_t = params
+        if getattr(self, "_inference_key", None) != key:
+            w1, b1, w_in, b_in, w_o, b_o, w_t, b_t = params[:8]
             width = w_in.shape[0] // 3
             ws, bs = [], []
             for j in range(3):
                 rows = slice(j * width, (j + 1) * width)
                 ws.append(w_in[rows] @ w1[rows])
                 bs.append(w_in[rows] @ b1[rows] + b_in[rows])
-            self._fused = (torch.cat(ws), torch.cat(bs), w_t @ w_o, w_t @ b_o + b_t)
-            self._fused_key = key
-        return self._fused
+            norms = []
+            for norm in (self.norm1, self.norm2):
+                assert norm.running_mean is not None and norm.running_var is not None
+                inv = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+                norms.append((inv / RESIDUAL_SCALE, norm.bias - norm.running_mean * inv))
+            ff1, ff2 = self.ff[0], self.ff[2]
+            self._inference = (torch.cat(ws), torch.cat(bs), w_t @ w_o, w_t @ b_o + b_t,
+                               *norms[0], ff1.weight, ff1.bias, ff2.weight, ff2.bias,
+                               *norms[1])  # fmt: skip
+            self._inference_key = key
+        return self._inference
+
+
+def block_step(x: torch.Tensor, tensors: tuple[torch.Tensor, ...], heads: int) -> torch.Tensor:
+    """A `TransformerBlock` in eval mode from its `inference_tensors`, equal to the reference
+    layout up to float rounding: 9 operations instead of about 20."""
+    w_qkv, b_qkv, w_out, b_out, scale1, shift1, w_ff1, b_ff1, w_ff2, b_ff2, scale2, shift2 = tensors
+    batch, tokens, _ = x.shape
+    qkv = F.linear(x, w_qkv, b_qkv).view(batch, tokens, 3, heads, -1).permute(2, 0, 3, 1, 4)
+    attn = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
+    attn = F.linear(attn.transpose(1, 2).reshape(batch, tokens, -1), w_out, b_out)
+    h = torch.addcmul(shift1, attn + x, scale1)
+    ff = F.linear(F.gelu(F.linear(h, w_ff1, b_ff1)), w_ff2, b_ff2)
+    return torch.addcmul(shift2, ff + h, scale2)
 
 
 class TransformerDenoiser(nn.Module):
@@ -143,16 +150,38 @@ class TransformerDenoiser(nn.Module):
         """Token of the normalised time t/T, shape (N, 1) -> (N, token_dim)."""
         return self.time_to_token(self.time_embed(time_input)) + self._position(1, time_input)
 
+    def action_position(self, like: torch.Tensor) -> torch.Tensor:
+        """The action token's position embedding (a constant: samplers compute it once)."""
+        return self._position(2, like)
+
     def predict_noise(
-        self, noisy_action: torch.Tensor, time_token: torch.Tensor, obs_token: torch.Tensor
+        self,
+        noisy_action: torch.Tensor,
+        time_token: torch.Tensor,
+        obs_token: torch.Tensor,
+        action_position: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The per-step part of the network: everything that depends on the noisy action."""
-        action_token = self.action_to_token(self.action_embed(noisy_action))
-        action_token = action_token + self._position(2, noisy_action)
+        if action_position is None:
+            action_position = self.action_position(noisy_action)
+        if not (self.training or torch.is_grad_enabled()):
+            tensors = self.inference_tensors()
+            return denoise_step(noisy_action, time_token, obs_token, action_position, tensors,
+                                self.blocks[0].attn.num_heads)  # fmt: skip
+        action_token = self.action_to_token(self.action_embed(noisy_action)) + action_position
         x = torch.stack(torch.broadcast_tensors(time_token, action_token, obs_token), dim=1)
         for block in self.blocks:
             x = block(x)
         return self.head(x.flatten(1))
+
+    @torch.no_grad()
+    def inference_tensors(self) -> tuple:
+        """The per-step network as plain tensors for `denoise_step` (each block's cached)."""
+        first, second = self.action_embed[0], self.action_embed[2]
+        embed = (first.weight, first.bias, second.weight, second.bias,
+                 self.action_to_token.weight, self.action_to_token.bias)  # fmt: skip
+        blocks = tuple(block.inference_tensors() for block in self.blocks)  # type: ignore[operator]
+        return embed, blocks, (self.head.weight, self.head.bias)
 
     def forward(
         self,
@@ -166,3 +195,22 @@ class TransformerDenoiser(nn.Module):
             self.time_token(time_input),
             self.observation_token(features, drop_context),
         )
+
+
+def denoise_step(
+    noisy_action: torch.Tensor,
+    time_token: torch.Tensor,
+    obs_token: torch.Tensor,
+    action_position: torch.Tensor,
+    tensors: tuple,
+    heads: int,
+) -> torch.Tensor:
+    """`TransformerDenoiser.predict_noise` in eval mode as a pure function of tensors (what
+    a sampler calls once per step; nothing in it depends on Python state)."""
+    (w1, b1, w2, b2, w_token, b_token), blocks, (w_head, b_head) = tensors
+    embedded = F.linear(F.leaky_relu(F.linear(noisy_action, w1, b1)), w2, b2)
+    action_token = F.linear(embedded, w_token, b_token) + action_position
+    x = torch.stack(torch.broadcast_tensors(time_token, action_token, obs_token), dim=1)
+    for block in blocks:
+        x = block_step(x, block, heads)
+    return F.linear(x.flatten(1), w_head, b_head)

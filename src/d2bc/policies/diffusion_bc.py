@@ -61,11 +61,13 @@ class DiffusionBCPolicy(Policy):
             unconditional = denoiser.observation_token(features, drop_all)
             obs_token = torch.cat([obs_token, unconditional.repeat_interleave(num_samples, 0)])
 
+        position = denoiser.action_position(features)
+
         def predict(sample: torch.Tensor, time_token: torch.Tensor) -> torch.Tensor:
             if not guided:
-                return denoiser.predict_noise(sample, time_token, obs_token)
+                return denoiser.predict_noise(sample, time_token, obs_token, position)
             eps_c, eps_u = denoiser.predict_noise(
-                torch.cat([sample, sample]), time_token, obs_token
+                torch.cat([sample, sample]), time_token, obs_token, position
             ).chunk(2)
             return (1 + cfg.guidance_weight) * eps_c - cfg.guidance_weight * eps_u
 
