@@ -364,6 +364,8 @@ class Trainer:
         )
         shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.uses_alpha else {}
         batches = self.train_set.batches(cfg.batch_size, order, part=(world.rank, world.size))
+        if self.device.type == "cuda":
+            batches = _to_device(batches, self.device)
         last = -(-len(self.train_set) // cfg.batch_size) - 1
         for step, batch in enumerate(batches):
             with self._autocast():
@@ -478,6 +480,13 @@ def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
     return flat
+
+
+def _to_device(batches, device: torch.device):
+    """Batches pinned and copied without blocking the host: the host gathers the next batch
+    while the GPU still works on this one."""
+    for batch in batches:
+        yield {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
 
 
 def _tensorboard_writer(run_dir: Path):
