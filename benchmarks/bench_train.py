@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import benchmark_parser, hardware, median_seconds
+from common import benchmark_parser, hardware, median_seconds, training_step
 from d2bc.data.dataset import StackedFrameDataset
 from d2bc.data.store import EpisodeStore, StoreSpec
 from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
@@ -36,17 +36,8 @@ def step_fn(
     policy = build_policy(config).to(device)
     if channels_last:
         policy.use_channels_last()
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else nullcontext()
-
-    def step() -> None:
-        with autocast:
-            loss = policy.loss(batch, 0.3)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    return step
+    return training_step(policy, batch, autocast)
 
 
 def main() -> None:

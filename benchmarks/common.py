@@ -32,6 +32,20 @@ def median_seconds(
     return statistics.median(times)
 
 
+def training_step(policy: torch.nn.Module, batch: dict, autocast) -> Callable[[], None]:
+    """One Adam step of `policy` on `batch` under `autocast` (a context manager)."""
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+
+    def step() -> None:
+        with autocast:
+            loss = policy.loss(batch, 0.3)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return step
+
+
 def hardware(device: torch.device) -> dict[str, object]:
     return {"device": str(device), "name": describe(device), "torch": torch.__version__}
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import hardware, median_seconds
+from common import hardware, median_seconds, training_step
 from d2bc.data.dataset import StackedFrameDataset
 from d2bc.data.store import EpisodeStore, StoreSpec
 from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
@@ -117,15 +117,7 @@ def training(args, device: torch.device, batch: dict, errors: dict) -> dict:
             def measure(kind=kind, variant=variant) -> float:
                 config = policy_config(kind, args.size, args.tiny)
                 policy, autocast = prepared(config, device, variant, False, args.tiny)
-                opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
-
-                def step() -> None:
-                    with autocast:
-                        loss = policy.loss(batch, 0.3)["loss"]
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    opt.step()
-
+                step = training_step(policy, batch, autocast)
                 return len(batch["action"]) / median_seconds(step, device, args.repeats, 3)
 
             rate = attempt(measure, errors, f"training/{variant}/{kind}")
