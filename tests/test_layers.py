@@ -1,0 +1,53 @@
+"""The package's import structure mirrors the data flow: no module imports a layer above it.
+
+cli -> experiments -> report -> evaluate -> train -> runs, config -> envs -> policies -> data
+                                                 (errors, files, progress, hardware: anywhere)
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import d2bc
+
+PACKAGE = Path(d2bc.__file__).parent
+# Each top-level part and the parts it must never import (everything above it in the flow).
+FORBIDDEN = {
+    "data": {"policies", "envs", "config", "runs", "train", "evaluate", "report", "experiments", "cli"},
+    "policies": {"envs", "config", "runs", "train", "evaluate", "report", "experiments", "cli"},
+    "envs": {"policies", "runs", "train", "evaluate", "report", "experiments", "cli"},
+    "config": {"runs", "train", "evaluate", "report", "experiments", "cli"},
+    "runs": {"train", "evaluate", "report", "experiments", "cli"},
+    "train": {"evaluate", "report", "experiments", "cli"},
+    "evaluate": {"train", "report", "experiments", "cli"},
+    "report": {"experiments", "cli"},
+    "experiments": {"cli"},
+}  # fmt: skip
+
+
+def imported_parts(path: Path) -> set[str]:
+    parts = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = []
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names = [node.module]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        for name in names:
+            if name.startswith("d2bc."):
+                parts.add(name.split(".")[1])
+    return parts
+
+
+def test_no_module_imports_a_layer_above_it():
+    violations = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        part = path.relative_to(PACKAGE).parts[0].removesuffix(".py")
+        for imported in imported_parts(path) & FORBIDDEN.get(part, set()):
+            violations.append(f"{path.relative_to(PACKAGE)} imports d2bc.{imported}")
+    assert violations == []
+
+
+def test_the_rule_sees_imports():
+    assert "data" in imported_parts(PACKAGE / "policies" / "observation.py")
