@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from d2bc.envs.driving.diversity import diversity
 from d2bc.envs.driving.env import load_town
-from d2bc.evaluate.diversity import diversity
 from d2bc.evaluate.sweep import (
     RolloutLog,
     load_trajectory,

@@ -19,15 +19,15 @@ from d2bc.envs.driving.demonstrations import (
     route_free_routes,
     training_route,
 )
-from d2bc.envs.driving.env import load_town
-from d2bc.envs.driving.routes import route_from_nodes
-from d2bc.errors import D2BCError
-from d2bc.evaluate.diversity import (
+from d2bc.envs.driving.diversity import (
     decision_sequence,
     diversity,
     mean_pairwise_distance,
     route_entropy,
 )
+from d2bc.envs.driving.env import load_town
+from d2bc.envs.driving.routes import route_from_nodes
+from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import Rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, sweep, top_checkpoints
 from d2bc.experiments import driving

@@ -15,9 +15,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from d2bc.envs.driving.bev import TownRaster
+from d2bc.envs.driving.diversity import diversity
 from d2bc.envs.driving.env import load_town
 from d2bc.errors import D2BCError
-from d2bc.evaluate.diversity import diversity
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
 from d2bc.files import atomic_write_bytes
 from d2bc.policies.registry import method_order
