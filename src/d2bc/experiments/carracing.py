@@ -21,8 +21,9 @@ from d2bc.config import RunConfig, preset
 from d2bc.envs.carracing.env import ENV_ID, MAX_STEPS, SUCCESS_SCORE, make_carracing
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
+from d2bc.envs.vector import GymVectorEnv
 from d2bc.errors import D2BCError
-from d2bc.evaluate.runner import GymVectorEnv, policy_decider, run_episodes
+from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_path, atomic_write_bytes, sha256_json
 from d2bc.hardware import resolve_device
