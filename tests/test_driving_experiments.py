@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import tiny_policy_config
 from d2bc.data.store import EpisodeStore
 from d2bc.envs.driving.demonstrations import (
     MANOEUVRES,
@@ -33,6 +34,7 @@ from d2bc.evaluate.sweep import Checkpoint, RolloutLog, sweep, top_checkpoints
 from d2bc.experiments import driving
 from d2bc.experiments.carla_free import EXPERIMENT as FREE
 from d2bc.experiments.carla_route import EXPERIMENT as ROUTE
+from d2bc.policies import build_policy, save_policy
 from d2bc.report.tables import read_csv
 from test_driving import DATA
 
@@ -169,10 +171,12 @@ class FakeEvaluator:
 
 
 def fake_checkpoints(root: Path, epochs=(1, 2, 3)) -> list[Checkpoint]:
+    """Checkpoint folders with a real policy config and stand-in weights (one per epoch)."""
     found = []
+    policy = build_policy(tiny_policy_config("mse_bc"))
     for e in epochs:
         folder = root / "run" / f"epoch_{e:04d}"
-        folder.mkdir(parents=True, exist_ok=True)
+        save_policy(policy, folder)
         (folder / "model.safetensors").write_bytes(f"weights {e}".encode())
         found.append(Checkpoint("M", "run", e, folder))
     return found

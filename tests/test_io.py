@@ -84,3 +84,44 @@ def test_bad_config_json(tmp_path):
     cfg.write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(D2BCError, match="expected 'd2bc-policy'"):
         load_policy(tmp_path / "p")
+
+
+@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc"])
+def test_bf16_inference_stays_close_to_fp32(kind):
+    """The encoder in bf16 (`inference_precision`) moves actions by bf16 rounding only; the
+    denoiser stays fp32, so the same generator gives nearly the same samples."""
+    policy = trained_like(kind)
+    obs = torch.randint(0, 255, (4, 2, 16, 16), dtype=torch.uint8)
+    policy.config.inference_precision = "fp32"
+    fp32 = policy.act(obs, 3, torch.Generator().manual_seed(0))
+    policy.config.inference_precision = "bf16"
+    bf16 = policy.act(obs, 3, torch.Generator().manual_seed(0))
+    assert bf16.dtype == torch.float32
+    assert not torch.equal(bf16, fp32)  # it really ran in bf16
+    torch.testing.assert_close(bf16, fp32, atol=0.05, rtol=0.0)
+
+
+def test_a_policy_saved_before_inference_precision_existed_loads_as_fp32(tmp_path):
+    from d2bc.evaluate.sweep import Checkpoint, fingerprint
+    from d2bc.files import sha256_json
+    from d2bc.policies.io import weights_digest
+
+    save_policy(trained_like("mse_bc"), tmp_path / "p")
+    assert load_policy(tmp_path / "p").config.inference_precision == "auto"  # today's default
+    cfg = tmp_path / "p" / "config.json"
+    payload = json.loads(cfg.read_text())
+    del payload["policy"]["inference_precision"]
+    cfg.write_text(json.dumps(payload))
+    assert load_policy(tmp_path / "p").config.inference_precision == "fp32"
+    # ... and its sweep fingerprint is the one computed before the field existed.
+    ckpt = Checkpoint("MSE-BC", "run", 1, tmp_path / "p")
+    before = sha256_json({"stage": "s", "town": "Town01", "weights": weights_digest(cfg.parent),
+                          "settings": {"seed": 0}})  # fmt: skip
+    assert fingerprint("s", ckpt, "Town01", {"seed": 0}) == before
+    payload["policy"]["inference_precision"] = "bf16"
+    cfg.write_text(json.dumps(payload))
+    assert fingerprint("s", ckpt, "Town01", {"seed": 0}) != before
+    payload["policy"]["inference_precision"] = "fp16"
+    cfg.write_text(json.dumps(payload))
+    with pytest.raises(D2BCError, match=r"policy.inference_precision = 'fp16'.*one of"):
+        load_policy(tmp_path / "p")

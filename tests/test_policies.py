@@ -198,6 +198,38 @@ def test_inference_denoising_step_matches_the_reference_network_after_training()
     assert not torch.allclose(moved, fused)
 
 
+@pytest.mark.parametrize("batch", [1, 7])
+def test_numpy_cpu_step_matches_the_torch_step(batch):
+    """The NumPy step (re-associated attention) equals PyTorch's `denoise_step` up to float
+    rounding, follows a weight update, and autocast keeps the PyTorch path."""
+    from d2bc.policies.denoiser import denoise_step
+
+    torch.manual_seed(0)
+    policy = build_policy(PolicyConfig(kind="diffusion_bc"))
+    denoiser = policy.denoiser
+    for _ in range(2):  # move BatchNorm's running statistics off their init
+        denoiser(torch.randn(8, policy.config.feature_dim), torch.randn(8, 2), torch.rand(8, 1))
+    denoiser.eval()
+    with torch.no_grad():
+        features = torch.randn(batch, policy.config.feature_dim)
+        obs = denoiser.observation_token(features)
+        time = denoiser.time_token(torch.rand(1, 1))[0]
+        position = denoiser.action_position(features)
+        noisy = torch.randn(batch, 2)
+
+        def torch_step():
+            return denoise_step(noisy, time, obs, position, denoiser.inference_tensors(), 16)
+
+        numpy_step = denoiser.predict_noise(noisy, time, obs, position)
+        torch.testing.assert_close(numpy_step, torch_step(), atol=1e-6, rtol=1e-5)
+        denoiser.head.weight.mul_(-1.0)  # an in-place update must rebuild the NumPy maps
+        denoiser.blocks[1].ff[0].bias.add_(0.3)
+        torch.testing.assert_close(denoiser.predict_noise(noisy, time, obs, position),
+                                   torch_step(), atol=1e-6, rtol=1e-5)  # fmt: skip
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # PyTorch's path: bf16 out
+            assert denoiser.predict_noise(noisy, time, obs, position).dtype == torch.bfloat16
+
+
 @pytest.mark.parametrize(
     "options",
     [

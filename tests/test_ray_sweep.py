@@ -77,10 +77,18 @@ def compared(rows: list[dict]) -> list[tuple]:
     return [tuple(r[k] for k in COMPARED) for r in rows]
 
 
+@pytest.fixture
+def one_thread():
+    """As each Ray worker (CPU kernels round by thread count); restored for later tests."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def test_a_ray_sweep_equals_the_in_process_sweep_and_survives_a_dead_worker(
-    tmp_path, checkpoints, local_ray
+    tmp_path, checkpoints, local_ray, one_thread
 ):
-    torch.set_num_threads(1)  # as each Ray worker: CPU kernels round by thread count
     evaluator = driving._Evaluator(FREE, PRESET, 0, DATA, False)
     local = run_sweep(tmp_path / "local", checkpoints, evaluator)
     assert len(local) == 6 and len({r["epoch"] for r in local}) == 3

@@ -16,11 +16,11 @@ from typing import Any
 from d2bc.data.frames import STACK_STARTS
 from d2bc.errors import D2BCError
 from d2bc.files import read_json
+from d2bc.hardware import PRECISIONS
 from d2bc.policies.alpha import AlphaSchedule
 from d2bc.policies.config import DiffusionConfig, PolicyConfig, from_dict
 
 LR_SCHEDULES = ("fixed", "cosine")
-PRECISIONS = ("fp32", "bf16", "auto")
 NORMALIZE_MODES = ("bounds", "data")
 
 

@@ -9,6 +9,8 @@ import torch
 
 from d2bc.errors import D2BCError
 
+PRECISIONS = ("fp32", "bf16", "auto")  # auto: bf16 where the hardware has fast bf16
+
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
@@ -38,6 +40,11 @@ def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     return torch.bfloat16 if cpu_has_fast_bf16() else None
+
+
+def precision_name(name: str, device: torch.device) -> str:
+    """What precision `name` resolves to on `device`: "fp32" or "bf16"."""
+    return "fp32" if resolve_precision(name, device) is None else "bf16"
 
 
 def describe(device: torch.device) -> str:

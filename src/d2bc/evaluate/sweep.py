@@ -28,7 +28,8 @@ from d2bc.files import (
     rewrite_jsonl,
     sha256_json,
 )
-from d2bc.policies.io import weights_digest
+from d2bc.hardware import resolve_device
+from d2bc.policies.io import results_identity
 from d2bc.progress import tqdm
 from d2bc.runs import RunDir
 
@@ -157,8 +158,8 @@ class Evaluator(Protocol):
 
 
 def fingerprint(stage: str, ckpt: Checkpoint, town: str, settings: dict[str, Any]) -> str:
-    weights = weights_digest(ckpt.path)
-    return sha256_json({"stage": stage, "town": town, "weights": weights, "settings": settings})
+    policy = results_identity(ckpt.path, resolve_device("auto"))
+    return sha256_json({"stage": stage, "town": town, **policy, "settings": settings})
 
 
 def sweep(

@@ -32,7 +32,7 @@ from d2bc.policies.io import (
     check_policy_fits,
     read_observation_spec,
     read_policy_config,
-    weights_digest,
+    results_identity,
 )
 from d2bc.policies.observation import ObservationSpec
 from d2bc.policies.registry import method_name, method_order
@@ -180,7 +180,7 @@ def evaluate_stage(
             raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
         policy_dir = RunDir(run).policy_dir
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate carracing")
-        fingerprint = sha256_json({**policy_settings, "weights": weights_digest(policy_dir)})
+        fingerprint = sha256_json({**policy_settings, **results_identity(policy_dir, device)})
         file = out / "episodes" / f"{run.name}.npz"
         if not _reusable(file, fingerprint):
             todo.append((run, policy_dir, file, fingerprint))

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from d2bc.errors import D2BCError
+from d2bc.hardware import resolve_precision
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.encoder import VisualEncoder
 from d2bc.policies.normalizer import ActionNormalizer
@@ -106,8 +107,10 @@ class Policy(nn.Module):
         if num_samples < 1:
             raise D2BCError(f"num_samples = {num_samples} is invalid: expected >= 1")
         with evaluation_mode(self):
-            features = self.encoder(self.prepare_obs(obs))
-            actions = self.sample_from_features(features, num_samples, generator)
+            dtype = resolve_precision(self.config.inference_precision, self.device)
+            with torch.autocast(self.device.type, dtype=dtype, enabled=dtype is not None):
+                features = self.encoder(self.prepare_obs(obs))
+            actions = self.sample_from_features(features.float(), num_samples, generator)
         actions = self.normalizer.unnormalize(actions.float())
         return torch.maximum(torch.minimum(actions, self.action_high), self.action_low)
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from d2bc.errors import D2BCError
+from d2bc.hardware import PRECISIONS
 from d2bc.policies.registry import policy_kinds
 
 SAMPLERS = ("ddpm", "ddim")
@@ -86,6 +87,10 @@ class PolicyConfig:
     aux_hidden: tuple[int, ...] = (2048, 512, 128, 32)
     aux_dropout: float = 0.3
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    # The encoder's precision in `act` (the denoiser stays fp32: in bf16 its tiny steps run
+    # slower on CPUs, and rounding would compound over the steps). Configs saved before this
+    # field existed ran fp32, and load so.
+    inference_precision: str = field(default="auto", metadata={"absent": "fp32"})
 
     @property
     def feature_dim(self) -> int:
@@ -129,14 +134,23 @@ class PolicyConfig:
         for name in ("embed_dim", "token_dim", "num_blocks", "num_heads", "ff_dim"):
             _check(getattr(self, name) >= 1, f"policy.{name}", getattr(self, name), ">= 1")
         _check(0.0 <= self.aux_dropout < 1.0, "policy.aux_dropout", self.aux_dropout, "in [0, 1)")
+        _check(
+            self.inference_precision in PRECISIONS,
+            "policy.inference_precision",
+            self.inference_precision,
+            f"one of {PRECISIONS}",
+        )
         self.diffusion.validate()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = "policy config") -> PolicyConfig:
-        return from_dict(cls, data, source)
+    def from_dict(
+        cls, data: dict[str, Any], source: str = "policy config", complete: bool = False
+    ) -> PolicyConfig:
+        """Typed and checked; `complete` for a saved policy, where a missing key is an error."""
+        return from_dict(cls, data, source, complete)
 
 
 def _check(ok: bool, name: str, value: object, expected: str) -> None:
@@ -147,7 +161,8 @@ def _check(ok: bool, name: str, value: object, expected: str) -> None:
 def from_dict(cls: type, data: Any, source: str, complete: bool = False) -> Any:
     """Build a (nested) dataclass from a plain dict, checking every value against the field's
     type and rejecting unknown keys by name; with `complete`, missing keys too (a saved run's
-    configuration must say everything, never fall back to today's defaults)."""
+    configuration must say everything, never fall back to today's defaults; a field added
+    later names the value its absence meant in its metadata, "absent")."""
     if not isinstance(data, dict):
         raise D2BCError(
             f"{source}: expected a mapping for {cls.__name__}, got {type(data).__name__} {data!r}"
@@ -158,6 +173,9 @@ def from_dict(cls: type, data: Any, source: str, complete: bool = False) -> Any:
         raise D2BCError(
             f"{source}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(fields)}"
         )
+    if complete:  # a field added after a file was saved says what its absence meant
+        data = {**{n: f.metadata["absent"] for n, f in fields.items() if "absent" in f.metadata},
+                **data}  # fmt: skip
     missing = sorted(set(fields) - set(data))
     if complete and missing:
         raise D2BCError(f"{source}: missing field(s) {missing} of {cls.__name__}")

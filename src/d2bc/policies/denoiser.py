@@ -7,13 +7,19 @@ not depend on the noisy action, so sampling computes them once and reuses them a
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from d2bc.policies.config import PolicyConfig
+from d2bc.policies.denoiser_cpu import CpuDenoiseStep, runs_on_cpu_kernel, single_threaded_blas
 
 RESIDUAL_SCALE = 1.414  # the reference code's constant, kept exactly
+# (noisy_action, time_token, obs_token, action_position) -> predicted noise
+NoisePredictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class TimeSiren(nn.Module):
@@ -165,9 +171,8 @@ class TransformerDenoiser(nn.Module):
         if action_position is None:
             action_position = self.action_position(noisy_action)
         if not (self.training or torch.is_grad_enabled()):
-            tensors = self.inference_tensors()
-            return denoise_step(noisy_action, time_token, obs_token, action_position, tensors,
-                                self.blocks[0].attn.num_heads)  # fmt: skip
+            with self.sampling_steps(obs_token) as step:
+                return step(noisy_action, time_token, obs_token, action_position)
         action_token = self.action_to_token(self.action_embed(noisy_action)) + action_position
         x = torch.stack(torch.broadcast_tensors(time_token, action_token, obs_token), dim=1)
         for block in self.blocks:
@@ -182,6 +187,33 @@ class TransformerDenoiser(nn.Module):
                  self.action_to_token.weight, self.action_to_token.bias)  # fmt: skip
         blocks = tuple(block.inference_tensors() for block in self.blocks)  # type: ignore[operator]
         return embed, blocks, (self.head.weight, self.head.bias)
+
+    @contextlib.contextmanager
+    def sampling_steps(self, obs_token: torch.Tensor) -> Iterator[NoisePredictor]:
+        """`predict_noise` for the steps of one sampling call, its weights looked up once: in
+        eval mode without gradients, the NumPy step for float32 CPU tensors outside autocast
+        (BLAS held to one thread meanwhile), else PyTorch's `denoise_step`."""
+        if self.training or torch.is_grad_enabled():
+            yield self.predict_noise
+        elif runs_on_cpu_kernel(obs_token):
+            numpy_step = self.cpu_step()
+            with single_threaded_blas():
+                yield lambda *inputs: torch.from_numpy(numpy_step(*(t.numpy() for t in inputs)))
+        else:
+            tensors, heads = self.inference_tensors(), self.blocks[0].attn.num_heads
+            yield lambda *inputs: denoise_step(*inputs, tensors, heads)
+
+    @torch.no_grad()
+    def cpu_step(self) -> CpuDenoiseStep:
+        """The NumPy step for the current weights, rebuilt when one changes."""
+        tensors = self.inference_tensors()
+        embed, blocks, head = tensors
+        # Each block's tuple is rebuilt on a weight change; the embedding and head are parameters.
+        key = (*map(id, blocks), *((t.data_ptr(), t._version) for t in (*embed, *head)))
+        if getattr(self, "_cpu_key", None) != key:
+            self._cpu_step = CpuDenoiseStep(tensors, self.blocks[0].attn.num_heads)
+            self._cpu_key, self._cpu_blocks = key, blocks  # held: ids in the key stay unique
+        return self._cpu_step
 
     def forward(
         self,

@@ -62,15 +62,6 @@ class DiffusionBCPolicy(Policy):
             obs_token = torch.cat([obs_token, unconditional.repeat_interleave(num_samples, 0)])
 
         position = denoiser.action_position(features)
-
-        def predict(sample: torch.Tensor, time_token: torch.Tensor) -> torch.Tensor:
-            if not guided:
-                return denoiser.predict_noise(sample, time_token, obs_token, position)
-            eps_c, eps_u = denoiser.predict_noise(
-                torch.cat([sample, sample]), time_token, obs_token, position
-            ).chunk(2)
-            return (1 + cfg.guidance_weight) * eps_c - cfg.guidance_weight * eps_u
-
         if cfg.sampler == "ddim":
             indices = schedule.ddim_timesteps(cfg.ddim_steps or schedule.num_steps)
         else:
@@ -78,22 +69,32 @@ class DiffusionBCPolicy(Policy):
         index_tensor = torch.tensor([*indices, 0], device=features.device)
         time_tokens = denoiser.time_token(schedule.time_input(index_tensor))
 
-        shape = (features.shape[0] * num_samples, self.config.action_dim)
-        sample = torch.randn(shape, generator=generator, device=features.device)
-        for j, i in enumerate(indices):
-            eps = predict(sample, time_tokens[j])
-            if cfg.sampler == "ddim":
-                prev = indices[j + 1] if j + 1 < len(indices) else -1
-                sample = schedule.ddim_step(sample, eps, i, prev)
-            else:
-                noise = (
-                    torch.randn(shape, generator=generator, device=features.device)
-                    if i > 0
-                    else None
-                )
-                sample = schedule.ddpm_step(sample, eps, i, noise)
-        for _ in range(cfg.extra_steps):
-            sample = schedule.ddpm_step(sample, predict(sample, time_tokens[-1]), 0, None)
+        with denoiser.sampling_steps(obs_token) as predict_noise:
+
+            def predict(sample: torch.Tensor, time_token: torch.Tensor) -> torch.Tensor:
+                if not guided:
+                    return predict_noise(sample, time_token, obs_token, position)
+                eps_c, eps_u = predict_noise(
+                    torch.cat([sample, sample]), time_token, obs_token, position
+                ).chunk(2)
+                return (1 + cfg.guidance_weight) * eps_c - cfg.guidance_weight * eps_u
+
+            shape = (features.shape[0] * num_samples, self.config.action_dim)
+            sample = torch.randn(shape, generator=generator, device=features.device)
+            for j, i in enumerate(indices):
+                eps = predict(sample, time_tokens[j])
+                if cfg.sampler == "ddim":
+                    prev = indices[j + 1] if j + 1 < len(indices) else -1
+                    sample = schedule.ddim_step(sample, eps, i, prev)
+                else:
+                    noise = (
+                        torch.randn(shape, generator=generator, device=features.device)
+                        if i > 0
+                        else None
+                    )
+                    sample = schedule.ddpm_step(sample, eps, i, noise)
+            for _ in range(cfg.extra_steps):
+                sample = schedule.ddpm_step(sample, predict(sample, time_tokens[-1]), 0, None)
         return sample.view(features.shape[0], num_samples, -1)
 
 

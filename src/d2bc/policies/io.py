@@ -17,6 +17,7 @@ from safetensors.torch import load_file, save_file
 import d2bc
 from d2bc.errors import D2BCError
 from d2bc.files import atomic_path, atomic_write_json, read_json, sha256_file
+from d2bc.hardware import precision_name
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.normalizer import ActionNormalizer
 from d2bc.policies.observation import ObservationSpec
@@ -97,7 +98,9 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     path = Path(path)
     directory = path if path.is_dir() else path.parent
     payload = read_policy_config(directory)
-    config = PolicyConfig.from_dict(payload["policy"], f"{directory / CONFIG_FILE}: policy")
+    config = PolicyConfig.from_dict(
+        payload["policy"], f"{directory / CONFIG_FILE}: policy", complete=True
+    )
     normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
     policy = build_policy(config, normalizer, for_inference=True)
     weights_path = directory / WEIGHTS_FILE
@@ -144,6 +147,23 @@ def weights_digest(path: str | Path) -> str:
     if not weights.is_file():
         raise D2BCError(f"{weights}: missing weights file")
     return sha256_file(weights)
+
+
+def inference_precision(path: str | Path, device: torch.device) -> str:
+    """The precision ("fp32" or "bf16") of a saved policy's encoder in `act` on `device`
+    (policies saved before the choice existed ran fp32)."""
+    directory = Path(path) if Path(path).is_dir() else Path(path).parent
+    policy = read_policy_config(directory)["policy"]
+    return precision_name(policy.get("inference_precision", "fp32"), device)
+
+
+def results_identity(path: str | Path, device: torch.device) -> dict[str, str]:
+    """What of a saved policy decides its results, for fingerprints: the weights' digest, and
+    the inference precision where it is not fp32 (fp32 results keep their earlier identity)."""
+    identity = {"weights": weights_digest(path)}
+    if (precision := inference_precision(path, device)) != "fp32":
+        identity["inference_precision"] = precision
+    return identity
 
 
 def read_observation_spec(path: str | Path) -> ObservationSpec:
