@@ -264,3 +264,42 @@ def test_a_finished_run_is_reused_only_with_its_own_configuration(tmp_path, stor
     cfg.train.lr = 0.5
     with pytest.raises(D2BCError, match=r"another configuration \(train\.lr: 0\.001 there, 0\.5"):
         train_or_reuse("t", tmp_path / "run", cfg, "MSE-BC", progress=False)
+
+
+def _forget_inference_precision(run_dir) -> None:
+    """Make a run look saved before `policy.inference_precision` existed."""
+    for path in [run_dir / "config.json", *run_dir.glob("**/config.json")]:
+        payload = json.loads(path.read_text())
+        for section in (payload.get("run", {}), payload):
+            section.get("policy", {}).pop("inference_precision", None)
+        path.write_text(json.dumps(payload))
+
+
+def test_a_run_saved_before_inference_precision_keeps_fp32_on_reuse_and_resume(
+    tmp_path, store_path, monkeypatch
+):
+    from d2bc.experiments.common import train_or_reuse
+
+    cfg = tiny_run(store_path, kind="mse_bc", epochs=2)
+    assert cfg.policy.inference_precision == "auto"  # today's default
+    train_or_reuse("t", tmp_path / "done", cfg, "MSE-BC", progress=False)
+    _forget_inference_precision(tmp_path / "done")
+    train_or_reuse("t", tmp_path / "done", cfg, "MSE-BC", progress=False)  # reused, no error
+    assert load_policy(tmp_path / "done" / "policy").config.inference_precision == "fp32"
+
+    original = Trainer._train_epoch
+
+    def crash_in_epoch_2(self, epoch):
+        if epoch == 2:
+            raise KeyboardInterrupt
+        return original(self, epoch)
+
+    monkeypatch.setattr(Trainer, "_train_epoch", crash_in_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "cut", progress=False)
+    monkeypatch.setattr(Trainer, "_train_epoch", original)
+    _forget_inference_precision(tmp_path / "cut")
+    train_or_reuse("t", tmp_path / "cut", cfg, "MSE-BC", progress=False)  # resumed
+    assert _epochs(tmp_path / "cut") == [1, 2]
+    for policy_dir in [tmp_path / "cut" / "policy", *(tmp_path / "cut").glob("checkpoints/*")]:
+        assert load_policy(policy_dir).config.inference_precision == "fp32", policy_dir

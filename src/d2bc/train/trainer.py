@@ -96,6 +96,8 @@ class Trainer:
         self.policy_class = policy_class(self.config.policy.kind)
         # Decided before any data is loaded: what this run may do with its folder.
         self._changes = self._resume_changes() if resume else self._check_new_folder()
+        if resume:  # RUN_KEPT fields stay as the run started, for all of its checkpoints
+            self.config.policy.inference_precision = self.run.config().policy.inference_precision
         cfg = self.config
 
         episodes = choose_episodes(self.store.num_episodes, cfg.data.fraction, cfg.train.seed)
@@ -459,10 +461,16 @@ STORE_DERIVED = (
 )
 
 
+# Chosen when a run starts and kept by it: they change no weights, and every checkpoint of a
+# run must be evaluated alike (runs saved before `inference_precision` existed stay fp32).
+RUN_KEPT = ("policy.inference_precision",)
+
+
 def config_differences(saved: RunConfig, wanted: RunConfig) -> dict[str, tuple[Any, Any]]:
-    """field -> (saved, wanted) for every field that differs, store-derived fields aside."""
+    """field -> (saved, wanted) for every field that differs, store-derived and run-kept
+    fields aside."""
     a, b = _flatten(saved.to_dict()), _flatten(wanted.to_dict())
-    keys = sorted((a.keys() | b.keys()) - set(STORE_DERIVED))
+    keys = sorted((a.keys() | b.keys()) - set(STORE_DERIVED) - set(RUN_KEPT))
     differ = {k: (a.get(k), b.get(k)) for k in keys if a.get(k) != b.get(k)}
     if (
         "data.store" in differ
