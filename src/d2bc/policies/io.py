@@ -98,9 +98,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu"):
     path = Path(path)
     directory = path if path.is_dir() else path.parent
     payload = read_policy_config(directory)
-    config = PolicyConfig.from_dict(
-        payload["policy"], f"{directory / CONFIG_FILE}: policy", complete=True
-    )
+    config = _saved_policy_config(directory, payload)
     normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
     policy = build_policy(config, normalizer, for_inference=True)
     weights_path = directory / WEIGHTS_FILE
@@ -149,12 +147,18 @@ def weights_digest(path: str | Path) -> str:
     return sha256_file(weights)
 
 
+def _saved_policy_config(directory: Path, payload: dict[str, Any]) -> PolicyConfig:
+    """The saved architecture, complete (a field added later takes what its absence meant)."""
+    return PolicyConfig.from_dict(
+        payload["policy"], f"{directory / CONFIG_FILE}: policy", complete=True
+    )
+
+
 def inference_precision(path: str | Path, device: torch.device) -> str:
-    """The precision ("fp32" or "bf16") of a saved policy's encoder in `act` on `device`
-    (policies saved before the choice existed ran fp32)."""
+    """The precision ("fp32" or "bf16") of a saved policy's encoder in `act` on `device`."""
     directory = Path(path) if Path(path).is_dir() else Path(path).parent
-    policy = read_policy_config(directory)["policy"]
-    return precision_name(policy.get("inference_precision", "fp32"), device)
+    config = _saved_policy_config(directory, read_policy_config(directory))
+    return precision_name(config.inference_precision, device)
 
 
 def results_identity(path: str | Path, device: torch.device) -> dict[str, str]:
