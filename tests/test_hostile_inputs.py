@@ -271,6 +271,8 @@ CASES = [
          "Town01 has 10 Leaderboard routes", needs_maps=True),
     Case("drive-policy-missing", lambda f, s: _drive(s, "--policy", f"{s}/none"),
          "no saved policy here", needs_maps=True),
+    Case("drive-precision-expert", lambda f, s: _drive(s, "--inference-precision", "fp32"),
+         "--inference-precision fp32: the PID expert has no network", needs_maps=True),
     Case("drive-policy-foreign", lambda f, s: _drive(s, "--policy", str(f / "run" / "policy")),
          "trained on 'test-v0', not on the driving BEV", needs_maps=True),
 ]  # fmt: skip

@@ -72,3 +72,10 @@ def test_collect_train_drive(driving_store, tmp_path):
     assert code == 0
     summary = json.loads((tmp_path / "drive" / "summary.json").read_text())
     assert 1 <= summary["steps"] <= 15
+    assert summary["inference_precision"] in ("fp32", "bf16")  # the saved "auto", resolved
+    code = main(["drive", "--policy", str(final), "--max-steps", "15", "--data-dir", DATA,
+                 "--out", str(tmp_path / "drive-fp32"), "--inference-precision", "fp32",
+                 "--no-progress"])  # fmt: skip
+    assert code == 0
+    fp32 = json.loads((tmp_path / "drive-fp32" / "summary.json").read_text())
+    assert fp32["inference_precision"] == "fp32"

@@ -240,6 +240,11 @@ def _add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--route-free", action="store_true", help="no route channel, relaxed rules")
     p.add_argument("--max-steps", type=int, default=3000, help="horizon (0.1 s steps)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--inference-precision",
+        choices=("auto", "fp32", "bf16"),
+        help="drive the policy at this precision instead of its saved policy.inference_precision",
+    )
     p.add_argument("--data-dir", help="folder with maps/ and routes/ (default: $D2BC_DATA_DIR)")
     p.add_argument("--out", required=True)
     p.add_argument("--no-progress", action="store_true")
@@ -259,6 +264,7 @@ def _cmd_drive(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         data_dir=args.data_dir,
         progress=not args.no_progress,
+        inference_precision=args.inference_precision,
     )
     summary.pop("trajectory")
     print(json.dumps(summary, indent=2))

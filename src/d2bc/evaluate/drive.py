@@ -24,6 +24,7 @@ from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.files import atomic_write_json
 from d2bc.hardware import resolve_device
 from d2bc.policies import load_policy
+from d2bc.policies.io import inference_precision as policy_precision
 from d2bc.policies.io import read_observation_spec
 from d2bc.policies.observation import ObservationSpec
 
@@ -79,7 +80,10 @@ def drive(
     gif_stride: int = 2,
     data_dir: str | None = None,
     progress: bool = True,
+    inference_precision: str | None = None,
 ) -> dict[str, Any]:
+    """`inference_precision` replaces the policy's saved one (None: keep it); the summary
+    records the precision the rollout ran at."""
     if max_steps < 1:
         raise D2BCError(
             f"--max-steps {max_steps} is invalid: expected a horizon of at least 1 step"
@@ -92,13 +96,20 @@ def drive(
         raise D2BCError(
             f"--out {out}: already holds a rollout (summary.json); choose another folder"
         )
+    if policy == "expert" and inference_precision is not None:
+        raise D2BCError(
+            f"--inference-precision {inference_precision}: the PID expert has no network; "
+            "give it with --policy CHECKPOINT"
+        )
     # The expert drives the paper's input (192 px, 4 gray frames) for the GIF.
-    spec, model = EXPERT_VIEW, None
+    spec, model, precision = EXPERT_VIEW, None, None
     if policy != "expert":
         spec = read_observation_spec(policy)
         if not str(spec.env_id or "d2bc/BEVDriving").startswith("d2bc/BEVDriving"):
             raise D2BCError(f"{policy}: trained on {spec.env_id!r}, not on the driving BEV")
-        model = load_policy(policy, resolve_device("auto"))
+        device = resolve_device("auto")
+        model = load_policy(policy, device, inference_precision)
+        precision = policy_precision(policy, device, inference_precision)
     config = DrivingConfig(
         town=town, bev=BEVConfig().scaled(spec.size), horizon=max_steps, data_dir=data_dir
     )
@@ -147,6 +158,7 @@ def drive(
         "route_length_m": chosen.length,
         "route_conditioned": not route_free,
         "seed": seed,
+        "inference_precision": precision,  # as run on this device: fp32 or bf16
         "distance_m": info["distance"],
         "route_completion": info["route_completion"],
         "horizon_completion": info["horizon_completion"],
