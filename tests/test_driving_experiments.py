@@ -350,3 +350,10 @@ def test_route_conditioned_seeds_give_table_5_per_seed(tmp_path, monkeypatch):
         assert row[2:6] == [f"{distances[0]:.3f}", f"{distances[1]:.3f}", "2",
                             f"{np.mean(distances):.3f}"]  # fmt: skip
     assert "1430.05 ± 580.55" in page  # the paper's MSE-BC distance beside ours
+    # Rows written before the precision column existed ran at their checkpoint's saved one.
+    log = folders[0] / "rollouts.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    ran_at = {r.pop("inference_precision") for r in rows}
+    assert len(ran_at) == 1 and ran_at <= {"fp32", "bf16"}
+    log.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert {h.precision for h in ROUTE.headline(folders[0])} == ran_at

@@ -10,6 +10,7 @@ import json
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import replace
+from functools import cache
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -21,10 +22,13 @@ from d2bc.envs.driving.env import load_town
 from d2bc.errors import D2BCError
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
 from d2bc.files import atomic_write_bytes
+from d2bc.hardware import resolve_device
+from d2bc.policies.io import inference_precision
 from d2bc.policies.registry import method_order
 from d2bc.report.figures import save_figure
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import markdown_table, write_csv
+from d2bc.runs import WEIGHTS, RunDir
 
 METHOD_ORDER = method_order()
 COLOURS = {m: f"C{i}" for i, m in enumerate(METHOD_ORDER)}  # tab:blue, tab:orange, tab:green, ...
@@ -309,6 +313,19 @@ def label_ok(row: dict, label: str) -> bool:
     )
 
 
+@cache
+def _saved(checkpoint: Path) -> str:
+    return inference_precision(checkpoint, resolve_device("auto"))
+
+
+def saved_precision(out: Path, row: dict) -> str:
+    """What a rollout row written before the `inference_precision` column existed ran at: its
+    checkpoint's saved precision (no override existed then), where the checkpoint is still in
+    OUT/runs; "" (unknown) where it is not."""
+    checkpoint = RunDir(out / "runs" / str(row["run"])).checkpoint(int(row["epoch"]))
+    return _saved(checkpoint) if (checkpoint / WEIGHTS).is_file() else ""
+
+
 def headline(out: Path, route_conditioned: bool) -> list[Headline]:
     """The main table's numbers for `d2bc seeds`: Table 5's distance and completion, or Table 6's
     Town01 peak and Town02 best mean distance; the best checkpoint under the other termination
@@ -320,8 +337,8 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
     found: list[Headline] = []
     sweep = log.select("sweep", "Town01")
     best_route = route_best(sweep) if route_conditioned else {}
-    # Rows written before the column existed: unknown here (the rollout log keeps no path).
-    ran_at = "/".join(sorted({str(r.get("inference_precision") or "") for r in sweep} - {""}))
+    ran_at = "/".join(sorted({r.get("inference_precision") or saved_precision(out, r)
+                              for r in sweep} - {""}))  # fmt: skip
     for method in _methods(sweep):
         if route_conditioned:
             best, by_epoch = best_route[method]
