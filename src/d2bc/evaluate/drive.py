@@ -22,9 +22,8 @@ from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.errors import D2BCError
 from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.files import atomic_write_json
-from d2bc.hardware import resolve_device
+from d2bc.hardware import precision_name, resolve_device
 from d2bc.policies import load_policy
-from d2bc.policies.io import inference_precision as policy_precision
 from d2bc.policies.io import read_observation_spec
 from d2bc.policies.observation import ObservationSpec
 
@@ -109,7 +108,7 @@ def drive(
             raise D2BCError(f"{policy}: trained on {spec.env_id!r}, not on the driving BEV")
         device = resolve_device("auto")
         model = load_policy(policy, device, inference_precision)
-        precision = policy_precision(policy, device, inference_precision)
+        precision = precision_name(model.config.inference_precision, device)
     config = DrivingConfig(
         town=town, bev=BEVConfig().scaled(spec.size), horizon=max_steps, data_dir=data_dir
     )
