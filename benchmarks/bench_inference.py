@@ -7,7 +7,8 @@ denoising step), and DDIM with 5 steps; `sampling_only` is the denoising loop al
 features. The `_fp32` rows run the encoder in fp32 where the default (`auto`) picks bf16; the
 `_unfolded` rows run the encoder's BatchNorm layers on their own instead of folded into the
 convolutions.
-Prints one JSON object.
+The variants run interleaved, one call each per round: every ratio is the median over rounds
+of the ratio within a round, so a shared machine's drift cancels in it. Prints one JSON object.
 
     python benchmarks/bench_inference.py --json
 """
@@ -16,10 +17,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import statistics
 
 import torch
 
-from common import benchmark_parser, hardware, median_seconds
+from common import benchmark_parser, hardware, interleaved_seconds, round_ratio
 from d2bc.hardware import precision_name
 from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
 from d2bc.policies.denoiser_cpu import torch_steps_only
@@ -48,15 +50,17 @@ def fp32_encoders(*policies):
     before = [p.config.inference_precision for p in policies]
     for p in policies:
         p.config.inference_precision = "fp32"
-    yield
-    for p, precision in zip(policies, before, strict=True):
-        p.config.inference_precision = precision
+    try:
+        yield
+    finally:
+        for p, precision in zip(policies, before, strict=True):
+            p.config.inference_precision = precision
 
 
 def main() -> None:
     parser = benchmark_parser(__doc__)
     parser.add_argument("--steps", type=int, default=20, help="diffusion steps T")
-    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=20, help="rounds")
     parser.add_argument("--batch", type=int, default=1, help="observations per call")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -82,71 +86,71 @@ def main() -> None:
     )
     ddim.load_state_dict(dbc.state_dict())
     gen = torch.Generator(device=device).manual_seed(0)
-    ms = {}
     with torch.no_grad():
-        ms["mse_bc"] = median_seconds(lambda: mse.act(obs), device, args.repeats, 3) * 1e3
-        ms["diffusion_bc_cached"] = (
-            median_seconds(lambda: dbc.act(obs, 1, gen), device, args.repeats, 3) * 1e3
-        )
-        with fp32_encoders(mse, dbc):
-            ms["mse_bc_fp32"] = median_seconds(lambda: mse.act(obs), device, args.repeats, 3) * 1e3
-            ms["diffusion_bc_fp32"] = (
-                median_seconds(lambda: dbc.act(obs, 1, gen), device, args.repeats, 3) * 1e3
-            )
-        with unfolded_batch_norm():
-            ms["mse_bc_unfolded"] = (
-                median_seconds(lambda: mse.act(obs), device, args.repeats, 3) * 1e3
-            )
-            ms["diffusion_bc_unfolded"] = (
-                median_seconds(lambda: dbc.act(obs, 1, gen), device, args.repeats, 3) * 1e3
-            )
-        with torch_steps_only():
-            ms["diffusion_bc_torch_steps"] = (
-                median_seconds(lambda: dbc.act(obs, 1, gen), device, args.repeats, 3) * 1e3
-            )
         features = dbc.encoder(dbc.prepare_obs(obs))
 
-        def sampling() -> torch.Tensor:
-            return dbc.sample_from_features(features, 1, gen)
+    def within(context, fn):
+        """`fn` run inside a fresh `context()` at every call (each is a flag, cheap to set)."""
 
-        ms["sampling_only"] = median_seconds(sampling, device, args.repeats, 3) * 1e3
-        with torch_steps_only():
-            ms["sampling_only_torch_steps"] = (
-                median_seconds(sampling, device, args.repeats, 3) * 1e3
-            )
-        ms["diffusion_bc_naive"] = (
-            median_seconds(lambda: naive_act(dbc, obs, gen), device, max(3, args.repeats // 5), 1)
-            * 1e3
+        def call():
+            with context():
+                return fn()
+
+        return call
+
+    def mse_act():
+        return mse.act(obs)
+
+    def dbc_act():
+        return dbc.act(obs, 1, gen)
+
+    def sampling():
+        return dbc.sample_from_features(features, 1, gen)
+
+    variants = {
+        "mse_bc": mse_act,
+        "diffusion_bc_cached": dbc_act,
+        "mse_bc_fp32": within(lambda: fp32_encoders(mse), mse_act),
+        "diffusion_bc_fp32": within(lambda: fp32_encoders(dbc), dbc_act),
+        "mse_bc_unfolded": within(unfolded_batch_norm, mse_act),
+        "diffusion_bc_unfolded": within(unfolded_batch_norm, dbc_act),
+        "diffusion_bc_torch_steps": within(torch_steps_only, dbc_act),
+        "sampling_only": sampling,
+        "sampling_only_torch_steps": within(torch_steps_only, sampling),
+        "diffusion_bc_ddim5": lambda: ddim.act(obs, 1, gen),
+    }
+    with torch.no_grad():
+        times = interleaved_seconds(variants, device, args.repeats, 3)
+        # The reference loop costs about 20 actions: fewer rounds, each beside a cached action.
+        naive = interleaved_seconds(
+            {"diffusion_bc_naive": lambda: naive_act(dbc, obs, gen), "cached": dbc_act},
+            device,
+            max(3, args.repeats // 5),
+            1,
         )
-        ms["diffusion_bc_ddim5"] = (
-            median_seconds(lambda: ddim.act(obs, 1, gen), device, args.repeats, 3) * 1e3
-        )
+    ms = {name: statistics.median(t) * 1e3 for name, t in times.items()}
+    ms["diffusion_bc_naive"] = statistics.median(naive["diffusion_bc_naive"]) * 1e3
+    pairs = [
+        ("diffusion_bc_cached", "mse_bc"),
+        ("diffusion_bc_fp32", "mse_bc_fp32"),
+        ("mse_bc_unfolded", "mse_bc"),
+        ("diffusion_bc_unfolded", "diffusion_bc_cached"),
+        ("diffusion_bc_torch_steps", "diffusion_bc_cached"),
+        ("sampling_only_torch_steps", "sampling_only"),
+        ("diffusion_bc_ddim5", "mse_bc"),
+    ]
+    ratios = {f"{a} / {b}": round(round_ratio(times, a, b), 3) for a, b in pairs}
+    ratios["diffusion_bc_naive / diffusion_bc_cached"] = round(
+        round_ratio(naive, "diffusion_bc_naive", "cached"), 2
+    )
     result = {
         "ms_per_action": {k: round(v, 3) for k, v in ms.items()},
-        "ratios": {
-            "diffusion_bc_cached / mse_bc": round(ms["diffusion_bc_cached"] / ms["mse_bc"], 3),
-            "diffusion_bc_naive / diffusion_bc_cached": round(
-                ms["diffusion_bc_naive"] / ms["diffusion_bc_cached"], 2
-            ),
-            "diffusion_bc_fp32 / mse_bc_fp32": round(
-                ms["diffusion_bc_fp32"] / ms["mse_bc_fp32"], 3
-            ),
-            "mse_bc_unfolded / mse_bc": round(ms["mse_bc_unfolded"] / ms["mse_bc"], 3),
-            "diffusion_bc_unfolded / diffusion_bc_cached": round(
-                ms["diffusion_bc_unfolded"] / ms["diffusion_bc_cached"], 3
-            ),
-            "diffusion_bc_torch_steps / diffusion_bc_cached": round(
-                ms["diffusion_bc_torch_steps"] / ms["diffusion_bc_cached"], 3
-            ),
-            "sampling_only_torch_steps / sampling_only": round(
-                ms["sampling_only_torch_steps"] / ms["sampling_only"], 3
-            ),
-            "diffusion_bc_ddim5 / mse_bc": round(ms["diffusion_bc_ddim5"] / ms["mse_bc"], 3),
-        },
+        "ratios": ratios,
         "config": {
             "input": [4, args.size, args.size],
             "T": args.steps,
             "batch": args.batch,
+            "rounds": args.repeats,
             "inference_precision": f"{dbc.config.inference_precision} -> "
             + precision_name(dbc.config.inference_precision, device),
         },

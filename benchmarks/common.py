@@ -1,4 +1,5 @@
-"""Timing helpers shared by the benchmarks: warm up, then the median of repeated runs."""
+"""Timing helpers shared by the benchmarks: warm up, then the median of repeated runs, or of
+rounds that interleave the variants being compared."""
 
 from __future__ import annotations
 
@@ -30,6 +31,35 @@ def median_seconds(
         sync(device)
         times.append(time.perf_counter() - start)
     return statistics.median(times)
+
+
+def interleaved_seconds(
+    fns: dict[str, Callable[[], object]], device: torch.device, rounds: int, warmup: int
+) -> dict[str, list[float]]:
+    """Seconds per call of every variant, each called once per round for `rounds` rounds.
+
+    On a shared machine the speed drifts over seconds; running the variants back to back puts
+    each in its own stretch of it. Interleaved, a round's variants share the same stretch, so
+    the ratio within a round compares them side by side (see `round_ratio`).
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    sync(device)
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            sync(device)
+            times[name].append(time.perf_counter() - start)
+    return times
+
+
+def round_ratio(times: dict[str, list[float]], numerator: str, denominator: str) -> float:
+    """The median over rounds of numerator / denominator within each round."""
+    pairs = zip(times[numerator], times[denominator], strict=True)
+    return statistics.median(a / b for a, b in pairs)
 
 
 def training_step(policy: torch.nn.Module, batch: dict, autocast) -> Callable[[], None]:
