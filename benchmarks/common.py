@@ -21,16 +21,8 @@ def sync(device: torch.device) -> None:
 def median_seconds(
     fn: Callable[[], object], device: torch.device, repeats: int, warmup: int
 ) -> float:
-    for _ in range(warmup):
-        fn()
-    sync(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    """Median seconds per call of one function (a round of one variant)."""
+    return statistics.median(interleaved_seconds({"fn": fn}, device, repeats, warmup)["fn"])
 
 
 def interleaved_seconds(
