@@ -32,15 +32,15 @@ def naive_act(policy, obs: torch.Tensor, generator: torch.Generator) -> torch.Te
     """The reference loop: every denoising step runs the whole network, encoder included."""
     schedule = policy.schedule
     x = policy.prepare_obs(obs)
-    sample = torch.randn(
-        (obs.shape[0], policy.config.action_dim), generator=generator, device=x.device
-    )
-    for i in reversed(range(schedule.num_steps)):
+    shape = (obs.shape[0], policy.config.action_dim)
+    sample = torch.randn(shape, generator=generator, device=x.device)
+    indices, rows = schedule.reverse_steps(policy.config.diffusion)
+    for i, row in zip(indices, rows.to(x.device), strict=True):
         features = policy.encoder(x)
         index = torch.full((obs.shape[0],), i, device=x.device)
         eps = policy.denoiser(features, sample, schedule.time_input(index))
-        noise = torch.randn(sample.shape, generator=generator, device=x.device) if i > 0 else None
-        sample = schedule.ddpm_step(sample, eps, i, noise)
+        noise = torch.randn(shape, generator=generator, device=x.device)
+        sample = schedule.reverse_step(sample, eps, row, noise)
     return sample
 
 

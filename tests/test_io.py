@@ -127,6 +127,28 @@ def test_a_policy_saved_before_inference_precision_existed_loads_as_fp32(tmp_pat
         load_policy(tmp_path / "p")
 
 
+def test_a_sampling_policys_fingerprint_names_its_noise_stream(tmp_path):
+    """Diffusion results of d2bc 0.1's noise stream (a draw per step) had the identity of the
+    weights and settings alone; today's carry the policy's `sampling` label too, so a sweep
+    folder of the earlier stream is refused, not mixed in."""
+    from d2bc.evaluate.sweep import Checkpoint, fingerprint
+    from d2bc.files import sha256_json
+    from d2bc.policies.diffusion_bc import Diffusion2BCPolicy, DiffusionBCPolicy
+    from d2bc.policies.io import weights_digest
+
+    policy = trained_like("diffusion_bc")
+    policy.config.inference_precision = "fp32"
+    save_policy(policy, tmp_path / "p")
+    ckpt = Checkpoint("Diffusion-BC", "run", 1, tmp_path / "p")
+    identity = {"stage": "s", "town": "Town01", "weights": weights_digest(tmp_path / "p")}
+    before = sha256_json({**identity, "settings": {"seed": 0}})
+    today = sha256_json(
+        {**identity, "sampling": DiffusionBCPolicy.sampling, "settings": {"seed": 0}}
+    )
+    assert fingerprint("s", ckpt, "Town01", {"seed": 0}) == today != before
+    assert Diffusion2BCPolicy.sampling == DiffusionBCPolicy.sampling != ""
+
+
 def test_an_evaluation_can_replace_the_saved_inference_precision(tmp_path):
     """`--inference-precision`: the loaded policy runs at it, and sweep results carry the
     identity of the policy as if it had been saved that way (never mixed with the other)."""

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from conftest import tiny_policy_config
-from d2bc.policies import PolicyConfig, build_policy
+from d2bc.policies import DiffusionConfig, PolicyConfig, build_policy
 
 
 def linear_shapes(module: torch.nn.Module) -> list[tuple[int, int]]:
@@ -254,9 +254,9 @@ def test_act_samples_in_eval_mode_whatever_mode_it_finds():
     torch.testing.assert_close(act(), expected)
 
 
-@pytest.mark.parametrize("batch", [1, 7])
-def test_numpy_cpu_step_matches_the_torch_step(batch):
-    """The NumPy step (re-associated attention) equals PyTorch's `denoise_step` up to float
+@pytest.mark.parametrize("batch", [1, 2, 7])  # its own loops at 1-2 samples, BLAS at 7
+def test_compiled_cpu_step_matches_the_torch_step(batch):
+    """The compiled step (re-associated attention) equals PyTorch's `denoise_step` up to float
     rounding, follows a weight update, and autocast keeps the PyTorch path."""
     from d2bc.policies.denoiser import denoise_step
 
@@ -276,14 +276,56 @@ def test_numpy_cpu_step_matches_the_torch_step(batch):
         def torch_step():
             return denoise_step(noisy, time, obs, position, denoiser.inference_tensors(), 16)
 
-        numpy_step = denoiser.predict_noise(noisy, time, obs, position)
-        torch.testing.assert_close(numpy_step, torch_step(), atol=1e-6, rtol=1e-5)
-        denoiser.head.weight.mul_(-1.0)  # an in-place update must rebuild the NumPy maps
+        compiled_step = denoiser.predict_noise(noisy, time, obs, position)
+        torch.testing.assert_close(compiled_step, torch_step(), atol=1e-6, rtol=1e-5)
+        denoiser.head.weight.mul_(-1.0)  # an in-place update must rebuild the compiled maps
         denoiser.blocks[1].ff[0].bias.add_(0.3)
         torch.testing.assert_close(denoiser.predict_noise(noisy, time, obs, position),
                                    torch_step(), atol=1e-6, rtol=1e-5)  # fmt: skip
         with torch.autocast("cpu", dtype=torch.bfloat16):  # PyTorch's path: bf16 out
             assert denoiser.predict_noise(noisy, time, obs, position).dtype == torch.bfloat16
+
+
+def test_compiled_erf_is_within_float_rounding_of_math_erf():
+    """The compiled GELU's erf (Eigen's rational approximation) against libm's, in float64,
+    over its whole range, the clamp at +-4 included, and odd."""
+    import math
+
+    import numpy as np
+
+    from d2bc.policies.denoiser_cpu import erf
+
+    xs = np.linspace(-6.0, 6.0, 4801, dtype=np.float32)
+    ours = np.array([erf(x) for x in xs])
+    assert np.abs(ours - np.array([math.erf(float(x)) for x in xs])).max() < 5e-7
+    assert (ours == -ours[::-1]).all()
+
+
+@pytest.mark.parametrize(
+    ("options", "batch", "samples"),
+    [
+        ({}, 1, 1),
+        ({"extra_steps": 4}, 2, 3),
+        ({"sampler": "ddim", "ddim_steps": 5}, 1, 2),
+        ({"context_dropout": 0.2, "guidance_weight": 1.5}, 3, 1),
+    ],
+)
+def test_compiled_sampling_chain_matches_the_pytorch_loop(options, batch, samples):
+    """The compiled reverse chain (one call for every step) gives the PyTorch loop's samples
+    from the same generator, for each sampler, Diffusion-X and guidance."""
+    from d2bc.policies.denoiser_cpu import torch_steps_only
+
+    torch.manual_seed(0)
+    policy = build_policy(PolicyConfig(kind="diffusion_bc", diffusion=DiffusionConfig(**options)))
+    policy.eval()
+    features = torch.randn(batch, policy.config.feature_dim)
+    with torch.no_grad():
+        compiled = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
+        with torch_steps_only():
+            loop = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
+    assert compiled.shape == (batch, samples, 2)
+    torch.testing.assert_close(compiled, loop, atol=2e-5, rtol=1e-5)
+    assert not torch.allclose(compiled[:, :1], compiled[:, -1:]) or samples == 1
 
 
 @pytest.mark.parametrize(

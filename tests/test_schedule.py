@@ -46,6 +46,12 @@ def test_forward_noising_matches(ours):
     torch.testing.assert_close(ours.add_noise(x0, noise, index), expected, atol=1e-5, rtol=0)
 
 
+def _row(ours, index, **sampler):
+    """The reverse_steps row of the step at `index` (its first occurrence)."""
+    indices, rows = ours.reverse_steps(DiffusionConfig(num_steps=T, **sampler))
+    return rows[indices.index(index)]
+
+
 @pytest.mark.parametrize("index", [0, 1, 7, T - 1])
 def test_ddpm_reverse_step_matches(ours, index):
     ref = oracle_ddpm()
@@ -55,7 +61,19 @@ def test_ddpm_reverse_step_matches(ours, index):
     out = ref.step(eps, index, sample, generator=torch.Generator().manual_seed(99)).prev_sample
     # diffusers draws its noise with torch.randn(shape, generator) on the CPU.
     z = torch.randn(sample.shape, generator=torch.Generator().manual_seed(99))
-    torch.testing.assert_close(ours.ddpm_step(sample, eps, index, z), out, atol=1e-5, rtol=1e-5)
+    step = ours.reverse_step(sample, eps, _row(ours, index), z)
+    torch.testing.assert_close(step, out, atol=1e-5, rtol=1e-5)
+
+
+def test_reverse_steps_tabulate_the_chain(ours):
+    """DDPM runs T..1 with noise on every step but the last; Diffusion-X appends noise-free
+    copies of the last step; rows are cached per sampler setting, not shared across them."""
+    indices, rows = ours.reverse_steps(DiffusionConfig(num_steps=T, extra_steps=3))
+    assert indices == [*reversed(range(T)), 0, 0, 0]
+    assert (rows[: T - 1, 3] > 0).all() and (rows[T - 1 :, 3] == 0).all()
+    torch.testing.assert_close(rows[T:], rows[T - 1 : T].expand(3, 4))
+    ddim_indices, ddim_rows = ours.reverse_steps(DiffusionConfig(num_steps=T, sampler="ddim"))
+    assert ddim_indices == list(reversed(range(T))) and (ddim_rows[:, 3] == 0).all()
 
 
 @pytest.mark.parametrize("steps", [T, 5, 1])
@@ -71,14 +89,16 @@ def test_ddim_chain_matches(ours, steps):
     )
     ref.set_timesteps(steps)
     assert ours.ddim_timesteps(steps) == ref.timesteps.tolist()
+    indices, rows = ours.reverse_steps(
+        DiffusionConfig(num_steps=T, sampler="ddim", ddim_steps=steps)
+    )
+    assert indices == ref.timesteps.tolist()
     g = torch.Generator().manual_seed(steps)
     a_ref = a_ours = torch.randn(16, 2, generator=g)
-    indices = ours.ddim_timesteps(steps)
-    for j, t in enumerate(indices):
+    for t, row in zip(indices, rows, strict=True):
         eps = torch.sin(a_ours * (t + 1))  # any deterministic stand-in for the network
         a_ref = ref.step(torch.sin(a_ref * (t + 1)), t, a_ref, eta=0.0).prev_sample
-        prev = indices[j + 1] if j + 1 < len(indices) else -1
-        a_ours = ours.ddim_step(a_ours, eps, t, prev)
+        a_ours = ours.reverse_step(a_ours, eps, row, torch.zeros_like(a_ours))
         torch.testing.assert_close(a_ours, a_ref, atol=1e-5, rtol=0)
 
 

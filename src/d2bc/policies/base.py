@@ -30,6 +30,10 @@ class Policy(nn.Module):
     # evaluate each distinct observation once, and no sampler applies.
     deterministic: bool = False
     uses_alpha: bool = False  # trained with Diffusion-2BC's loss weight schedule train.alpha
+    # Names how a sampling policy turns a generator into actions (its noise stream and chain).
+    # It is part of every result's fingerprint: change it with the stream, and rollouts of the
+    # earlier one are evaluated again, never mixed in. Deterministic policies leave it empty.
+    sampling: str = ""
 
     @classmethod
     def build(

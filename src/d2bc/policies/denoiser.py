@@ -7,8 +7,7 @@ not depend on the noisy action, so sampling computes them once and reuses them a
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -16,6 +15,7 @@ from torch import nn
 
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.denoiser_cpu import CpuDenoiseStep, runs_on_cpu_kernel, single_threaded_blas
+from d2bc.policies.schedule import NoiseSchedule
 
 RESIDUAL_SCALE = 1.414  # the reference code's constant, kept exactly
 # (noisy_action, time_token, obs_token, action_position) -> predicted noise
@@ -171,8 +171,7 @@ class TransformerDenoiser(nn.Module):
         if action_position is None:
             action_position = self.action_position(noisy_action)
         if not (self.training or torch.is_grad_enabled()):
-            with self.sampling_steps(obs_token) as step:
-                return step(noisy_action, time_token, obs_token, action_position)
+            return self._eval_step(obs_token)(noisy_action, time_token, obs_token, action_position)
         action_token = self.action_to_token(self.action_embed(noisy_action)) + action_position
         x = torch.stack(torch.broadcast_tensors(time_token, action_token, obs_token), dim=1)
         for block in self.blocks:
@@ -188,31 +187,76 @@ class TransformerDenoiser(nn.Module):
         blocks = tuple(block.inference_tensors() for block in self.blocks)  # type: ignore[operator]
         return embed, blocks, (self.head.weight, self.head.bias)
 
-    @contextlib.contextmanager
-    def sampling_steps(self, obs_token: torch.Tensor) -> Iterator[NoisePredictor]:
-        """`predict_noise` for the steps of one sampling call, its weights looked up once: in
-        eval mode without gradients, the NumPy step for float32 CPU tensors outside autocast
-        (BLAS held to one thread meanwhile), else PyTorch's `denoise_step`."""
-        if self.training or torch.is_grad_enabled():
-            yield self.predict_noise
-        elif runs_on_cpu_kernel(obs_token):
-            numpy_step = self.cpu_step()
+    def _eval_step(self, obs_token: torch.Tensor) -> NoisePredictor:
+        """The eval-mode step, its weights looked up once: the compiled one for float32 CPU
+        tensors outside autocast (BLAS held to one thread), else PyTorch's `denoise_step`."""
+        if runs_on_cpu_kernel(obs_token):
+            cpu_step = self.cpu_step()
+
+            def compiled(*inputs: torch.Tensor) -> torch.Tensor:
+                with single_threaded_blas():
+                    return torch.from_numpy(cpu_step(*(t.numpy() for t in inputs)))
+
+            return compiled
+        tensors, heads = self.inference_tensors(), self.blocks[0].attn.num_heads
+        return lambda *inputs: denoise_step(*inputs, tensors, heads)
+
+    def reverse_process(
+        self,
+        sample: torch.Tensor,
+        noise: torch.Tensor,
+        time_input: torch.Tensor,
+        obs_token: torch.Tensor,
+        coefficients: torch.Tensor,
+        guidance_weight: float = 0.0,
+    ) -> torch.Tensor:
+        """The whole reverse chain from `sample` = a_T: step j predicts eps at time_input[j]
+        and applies `NoiseSchedule.reverse_step` with coefficients[j] and noise[j].
+
+        With guidance_weight w > 0, obs_token holds the conditional rows, then the
+        unconditional ones, and eps = (1 + w) eps_cond - w eps_uncond. In eval mode without
+        gradients, float32 CPU tensors outside autocast take one compiled call for the whole
+        chain (`CpuDenoiseStep.reverse`), with the time tokens kept per weights and times;
+        anything else takes this PyTorch loop."""
+        inputs = (sample, noise, time_input, obs_token, coefficients)
+        inference = not (self.training or torch.is_grad_enabled())
+        if inference and runs_on_cpu_kernel(*inputs):
+            cpu_step = self.cpu_step()
+            times = time_input.numpy().tobytes()
+            if times not in cpu_step.tokens:
+                position = self.action_position(time_input)
+                cpu_step.tokens[times] = (self.time_token(time_input).numpy(), position.numpy())
+            time_tokens, position = cpu_step.tokens[times]
+            arrays = (sample.numpy(), noise.numpy(), time_tokens, obs_token.numpy(), position)
             with single_threaded_blas():
-                yield lambda *inputs: torch.from_numpy(numpy_step(*(t.numpy() for t in inputs)))
-        else:
-            tensors, heads = self.inference_tensors(), self.blocks[0].attn.num_heads
-            yield lambda *inputs: denoise_step(*inputs, tensors, heads)
+                return torch.from_numpy(
+                    cpu_step.reverse(*arrays, coefficients.numpy(), guidance_weight)
+                )
+        predict = self._eval_step(obs_token) if inference else self.predict_noise
+        time_tokens, position = self.time_token(time_input), self.action_position(time_input)
+        for j in range(coefficients.shape[0]):
+            if guidance_weight > 0:
+                both = torch.cat([sample, sample])
+                eps_c, eps_u = predict(both, time_tokens[j], obs_token, position).chunk(2)
+                eps = (1 + guidance_weight) * eps_c - guidance_weight * eps_u
+            else:
+                eps = predict(sample, time_tokens[j], obs_token, position)
+            sample = NoiseSchedule.reverse_step(sample, eps, coefficients[j], noise[j])
+        return sample
 
     @torch.no_grad()
     def cpu_step(self) -> CpuDenoiseStep:
-        """The NumPy step for the current weights, rebuilt when one changes."""
-        tensors = self.inference_tensors()
-        embed, blocks, head = tensors
-        # Each block's tuple is rebuilt on a weight change; the embedding and head are parameters.
-        key = (*map(id, blocks), *((t.data_ptr(), t._version) for t in (*embed, *head)))
+        """The compiled CPU step for the current weights, rebuilt when one changes.
+
+        The key is every parameter's and buffer's identity, storage and version (which each
+        in-place update bumps: optimiser steps, load_state_dict): one pass over the modules,
+        about 90 us here, where asking each block for its tensors took 200 us per action."""
+        tensors = [t for m in self.modules() for group in (m._parameters, m._buffers)
+                   for t in group.values() if t is not None]  # fmt: skip
+        key = [(id(t), t.data_ptr(), t._version) for t in tensors]
         if getattr(self, "_cpu_key", None) != key:
-            self._cpu_step = CpuDenoiseStep(tensors, self.blocks[0].attn.num_heads)
-            self._cpu_key, self._cpu_blocks = key, blocks  # held: ids in the key stay unique
+            self._cpu_step = CpuDenoiseStep(self.inference_tensors(), self.blocks[0].attn.num_heads)
+            self._cpu_key, self._cpu_tensors = key, tensors  # held: ids and storages stay unique
         return self._cpu_step
 
     def forward(

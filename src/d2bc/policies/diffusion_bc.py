@@ -17,6 +17,8 @@ from d2bc.policies.schedule import NoiseSchedule
 @register_policy
 class DiffusionBCPolicy(Policy):
     kind, name = "diffusion_bc", "Diffusion-BC"
+    # d2bc 0.1 drew each step's noise on its own and ran a NumPy step on CPUs.
+    sampling = "noise in one draw per call; compiled chain on CPUs"
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
         super().__init__(config, normalizer)
@@ -50,7 +52,8 @@ class DiffusionBCPolicy(Policy):
         self, features: torch.Tensor, num_samples: int, generator: torch.Generator | None
     ) -> torch.Tensor:
         """Reverse diffusion from a_T ~ N(0, I); DDPM (variance beta_t) or DDIM, then M extra
-        noise-free steps at t = 1 (Diffusion-X). Observation and time tokens are computed once.
+        noise-free steps at t = 1 (Diffusion-X), as `NoiseSchedule.reverse_steps` tabulates.
+        The observation token is computed once, and all the noise is drawn up front.
         """
         cfg = self.config.diffusion
         schedule, denoiser = self.schedule, self.denoiser
@@ -61,40 +64,25 @@ class DiffusionBCPolicy(Policy):
             unconditional = denoiser.observation_token(features, drop_all)
             obs_token = torch.cat([obs_token, unconditional.repeat_interleave(num_samples, 0)])
 
-        position = denoiser.action_position(features)
-        if cfg.sampler == "ddim":
-            indices = schedule.ddim_timesteps(cfg.ddim_steps or schedule.num_steps)
-        else:
-            indices = list(reversed(range(schedule.num_steps)))
-        index_tensor = torch.tensor([*indices, 0], device=features.device)
-        time_tokens = denoiser.time_token(schedule.time_input(index_tensor))
-
-        with denoiser.sampling_steps(obs_token) as predict_noise:
-
-            def predict(sample: torch.Tensor, time_token: torch.Tensor) -> torch.Tensor:
-                if not guided:
-                    return predict_noise(sample, time_token, obs_token, position)
-                eps_c, eps_u = predict_noise(
-                    torch.cat([sample, sample]), time_token, obs_token, position
-                ).chunk(2)
-                return (1 + cfg.guidance_weight) * eps_c - cfg.guidance_weight * eps_u
-
-            shape = (features.shape[0] * num_samples, self.config.action_dim)
-            sample = torch.randn(shape, generator=generator, device=features.device)
-            for j, i in enumerate(indices):
-                eps = predict(sample, time_tokens[j])
-                if cfg.sampler == "ddim":
-                    prev = indices[j + 1] if j + 1 < len(indices) else -1
-                    sample = schedule.ddim_step(sample, eps, i, prev)
-                else:
-                    noise = (
-                        torch.randn(shape, generator=generator, device=features.device)
-                        if i > 0
-                        else None
-                    )
-                    sample = schedule.ddpm_step(sample, eps, i, noise)
-            for _ in range(cfg.extra_steps):
-                sample = schedule.ddpm_step(sample, predict(sample, time_tokens[-1]), 0, None)
+        indices, coefficients = schedule.reverse_steps(cfg)
+        time_input = schedule.time_input(torch.tensor(indices, device=features.device))
+        shape = (features.shape[0] * num_samples, self.config.action_dim)
+        sample = torch.randn(shape, generator=generator, device=features.device)
+        # Every step's z in one draw, zero for the noise-free steps (rows found on the CPU,
+        # so that a GPU call never waits on a boolean mask).
+        noisy = torch.nonzero(coefficients[:, 3]).flatten()
+        noise = torch.zeros((len(indices), *shape), device=features.device)
+        noise[noisy.to(features.device)] = torch.randn(
+            (len(noisy), *shape), generator=generator, device=features.device
+        )
+        sample = denoiser.reverse_process(
+            sample,
+            noise,
+            time_input,
+            obs_token,
+            coefficients.to(features.device),
+            cfg.guidance_weight if guided else 0.0,
+        )
         return sample.view(features.shape[0], num_samples, -1)
 
 

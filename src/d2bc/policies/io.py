@@ -182,12 +182,19 @@ def inference_precision(path: str | Path, device: torch.device, override: str | 
 def results_identity(
     path: str | Path, device: torch.device, override: str | None = None
 ) -> dict[str, str]:
-    """What of a saved policy decides its results, for fingerprints: the weights' digest, and
-    the inference precision (the saved one, or `override`) where it is not fp32 (fp32 results
-    keep their earlier identity: the same weights in fp32 give the same results)."""
+    """What of a saved policy decides its results, for fingerprints: the weights' digest, the
+    inference precision (the saved one, or `override`) where it is not fp32 (fp32 results
+    keep their earlier identity: the same weights in fp32 give the same results), and the
+    policy class's `sampling` label where it has one (a sampling policy's noise stream)."""
+    from d2bc.policies.registry import policy_class  # the registry's policies import this module
+
     identity = {"weights": weights_digest(path)}
     if (precision := inference_precision(path, device, override)) != "fp32":
         identity["inference_precision"] = precision
+    directory = Path(path) if Path(path).is_dir() else Path(path).parent
+    kind = _saved_policy_config(directory, read_policy_config(directory)).kind
+    if sampling := policy_class(kind).sampling:
+        identity["sampling"] = sampling
     return identity
 
 

@@ -1,8 +1,8 @@
 """Linear-beta DDPM schedule with ancestral (DDPM) and deterministic (DDIM) reverse steps.
 
 Indices are 0-based (`i = 0` is the paper's t = 1), as in diffusers, which the tests use as
-an oracle. The coefficients are precomputed once; the reverse steps are a few tensor ops, which
-keeps the 20-50 step inference loop cheap.
+an oracle. A sampling call is a table of per-step update coefficients (`reverse_steps`), which
+the PyTorch loop and the compiled CPU loop both apply.
 """
 
 from __future__ import annotations
@@ -40,6 +40,8 @@ class NoiseSchedule(nn.Module):
             "sigma": betas.sqrt(),
         }.items():
             self.register_buffer(name, value.float(), persistent=False)
+        self._float64 = (betas, alphas, alpha_bar)  # CPU, for `reverse_steps`
+        self._reverse: dict[tuple, tuple[list[int], torch.Tensor]] = {}
 
     def time_input(self, index: torch.Tensor) -> torch.Tensor:
         """The network's time input t/T for 0-based index i (t = i + 1), shape (N, 1)."""
@@ -54,28 +56,52 @@ class NoiseSchedule(nn.Module):
             + self.sqrt_one_minus_alpha_bar[index, None] * noise
         )
 
-    def ddpm_step(
-        self, sample: torch.Tensor, eps: torch.Tensor, index: int, noise: torch.Tensor | None
-    ) -> torch.Tensor:
-        """a <- (a - eps beta_t / sqrt(1 - abar_t)) / sqrt(alpha_t) + sqrt(beta_t) z (no clipping).
-
-        `noise` is z; pass None (or use index 0) for the final, noise-free step.
-        """
-        mean = (sample - self.eps_coef[index] * eps) * self.inv_sqrt_alpha[index]
-        if noise is None or index == 0:
-            return mean
-        return mean + self.sigma[index] * noise
-
     def ddim_timesteps(self, num_inference_steps: int) -> list[int]:
         """Evenly spaced ("leading") indices, largest first, as diffusers' DDIMScheduler."""
         ratio = self.num_steps // num_inference_steps
         return [i * ratio for i in reversed(range(num_inference_steps))]
 
-    def ddim_step(
-        self, sample: torch.Tensor, eps: torch.Tensor, index: int, prev_index: int
+    def reverse_steps(self, config: DiffusionConfig) -> tuple[list[int], torch.Tensor]:
+        """The steps of one sampling call: each one's index i (the network's time input) and its
+        update x <- a (x - b eps) + c eps + d z as a row (a, b, c, d) of a (steps, 4) tensor.
+
+        DDPM (ancestral, variance beta_i, no clipping): a = 1 / sqrt(alpha_i),
+        b = beta_i / sqrt(1 - abar_i), c = 0, d = sqrt(beta_i), and d = 0 at i = 0. DDIM
+        (eta = 0) from i to the next index p (p = -1: abar = 1): a = sqrt(abar_p / abar_i),
+        b = sqrt(1 - abar_i), c = sqrt(1 - abar_p), d = 0. Diffusion-X appends `extra_steps`
+        noise-free DDPM steps at i = 0. One form for every sampler keeps the sampling loop, in
+        PyTorch or compiled, free of branches. The coefficients are formed in float64, once
+        per sampler setting (about 200 us, a tenth of a sampling call).
+        """
+        key = (config.sampler, config.ddim_steps, config.extra_steps)
+        if key not in self._reverse:
+            self._reverse[key] = self._reverse_steps(config)
+        indices, rows = self._reverse[key]
+        return list(indices), rows
+
+    def _reverse_steps(self, config: DiffusionConfig) -> tuple[list[int], torch.Tensor]:
+        betas, alphas, alpha_bar = self._float64
+
+        def ddpm(i: int) -> tuple:
+            noise = betas[i].sqrt() if i > 0 else 0.0
+            return alphas[i].rsqrt(), betas[i] / (1 - alpha_bar[i]).sqrt(), 0.0, noise
+
+        if config.sampler == "ddim":
+            indices = self.ddim_timesteps(config.ddim_steps or self.num_steps)
+            nexts = [*(alpha_bar[i] for i in indices[1:]), torch.tensor(1.0, dtype=torch.float64)]
+            rows = [((p / alpha_bar[i]).sqrt(), (1 - alpha_bar[i]).sqrt(), (1 - p).sqrt(), 0.0)
+                    for i, p in zip(indices, nexts, strict=True)]  # fmt: skip
+        else:
+            indices = list(reversed(range(self.num_steps)))
+            rows = [ddpm(i) for i in indices]
+        indices += [0] * config.extra_steps
+        rows += [ddpm(0)] * config.extra_steps
+        return indices, torch.tensor([[float(v) for v in row] for row in rows]).float()
+
+    @staticmethod
+    def reverse_step(
+        sample: torch.Tensor, eps: torch.Tensor, row: torch.Tensor, noise: torch.Tensor
     ) -> torch.Tensor:
-        """Deterministic DDIM update (eta = 0) from index to prev_index (-1 means alpha_bar = 1)."""
-        abar = self.alpha_bar[index]
-        abar_prev = self.alpha_bar[prev_index] if prev_index >= 0 else abar.new_tensor(1.0)
-        x0 = (sample - (1.0 - abar).sqrt() * eps) / abar.sqrt()
-        return abar_prev.sqrt() * x0 + (1.0 - abar_prev).sqrt() * eps
+        """One update of `reverse_steps`: a (x - b eps) + c eps + d z."""
+        a, b, c, d = row
+        return a * (sample - b * eps) + c * eps + d * noise
