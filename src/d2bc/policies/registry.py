@@ -1,7 +1,7 @@
 """The one list of policies. A policy class declares what the rest of d2bc needs to know (kind,
-display name, whether it samples, whether it takes Diffusion-2BC's alpha) and registers itself;
-policy kinds, method names and order in tables, run-folder names and the trainer's alpha
-handling all come from here.
+display name, whether it samples and the name of its noise stream, whether it takes
+Diffusion-2BC's alpha) and registers itself; policy kinds, method names and order in tables,
+run-folder names, result fingerprints and the trainer's alpha handling all come from here.
 
     @register_policy
     class MyPolicy(Policy):
