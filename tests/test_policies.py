@@ -312,7 +312,8 @@ def test_compiled_erf_is_within_float_rounding_of_math_erf():
 )
 def test_compiled_sampling_chain_matches_the_pytorch_loop(options, batch, samples):
     """The compiled reverse chain (one call for every step) gives the PyTorch loop's samples
-    from the same generator, for each sampler, Diffusion-X and guidance."""
+    from the same generator, for each sampler, Diffusion-X and guidance, and the same bits
+    again from the same seed."""
     from d2bc.policies.denoiser_cpu import torch_steps_only
 
     torch.manual_seed(0)
@@ -323,7 +324,9 @@ def test_compiled_sampling_chain_matches_the_pytorch_loop(options, batch, sample
         compiled = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
         with torch_steps_only():
             loop = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
+        again = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
     assert compiled.shape == (batch, samples, 2)
+    assert torch.equal(compiled, again)
     torch.testing.assert_close(compiled, loop, atol=2e-5, rtol=1e-5)
     assert not torch.allclose(compiled[:, :1], compiled[:, -1:]) or samples == 1
 
