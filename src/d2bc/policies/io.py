@@ -168,15 +168,19 @@ def _saved_policy_config(directory: Path, payload: dict[str, Any]) -> PolicyConf
     )
 
 
+def _config_at(path: str | Path) -> PolicyConfig:
+    """The saved configuration of the policy at `path` (its folder or a file in it)."""
+    directory = Path(path) if Path(path).is_dir() else Path(path).parent
+    return _saved_policy_config(directory, read_policy_config(directory))
+
+
 def inference_precision(path: str | Path, device: torch.device, override: str | None = None) -> str:
     """The precision ("fp32" or "bf16") of a saved policy's encoder in `act` on `device`, or of
     `override` in its place."""
     if override is not None:
         check_precision_override(override)
         return precision_name(override, device)
-    directory = Path(path) if Path(path).is_dir() else Path(path).parent
-    config = _saved_policy_config(directory, read_policy_config(directory))
-    return precision_name(config.inference_precision, device)
+    return precision_name(_config_at(path).inference_precision, device)
 
 
 def results_identity(
@@ -188,12 +192,12 @@ def results_identity(
     policy class's `sampling` label where it has one (a sampling policy's noise stream)."""
     from d2bc.policies.registry import policy_class  # the registry's policies import this module
 
+    check_precision_override(override)
+    config = _config_at(path)  # read once, for the precision and the class
     identity = {"weights": weights_digest(path)}
-    if (precision := inference_precision(path, device, override)) != "fp32":
+    if (precision := precision_name(override or config.inference_precision, device)) != "fp32":
         identity["inference_precision"] = precision
-    directory = Path(path) if Path(path).is_dir() else Path(path).parent
-    kind = _saved_policy_config(directory, read_policy_config(directory)).kind
-    if sampling := policy_class(kind).sampling:
+    if sampling := policy_class(config.kind).sampling:
         identity["sampling"] = sampling
     return identity
 

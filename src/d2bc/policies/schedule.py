@@ -35,9 +35,6 @@ class NoiseSchedule(nn.Module):
             "alpha_bar": alpha_bar,
             "sqrt_alpha_bar": alpha_bar.sqrt(),
             "sqrt_one_minus_alpha_bar": (1.0 - alpha_bar).sqrt(),
-            "inv_sqrt_alpha": alphas.rsqrt(),
-            "eps_coef": betas / (1.0 - alpha_bar).sqrt(),
-            "sigma": betas.sqrt(),
         }.items():
             self.register_buffer(name, value.float(), persistent=False)
         self._float64 = (betas, alphas, alpha_bar)  # CPU, for `reverse_steps`
