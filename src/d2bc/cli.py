@@ -135,6 +135,8 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
     if (path / "zarr.json").is_file():
         store = EpisodeStore.open(path)
         summary = {"kind": "episode store", **store.summary()}
+        if "BEVDriving" in store.spec.env_id:
+            summary["junction_coverage"] = _junction_coverage(store)
         if check:
             summary["checked_chunks"] = store.check()
         return summary
@@ -195,6 +197,20 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
     raise D2BCError(
         f"{path}: not an episode store, policy or run folder (no zarr.json or config.json)"
     )
+
+
+def _junction_coverage(store) -> dict[str, Any]:
+    """A driving store's junction coverage: recorded at collection, else computed from its
+    poses (needs the town's map: $D2BC_DATA_DIR or the download cache)."""
+    recorded = store.metadata.get("junction_coverage")
+    if recorded:
+        return recorded
+    from d2bc.envs.driving.demonstrations import store_coverage
+
+    try:
+        return store_coverage(store, None)[1]
+    except D2BCError as exc:
+        return {"unavailable": str(exc)}
 
 
 def _check_trainer_state(path: Path) -> None:

@@ -79,6 +79,26 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
             )
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         p.set_defaults(func=_run(stage))
+    text = ("the junction probe: open-loop mode commitment of route-free driving checkpoints "
+            "at every junction approach with more than one way out (Town01, Town02)")  # fmt: skip
+    p = sub.add_parser("probe", help=text, description=text)
+    p.add_argument("experiment", help="carla-free")
+    p.add_argument("runs", nargs="+", help="training run folders")
+    p.add_argument("--out", required=True, help="folder for probe.md, its CSVs and figure")
+    p.add_argument("--epochs", type=int, nargs="+", help="only these checkpoints' epochs")
+    p.add_argument("--towns", nargs="+", default=["Town01", "Town02"],
+                   choices=["Town01", "Town02"])  # fmt: skip
+    p.add_argument("--samples", type=int, default=64, help="steering samples per frame")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="quick", help=argparse.SUPPRESS)
+    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
+    p.add_argument(
+        "--inference-precision",
+        choices=("auto", "fp32", "bf16"),
+        help="probe every policy at this precision instead of its saved one",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run("probe"))
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "
             "by side: each seed's headline numbers, their mean and spread, beside the paper's")  # fmt: skip
     p = sub.add_parser("seeds", help=text, description=text)

@@ -2,6 +2,7 @@
 report, shared by the route-conditioned (`carla_route`) and route-free (`carla_free`) modules.
 
 DIR/data/train.zarr                  expert demonstrations (RGB BEV frames, actions, pose, speed)
+DIR/data/coverage.csv                per junction approach, how many demonstrations took each exit
 DIR/runs/<method>-<k>/               training run k of each method (all checkpoints kept)
 DIR/rollouts.jsonl, rollouts.csv     one row per rollout: stage, method, run, epoch, town, ...
 DIR/trajectories/<run>/*.npz         the trajectory of every rollout
@@ -28,11 +29,13 @@ import torch
 from d2bc.config import RunConfig, preset
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.demonstrations import (
+    DESIGN,
     ROUTE_FREE_COUNT,
     ROUTE_STEPS,
     collect_driving,
     demonstration_config,
     route_free_routes,
+    store_coverage,
     training_route,
 )
 from d2bc.envs.driving.env import TESTBEDS, DrivingConfig, load_town
@@ -40,16 +43,27 @@ from d2bc.envs.driving.infractions import TERMINATIONS
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import make_executor
+from d2bc.evaluate.probe import (
+    CATEGORIES,
+    ProbeConfig,
+    along_profile,
+    policy_steerer,
+    pooled,
+    probe,
+    record_frames,
+)
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
 from d2bc.experiments.common import method_of
 from d2bc.experiments.protocol import Context, Experiment
-from d2bc.files import atomic_write_json, sha256_json
+from d2bc.files import atomic_write_bytes, atomic_write_json, sha256_json
 from d2bc.hardware import describe, precision_name, resolve_device
 from d2bc.policies import Policy, load_policy
 from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
 from d2bc.policies.registry import method_name, policy_class
+from d2bc.progress import tqdm
 from d2bc.report import driving as report_driving
+from d2bc.report import probe as report_probe
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import write_csv
 from d2bc.runs import RunDir
@@ -154,7 +168,13 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         path = out / "data" / "train.zarr"
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"seed": seed, "experiment": self.name, "max_steps": max_steps}
+        if not self.route_conditioned:
+            meta["design"] = DESIGN
         store = collect_driving(path, routes, config, max_steps, meta, progress)
+        rows, summary = store_coverage(store, data_dir)
+        write_csv(path.parent / "coverage.csv", rows)
+        if store.metadata.get("junction_coverage") != summary:
+            store.update_metadata({"junction_coverage": summary})
         trajectories = [store.episode(i)["pose"][:, :2] for i in range(store.num_episodes)]
         report_driving.plot_dataset(
             out / "figures" / "dataset_routes.png",
@@ -261,6 +281,75 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         result = {"hardware": describe(torch.device(device)), "methods": table}
         atomic_write_json(out / "compute.json", result)
         return result
+
+    def probe(self, args) -> int:
+        ctx = Context.of(args)
+        self.check(ctx)
+        config = ProbeConfig(samples=args.samples, seed=ctx.seed)
+        epochs = set(args.epochs) if args.epochs else None
+        page = self.probe_stage(ctx, [Path(r) for r in args.runs], epochs, args.towns, config)
+        print(f"probe: {page}")
+        return 0
+
+    def probe_stage(
+        self,
+        ctx: Context,
+        runs: list[Path],
+        epochs: set[int] | None,
+        towns: list[str],
+        config: ProbeConfig,
+    ) -> Path:
+        """The junction probe (`d2bc.evaluate.probe`) of every checkpoint of `runs` (or those
+        of `epochs`) in each town; writes the files `d2bc.report.probe` lists."""
+        if self.route_conditioned:
+            raise D2BCError(
+                f"probe {self.name}: the probe shows no route, so it measures route-free "
+                "policies (carla-free); a route-conditioned policy sees its exit in the route"
+            )
+        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
+        if epochs is not None:
+            checkpoints = [c for c in checkpoints if c.epoch in epochs]
+        if not checkpoints:
+            raise D2BCError(f"no checkpoints of epochs {sorted(epochs or [])} in {runs}")
+        for ckpt in checkpoints:
+            check_policy_fits(
+                ckpt.path,
+                tuple(f"d2bc/BEVDriving-{t}-RouteFree-v0" for t in ("Town01", "Town02")),
+                f"probe {self.name}",
+            )
+        out, device = ctx.out, resolve_device("auto")
+        out.mkdir(parents=True, exist_ok=True)
+        approach_rows, pooled_rows, profile_rows, profiles = [], [], [], []
+        bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
+        todo = [(c, t) for c in checkpoints for t in towns]
+        for ckpt, town in tqdm(todo, desc="probe", disable=not ctx.progress, unit="checkpoint"):
+            policy = load_policy(ckpt.path, device, ctx.inference_precision)
+            frames = record_frames(town, read_observation_spec(ckpt.path), config, ctx.data_dir)
+            result = probe(frames, policy_steerer(policy, config), config)
+            who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch}
+            rows = [{**who, **r} for r in result.approach_rows(config)]
+            approach_rows += rows
+            for scope, stems in (("all", False), ("t_stems", True)):
+                pooled_rows.append({**who, "town": town, "scope": scope,
+                                    **pooled(rows, config, stems),
+                                    "seconds": round(result.seconds, 1)})  # fmt: skip
+            shares = along_profile(result, bins)
+            title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
+            profiles.append({"title": title, "shares": shares})
+            for b, row in enumerate(shares):
+                profile_rows.append({**who, "town": town, "from_m": bins[b], "to_m": bins[b + 1],
+                                     **dict(zip(CATEGORIES, np.round(row, 4), strict=True))})  # fmt: skip
+            write_csv(out / "probe_approaches.csv", approach_rows)
+            write_csv(out / "probe_pooled.csv", pooled_rows)
+            write_csv(out / "probe_profile.csv", profile_rows)
+        settings = {"samples per frame": config.samples, "window": f"{-config.before_m:g} to "
+                    f"+{config.after_m:g} m", "every": f"{config.frame_every} frames",
+                    "min_gap": config.min_gap, "band": round(config.band, 3), "seed": ctx.seed,
+                    "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
+        report_probe.plot_profiles(out / "figures" / "probe_t_stems.png", profiles, bins)
+        page = out / "probe.md"
+        atomic_write_bytes(page, report_probe.probe_page(pooled_rows, settings).encode())
+        return page
 
     def report_stage(self, ctx: Context) -> Path:
         return report_driving.write_report(ctx.out, self.name, self.route_conditioned, ctx.data_dir)

@@ -145,6 +145,11 @@ class Experiment(ABC, Generic[P]):
         print(f"seeds: {write_seeds(self, [Path(d) for d in args.dirs], Path(args.out))}")
         return 0
 
+    def probe(self, args: argparse.Namespace) -> int:
+        raise D2BCError(
+            f"probe {self.name}: the junction probe measures driving policies (carla-free)"
+        )
+
     def reproduce(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)

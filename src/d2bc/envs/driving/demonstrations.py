@@ -9,9 +9,7 @@ possible, then driven on through further junctions with seeded choices; route ch
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,7 @@ from d2bc.data.store import EpisodeStore, EpisodeWriter, StoreSpec
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
 from d2bc.envs.driving.expert import PIDExpert
+from d2bc.envs.driving.junctions import MANOEUVRES, Manoeuvre, extend, junction_manoeuvres
 from d2bc.envs.driving.routes import Route, leaderboard_routes, route_from_nodes
 from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
@@ -28,71 +27,9 @@ from d2bc.progress import tqdm
 TRAINING_ROUTE = 7  # Leaderboard 1.0 Town01 route 7: 1,161 m, five turns
 ROUTE_STEPS = 1900  # the paper's "about 1,900 pairs"
 ROUTE_FREE_COUNT = 34
-MANOEUVRES = ("left", "right", "straight")
-
-
-@dataclass(frozen=True)
-class Manoeuvre:
-    """One way through a junction: from the last lane sample before it to the first after."""
-
-    entry: int
-    exit: int
-    nodes: tuple[int, ...]
-    kind: str  # left | right | straight
-    junction: int  # CARLA junction id
-
-
-def junction_manoeuvres(town: Town, straight_deg: float = 30.0) -> list[Manoeuvre]:
-    """Every entry -> exit path through every junction, classified by its heading change.
-
-    CARLA's yaw grows clockwise seen from above (y points south), so a positive change is a
-    right turn.
-    """
-    import carla
-
-    lanes, graph = town.lanes, town.graph
-    found: list[Manoeuvre] = []
-    seen: set[tuple[int, int]] = set()
-    for entry in range(len(lanes.xy)):
-        if lanes.junction[entry]:
-            continue
-        # Depth-first through the junction's lane samples (its lanes may fork and rejoin).
-        stack = [[entry, s] for s in sorted(graph.successors(entry)) if lanes.junction[s]]
-        while stack:
-            path = stack.pop()
-            node = path[-1]
-            if not lanes.junction[node]:
-                change = math.degrees(math.remainder(lanes.yaw[node] - lanes.yaw[entry], math.tau))
-                kind = (
-                    "straight" if abs(change) < straight_deg else "right" if change > 0 else "left"
-                )
-                if (entry, node) not in seen:  # one path per entry -> exit pair
-                    seen.add((entry, node))
-                    x, y = lanes.xy[path[len(path) // 2]]
-                    wp = town.map.get_waypoint(carla.Location(float(x), float(y), 0.0))
-                    found.append(Manoeuvre(entry, node, tuple(path), kind, int(wp.junction_id)))
-                continue
-            if len(path) < 200:
-                stack += [[*path, s] for s in sorted(graph.successors(node)) if s not in path]
-    return found
-
-
-def _extend(town: Town, nodes: list[int], metres: float, rng: np.random.Generator, forward: bool):
-    """Grow a node list forward (successors) or backward (predecessors) by about `metres`."""
-    graph, xy = town.graph, town.lanes.xy
-    length, node = 0.0, nodes[-1] if forward else nodes[0]
-    while length < metres:
-        options = sorted(graph.successors(node) if forward else graph.predecessors(node))
-        if not options:
-            break
-        nxt = options[int(rng.integers(len(options)))]
-        length += float(np.hypot(*(xy[nxt] - xy[node])))
-        if forward:
-            nodes.append(nxt)
-        else:
-            nodes.insert(0, nxt)
-        node = nxt
-    return nodes
+# Recorded in each store's metadata: 2 = no route starts inside a junction (1: the backward
+# extension could stop inside one, so 13-15 of the 34 route-free demonstrations started there).
+DESIGN = 2
 
 
 def route_free_routes(
@@ -127,8 +64,8 @@ def route_free_routes(
         chosen.append(pick)
     routes = []
     for i, m in enumerate(chosen):
-        nodes = _extend(town, list(m.nodes), before_m, rng, forward=False)
-        nodes = _extend(town, nodes, after_m, rng, forward=True)
+        nodes = extend(town, list(m.nodes), before_m, rng, forward=False)
+        nodes = extend(town, nodes, after_m, rng, forward=True)
         routes.append(route_from_nodes(town, nodes, name=f"free-{i:02d}-{m.kind}-j{m.junction}"))
     return routes
 
@@ -175,6 +112,13 @@ def collect_driving(
                 f"{path}: holds {store.spec.env_id} frames of shape {store.spec.obs_shape}, "
                 f"expected {env_id} at {spec.obs_shape}; use another --out"
             )
+        design = (metadata or {}).get("design")
+        if design is not None and store.metadata.get("design", 1) != design:
+            raise D2BCError(
+                f"{path}: holds demonstrations of design {store.metadata.get('design', 1)}, not "
+                f"{design} (routes may start inside a junction); use another --out (or delete "
+                "the store to collect it again)"
+            )
         store.require_metadata(metadata or {})
         names, had = [r.name for r in routes], store.metadata.get("routes", [])
         if names[: len(had)] != had[: len(names)]:
@@ -207,6 +151,32 @@ def collect_driving(
                 break
         writer.commit()
     return store
+
+
+def store_town(store: EpisodeStore) -> str:
+    """The town a driving store was recorded in, from its environment id."""
+    env_id = store.spec.env_id
+    for town in ("Town01", "Town02"):
+        if f"-{town}-" in env_id:
+            return town
+    raise D2BCError(f"{store.path}: {env_id!r} is not a d2bc driving store")
+
+
+def store_coverage(store: EpisodeStore, data_dir: str | None) -> tuple[list[dict], dict]:
+    """Per junction approach, how many of the store's demonstrations took each exit, and the
+    summary (`junctions.coverage_summary`)."""
+    from d2bc.envs.driving.env import load_town
+    from d2bc.envs.driving.junctions import (
+        coverage_summary,
+        junction_coverage,
+        starts_in_junction,
+    )
+
+    town, _ = load_town(store_town(store), data_dir)
+    ends = store.episode_ends
+    paths = np.split(store.read("pose"), ends[:-1]) if len(ends) else []
+    rows = junction_coverage(town, paths)
+    return rows, coverage_summary(rows, starts_in_junction(town, paths))
 
 
 def demonstration_config(town: str, size: int, route_conditioned: bool, data_dir: str | None):

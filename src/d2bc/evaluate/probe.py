@@ -1,0 +1,332 @@
+"""The junction probe: does a driving policy commit to one way at a junction, or average?
+
+Open loop, no rollouts. For every junction approach with more than one kind of exit
+(`junctions.junction_approaches`: 36 in Town01, 24 in Town02), the PID expert drives the same
+approach once per exit; the frames from `before_m` before the junction entry to `after_m`
+inside it are kept, as the policy would stack them. At each kept frame, one expert per exit
+(each following its own route from the same recorded poses) says what it would steer there:
+these reference steerings define the modes, never the policy.
+
+    frame f, exits e = 1..k sorted by reference steering r_1 < ... < r_k
+    decisive     the smallest gap between neighbouring r_e is at least `min_gap`
+    mode e       r_e - band * gap_left(e) <= steer <= r_e + band * gap_right(e)
+                 (an outer side uses its inner gap; band 1/3 leaves the middle third free)
+    averaging    between r_1 and r_k but in no mode
+    outside      beyond every mode
+    commitment   the share of samples in some mode (1: a mixture of the experts; 0: their mean)
+
+Each decisive frame gets `samples` steering samples from the policy (its own sampler, one
+generator seeded with `seed`; a deterministic policy's one action counts as all of them). A
+frame's shares are averaged per approach and pooled over approaches; confidence intervals are
+percentile bootstraps over frames (per approach) and over approaches (pooled), since samples of
+one frame are not independent.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from d2bc.envs.driving.bev import BEVConfig
+from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, load_town
+from d2bc.envs.driving.expert import PIDExpert
+from d2bc.envs.driving.junctions import Approach, extend, junction_approaches
+from d2bc.envs.driving.routes import route_from_nodes
+from d2bc.errors import D2BCError
+from d2bc.policies.observation import ObservationSpec
+
+CATEGORIES = ("left", "right", "straight", "averaging", "outside")
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    before_m: float = 8.0  # frames from this far before the junction entry ...
+    after_m: float = 4.0  # ... to this far inside it
+    settle_m: float = 40.0  # approach driven before the window (the expert settles, stacks fill)
+    onward_m: float = 20.0  # route past the exit (the expert's look-ahead needs it)
+    frame_every: int = 2  # keep every k-th frame of the window
+    samples: int = 64  # policy samples per frame
+    min_gap: float = 0.15  # reference steerings this far apart tell the exits apart
+    band: float = 1 / 3  # a mode's half-width, as a share of the gap to the next mode
+    bootstrap: int = 1000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("before_m", "after_m", "settle_m", "onward_m", "min_gap"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise D2BCError(f"probe.{name} = {getattr(self, name)!r}: expected >= 0")
+        for name in ("frame_every", "samples", "bootstrap"):
+            if getattr(self, name) < 1:
+                raise D2BCError(f"probe.{name} = {getattr(self, name)!r}: expected >= 1")
+        if not 0 < self.band < 0.5:
+            raise D2BCError(f"probe.band = {self.band!r}: expected between 0 and 0.5")
+
+
+@dataclass
+class ProbeFrames:
+    """The kept frames of one town's approaches, at one policy resolution."""
+
+    town: str
+    approaches: list[Approach]
+    obs: np.ndarray  # (F, k*C, H, W) uint8, the policy's input
+    approach: np.ndarray  # (F,) index into approaches
+    exit_kind: np.ndarray  # (F,) the exit the expert drove to in this frame's recording
+    along_m: np.ndarray  # (F,) metres past the junction entry (negative: before it)
+    references: np.ndarray  # (F, 3) each kind's reference steering (NaN: not an exit here)
+
+    def __len__(self) -> int:
+        return len(self.approach)
+
+
+def record_frames(
+    town_name: str, spec: ObservationSpec, config: ProbeConfig, data_dir: str | None
+) -> ProbeFrames:
+    """Drive the expert through every approach of the town, once per exit, and keep the
+    decisive frames of the window (see the module docstring)."""
+    return _record(town_name, spec.frame_stack, spec.grayscale, spec.stack_start, spec.size,
+                   config, data_dir)  # fmt: skip
+
+
+@cache
+def _record(town_name, frame_stack, grayscale, stack_start, size, config, data_dir) -> ProbeFrames:
+    spec = ObservationSpec(frame_stack, grayscale, stack_start, None, (0, size, size))
+    town, _ = load_town(town_name, data_dir)
+    env_config = DrivingConfig(
+        town=town_name, bev=BEVConfig().scaled(size), horizon=100_000, data_dir=data_dir
+    ).for_route_free()
+    env = DrivingEnv(env_config)
+    approaches = list(junction_approaches(town))
+    kinds = ("left", "right", "straight")
+    obs, approach_ix, exit_kind, along, refs = [], [], [], [], []
+    for a_index, approach in enumerate(approaches):
+        rng = np.random.default_rng([config.seed, a_index])
+        lead = extend(town, [approach.entry], config.settle_m, rng, forward=False)
+        routes = {}
+        for m in approach.exits:
+            nodes = extend(town, [*lead, *m.nodes[1:]], config.onward_m, rng, forward=True)
+            routes[m.kind] = route_from_nodes(town, nodes, name=f"{approach.name}-{m.kind}")
+        entry_s = {k: float(r.cumulative[r.nodes.index(approach.entry)]) for k, r in routes.items()}
+        for kind, route in routes.items():
+            frame, _ = env.reset(options={"route": route})
+            stack = spec.frame_stack_for_rollout()
+            stack.reset(frame)
+            experts = {k: PIDExpert(r.xy) for k, r in routes.items()}
+            for step in range(100_000):
+                actions = {k: e.act(env.state) for k, e in experts.items()}
+                s = float(experts[kind].cumulative[experts[kind].progress]) - entry_s[kind]
+                if s > config.after_m:
+                    break
+                if s >= -config.before_m and step % config.frame_every == 0:
+                    obs.append(stack.observation())
+                    approach_ix.append(a_index)
+                    exit_kind.append(kind)
+                    along.append(s)
+                    refs.append([actions[k][0] if k in actions else np.nan for k in kinds])
+                frame, _, terminated, truncated, info = env.step(actions[kind])
+                if info["infraction"] is not None or terminated or truncated:
+                    raise D2BCError(
+                        f"probe {town_name} {approach.name} ({kind}): the expert ended in "
+                        f"{info['ending']} at step {info['steps']}"
+                    )
+                stack.push(frame)
+    frames = ProbeFrames(
+        town_name,
+        approaches,
+        np.stack(obs) if obs else np.zeros((0, *spec.shape_chw), np.uint8),
+        np.asarray(approach_ix, np.int64),
+        np.asarray(exit_kind),
+        np.asarray(along, np.float64),
+        np.asarray(refs, np.float64).reshape(-1, 3),
+    )
+    keep = decisive(frames.references, config.min_gap)
+    return subset(frames, keep)
+
+
+def subset(frames: ProbeFrames, keep: np.ndarray) -> ProbeFrames:
+    return ProbeFrames(
+        frames.town,
+        frames.approaches,
+        frames.obs[keep],
+        frames.approach[keep],
+        frames.exit_kind[keep],
+        frames.along_m[keep],
+        frames.references[keep],
+    )
+
+
+def decisive(references: np.ndarray, min_gap: float) -> np.ndarray:
+    """(F,) whether every pair of neighbouring exits' reference steerings is min_gap apart."""
+    keep = np.zeros(len(references), bool)
+    for i, r in enumerate(references):
+        r = np.sort(r[np.isfinite(r)])
+        keep[i] = len(r) >= 2 and float(np.min(np.diff(r))) >= min_gap
+    return keep
+
+
+def classify(steer: np.ndarray, references: np.ndarray, band: float) -> np.ndarray:
+    """(F, S) steering samples -> (F, 5) shares of CATEGORIES per frame."""
+    shares = np.zeros((len(steer), len(CATEGORIES)))
+    for i, (samples, r) in enumerate(zip(steer, references, strict=True)):
+        kinds = [k for k in range(3) if np.isfinite(r[k])]
+        order = sorted(kinds, key=lambda k: r[k])
+        values = np.array([r[k] for k in order])
+        gaps = np.diff(values)
+        in_mode = np.zeros(len(samples), bool)
+        for j, kind in enumerate(order):
+            left = gaps[j - 1] if j > 0 else gaps[0]
+            right = gaps[j] if j < len(gaps) else gaps[-1]
+            hit = (samples >= values[j] - band * left) & (samples <= values[j] + band * right)
+            shares[i, kind] = hit.mean()
+            in_mode |= hit
+        between = (samples >= values[0]) & (samples <= values[-1]) & ~in_mode
+        shares[i, 3] = between.mean()
+        shares[i, 4] = 1.0 - in_mode.mean() - shares[i, 3]
+    return shares
+
+
+Steerer = Callable[[ProbeFrames], np.ndarray]  # frames -> (F, S) steering samples
+
+
+def policy_steerer(policy, config: ProbeConfig, batch_frames: int = 8) -> Steerer:
+    """A saved policy as a Steerer: `config.samples` samples per frame with its own sampler,
+    from one generator seeded with `config.seed`, `batch_frames` frames per call."""
+    import torch
+
+    def steer(frames: ProbeFrames) -> np.ndarray:
+        generator = torch.Generator(device=policy.device).manual_seed(config.seed)
+        samples = 1 if policy.deterministic else config.samples
+        out = []
+        for start in range(0, len(frames), batch_frames):
+            obs = torch.from_numpy(frames.obs[start : start + batch_frames])
+            actions = policy.act(obs, samples, generator)[..., 0].cpu().numpy()
+            out.append(np.repeat(actions, config.samples // samples, axis=1))
+        return np.concatenate(out) if out else np.zeros((0, config.samples))
+
+    return steer
+
+
+def mixture_steerer(config: ProbeConfig) -> Steerer:
+    """The known committed policy: each sample is one exit's reference, chosen uniformly."""
+
+    def steer(frames: ProbeFrames) -> np.ndarray:
+        rng = np.random.default_rng(config.seed)
+        out = np.empty((len(frames), config.samples))
+        for i, r in enumerate(frames.references):
+            options = r[np.isfinite(r)]
+            out[i] = options[rng.integers(len(options), size=config.samples)]
+        return out
+
+    return steer
+
+
+def mean_steerer(config: ProbeConfig) -> Steerer:
+    """The known averaging policy: the mean of the exits' references, every sample."""
+
+    def steer(frames: ProbeFrames) -> np.ndarray:
+        mean = np.nanmean(frames.references, axis=1)
+        return np.repeat(mean[:, None], config.samples, axis=1)
+
+    return steer
+
+
+@dataclass
+class ProbeResult:
+    town: str
+    shares: np.ndarray  # (F, 5) per frame
+    frames: ProbeFrames
+    seconds: float  # spent in the steerer
+
+    def approach_rows(self, config: ProbeConfig) -> list[dict]:
+        """One row per approach: mean shares over its frames, commitment with its 95% CI."""
+        rows = []
+        rng = np.random.default_rng(config.seed)
+        for a_index, approach in enumerate(self.frames.approaches):
+            mine = self.frames.approach == a_index
+            if not mine.any():
+                continue
+            shares = self.shares[mine]
+            committed = shares[:, :3].sum(1)
+            lo, hi = _bootstrap(committed, rng, config.bootstrap)
+            row = {
+                "town": self.town,
+                "approach": approach.name,
+                "junction": approach.junction,
+                "exits": "/".join(approach.kinds),
+                "t_stem": approach.t_stem,
+                "frames": int(mine.sum()),
+            }
+            row.update(
+                {c: round(float(v), 4) for c, v in zip(CATEGORIES, shares.mean(0), strict=True)}
+            )
+            row.update(commitment=round(float(committed.mean()), 4), ci_low=lo, ci_high=hi)
+            rows.append(row)
+        return rows
+
+
+def pooled(rows: list[dict], config: ProbeConfig, t_stems_only: bool = False) -> dict:
+    """Shares and commitment averaged over approaches, 95% CI by bootstrap over approaches."""
+    chosen = [r for r in rows if r["t_stem"] or not t_stems_only]
+    if not chosen:
+        return {"approaches": 0}
+    committed = np.array([r["commitment"] for r in chosen])
+    lo, hi = _bootstrap(committed, np.random.default_rng(config.seed), config.bootstrap)
+    out = {"approaches": len(chosen), "frames": sum(r["frames"] for r in chosen)}
+    out.update({c: round(float(np.mean([r[c] for r in chosen])), 4) for c in CATEGORIES})
+    out.update(commitment=round(float(committed.mean()), 4), ci_low=lo, ci_high=hi)
+    return out
+
+
+def _bootstrap(values: np.ndarray, rng: np.random.Generator, draws: int) -> tuple[float, float]:
+    if len(values) < 2:
+        v = round(float(values.mean()), 4) if len(values) else float("nan")
+        return v, v
+    means = values[rng.integers(len(values), size=(draws, len(values)))].mean(1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return round(float(lo), 4), round(float(hi), 4)
+
+
+def probe(frames: ProbeFrames, steerer: Steerer, config: ProbeConfig) -> ProbeResult:
+    """Classify a steerer's samples at every kept frame."""
+    if not len(frames):
+        raise D2BCError(f"probe {frames.town}: no decisive frame at any junction approach")
+    start = time.perf_counter()
+    steer = np.asarray(steerer(frames), np.float64)
+    seconds = time.perf_counter() - start
+    if steer.shape[0] != len(frames):
+        raise D2BCError(f"probe: the steerer gave {steer.shape[0]} rows for {len(frames)} frames")
+    return ProbeResult(
+        frames.town, classify(steer, frames.references, config.band), frames, seconds
+    )
+
+
+def along_profile(result: ProbeResult, bins: np.ndarray, t_stems_only: bool = True) -> np.ndarray:
+    """(len(bins) - 1, 5) mean shares per distance bin (metres past the entry), for the figure."""
+    stems = np.array([a.t_stem for a in result.frames.approaches])[result.frames.approach]
+    keep = stems if t_stems_only else np.ones(len(stems), bool)
+    where = np.digitize(result.frames.along_m, bins) - 1
+    out = np.full((len(bins) - 1, len(CATEGORIES)), np.nan)
+    for b in range(len(bins) - 1):
+        mask = keep & (where == b)
+        if mask.any():
+            out[b] = result.shares[mask].mean(0)
+    return out
+
+
+__all__ = [
+    "CATEGORIES",
+    "ProbeConfig",
+    "ProbeFrames",
+    "ProbeResult",
+    "classify",
+    "decisive",
+    "mean_steerer",
+    "mixture_steerer",
+    "policy_steerer",
+    "pooled",
+    "probe",
+    "record_frames",
+]

@@ -1,0 +1,82 @@
+"""The junction probe's page and figure: pure functions of its tidy tables.
+
+DIR/probe.md                    pooled shares and commitment per checkpoint and town
+DIR/probe_pooled.csv            the same, one row per checkpoint, town and scope
+DIR/probe_approaches.csv        one row per checkpoint, town and junction approach
+DIR/probe_profile.csv           T-stem shares by distance past the junction entry
+DIR/figures/probe_t_stems.png   those profiles, one panel per checkpoint
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from d2bc.report.figures import plt, save_figure
+from d2bc.report.tables import markdown_table
+
+SHARE_COLOURS = {
+    "left": "#1f77b4",
+    "right": "#2ca02c",
+    "straight": "#9467bd",
+    "averaging": "#d62728",
+    "outside": "#7f7f7f",
+}
+
+
+def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
+    """Markdown: the pooled table (all approaches, then T-stems) and how it was measured."""
+    header = ["method", "run", "epoch", "town", "scope", "approaches", "frames", "left",
+              "right", "straight", "averaging", "outside", "commitment (95% CI)", "s"]  # fmt: skip
+    rows = [
+        [r["method"], r["run"], r["epoch"], r["town"], r["scope"], r["approaches"], r["frames"],
+         r["left"], r["right"], r["straight"], r["averaging"], r["outside"],
+         f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})", r["seconds"]]
+        for r in pooled_rows
+    ]  # fmt: skip
+    lines = [
+        "# Junction probe",
+        "",
+        "Open loop at every junction approach with more than one way out: the share of "
+        "steering samples in each exit's mode (bands around the expert's own steering for "
+        "that exit), between them (averaging) or beyond them (outside). Commitment is the "
+        "share in some mode: 1 for a 50/50 mixture of the experts, 0 for their mean. "
+        "Confidence intervals: percentile bootstrap over approaches. `s`: seconds the "
+        "policy took for all of a town's frames.",
+        "",
+        markdown_table(header, rows),
+        "",
+        "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()),
+        "",
+        "![T-stem profiles](figures/probe_t_stems.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def plot_profiles(path: Path, profiles: Sequence[dict], bins: np.ndarray) -> None:
+    """One stacked-share panel per checkpoint: T-stem shares against metres past the entry."""
+    if not profiles:
+        return
+    n = len(profiles)
+    cols = min(3, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    centres = 0.5 * (bins[:-1] + bins[1:])
+    for ax, profile in zip(axes.flat, profiles, strict=False):
+        shares = np.nan_to_num(np.asarray(profile["shares"], float))
+        ax.stackplot(centres, shares.T, colors=list(SHARE_COLOURS.values()),
+                     labels=list(SHARE_COLOURS), alpha=0.85)  # fmt: skip
+        ax.set_title(profile["title"], fontsize=9)
+        ax.set_xlim(bins[0], bins[-1])
+        ax.set_ylim(0, 1)
+        ax.axvline(0.0, color="black", lw=0.8, ls="--")
+        ax.set_xlabel("metres past the junction entry")
+        ax.set_ylabel("share of samples")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(loc="lower left", fontsize=7)
+    fig.suptitle("Junction probe: T-stem approaches", fontsize=10)
+    save_figure(fig, path)

@@ -1,0 +1,118 @@
+"""Junctions, dataset coverage and the junction probe, validated on known policies."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from conftest import driving_data_or_skip
+from d2bc.envs.driving.demonstrations import route_free_routes
+from d2bc.envs.driving.env import load_town
+from d2bc.envs.driving.junctions import (
+    junction_approaches,
+    junction_coverage,
+    starts_in_junction,
+    traversals,
+)
+from d2bc.errors import D2BCError
+from d2bc.evaluate.probe import (
+    CATEGORIES,
+    ProbeConfig,
+    classify,
+    decisive,
+    mean_steerer,
+    mixture_steerer,
+    pooled,
+    probe,
+    record_frames,
+)
+from d2bc.policies.observation import ObservationSpec
+
+DATA = driving_data_or_skip()
+SPEC = ObservationSpec(4, True, "current", None, (4, 32, 32))
+CONFIG = ProbeConfig(samples=32, frame_every=3)
+
+
+@pytest.fixture(scope="module")
+def town01():
+    return load_town("Town01", DATA)[0]
+
+
+@pytest.fixture(scope="module")
+def frames01():
+    return record_frames("Town01", SPEC, CONFIG, DATA)
+
+
+def test_every_multi_exit_approach_is_found_once(town01):
+    approaches = junction_approaches(town01)
+    # Town01 has 12 T-junctions: 3 approaches each, 2 ways out of each, one of them a T-stem.
+    assert len(approaches) == 36
+    assert len({a.name for a in approaches}) == 36
+    assert sum(a.t_stem for a in approaches) == 12
+    assert Counter(len(a.exits) for a in approaches) == {2: 36}
+    for a in approaches:
+        assert all(m.entry == a.entry and m.junction == a.junction for m in a.exits)
+
+
+def test_route_free_demonstrations_never_start_inside_a_junction(town01):
+    for seed in (0, 1):
+        routes = route_free_routes(town01, seed=seed)
+        assert not any(town01.lanes.junction[r.nodes[0]] for r in routes)
+        starts = [np.column_stack([r.xy[:1], r.yaw[:1]]) for r in routes]
+        assert starts_in_junction(town01, starts) == 0
+
+
+def test_coverage_counts_the_manoeuvre_each_route_was_built_around(town01):
+    routes = route_free_routes(town01, seed=0, count=6)
+    paths = [np.column_stack([r.xy, r.yaw]) for r in routes]
+    crossed = [traversals(town01, p) for p in paths]
+    for route, found in zip(routes, crossed, strict=True):
+        kind, junction = route.name.split("-")[2], int(route.name.split("-j")[1])
+        assert any(t.kind == kind and t.junction == junction for t in found), route.name
+    rows = junction_coverage(town01, paths)
+    total = sum(len(found) for found in crossed)
+    assert sum(r["demos"] for r in rows) == total
+    assert all(r["demos"] == sum(r[f"demos_{k}"] for k in ("left", "right", "straight"))
+               for r in rows)  # fmt: skip
+
+
+def test_classify_bands_and_averaging_by_hand():
+    refs = np.array([[-0.6, 0.4, np.nan]])  # left at -0.6, right at 0.4: gap 1.0
+    samples = np.array([[-0.6, -0.3, -0.1, 0.3, 0.9, -1.0]])
+    shares = classify(samples, refs, band=1 / 3)[0]
+    got = dict(zip(CATEGORIES, shares * 6, strict=True))
+    # -0.6 and -0.3 in left (-0.6 +- 0.333), 0.3 in right, -0.1 between, 0.9 and -1.0 beyond.
+    assert got == pytest.approx({"left": 2, "right": 1, "straight": 0, "averaging": 1,
+                                 "outside": 2})  # fmt: skip
+    assert decisive(np.array([[0.0, 0.1, np.nan], [0.0, 0.5, np.nan]]), 0.15).tolist() == [
+        False,
+        True,
+    ]
+
+
+def test_probe_validated_on_a_mixture_of_experts_and_on_their_mean(frames01):
+    assert len(frames01) > 100
+    assert set(np.unique(frames01.approach)) == set(range(36))  # every approach has frames
+    assert frames01.along_m.min() >= -CONFIG.before_m and frames01.along_m.max() <= CONFIG.after_m
+    mixture = probe(frames01, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
+    stems = pooled(mixture, CONFIG, t_stems_only=True)
+    assert stems["approaches"] == 12
+    assert stems["commitment"] == 1.0 and stems["averaging"] == 0.0
+    assert stems["left"] == pytest.approx(0.5, abs=0.05)
+    assert stems["right"] == pytest.approx(0.5, abs=0.05)
+    assert pooled(mixture, CONFIG)["commitment"] == 1.0
+    mean = pooled(probe(frames01, mean_steerer(CONFIG), CONFIG).approach_rows(CONFIG), CONFIG)
+    assert mean["commitment"] == 0.0 and mean["averaging"] == 1.0
+    assert mean["ci_low"] == mean["ci_high"] == 0.0
+
+
+def test_probe_is_deterministic_and_refuses_a_wrong_steerer(frames01):
+    a = probe(frames01, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
+    b = probe(frames01, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
+    assert a == b
+    with pytest.raises(D2BCError, match="rows for"):
+        probe(frames01, lambda f: np.zeros((3, 2)), CONFIG)
+    with pytest.raises(D2BCError, match=r"probe\.band"):
+        ProbeConfig(band=0.7)
