@@ -239,11 +239,32 @@ def test_steering_rate_limit_on_a_step_input():
 def test_steering_curve_limits_steer_at_speed():
     from d2bc.envs.driving.vehicle import steering_scale
 
+    # UE4 UWheeledVehicleMovementComponent4W's default keys: (0, 1), (20, .9), (60, .8), (120, .7).
     curve = VehicleParams().steering_curve
     assert steering_scale(0.0, curve) == 1.0
-    assert steering_scale(40 / 3.6, curve) == pytest.approx(0.7)
-    assert steering_scale(80 / 3.6, curve) == pytest.approx(0.65)
-    assert steering_scale(200 / 3.6, curve) == pytest.approx(0.6)
+    assert steering_scale(10 / 3.6, curve) == pytest.approx(0.95)
+    assert steering_scale(20 / 3.6, curve) == pytest.approx(0.9)
+    assert steering_scale(40 / 3.6, curve) == pytest.approx(0.85)
+    assert steering_scale(90 / 3.6, curve) == pytest.approx(0.75)
+    assert steering_scale(200 / 3.6, curve) == pytest.approx(0.7)
+    assert steering_scale(-20 / 3.6, curve) == pytest.approx(0.9)  # by speed, either way
+
+
+def test_state_is_the_vehicle_centre_and_the_rear_axle_is_integrated():
+    """A constant-curvature turn: the rear axle circles the turn centre at radius L / tan(d);
+    the reported centre sits half a wheelbase ahead of it, as the BEV and the checks assume."""
+    p = replace(VehicleParams(), friction=math.inf, steering_curve=((0.0, 1.0),))
+    state = VehicleState(0.0, 0.0, 0.0, 3.0, steer=0.3)
+    for _ in range(30):
+        state = step_vehicle(VehicleState(state.x, state.y, state.yaw, 3.0, 0.3), 0.3, 0.0, 0.0, p)
+    radius = p.wheelbase / math.tan(math.radians(p.max_steer_deg) * 0.3)
+    b = p.rear_axle
+    rear = (state.x - b * math.cos(state.yaw), state.y - b * math.sin(state.yaw))
+    start_rear = (-b, 0.0)
+    centre_of_turn = (start_rear[0], start_rear[1] + radius)  # positive steer: right, y south
+    assert math.dist(rear, centre_of_turn) == pytest.approx(radius, rel=1e-3)
+    assert b == pytest.approx(2.85 / 2)
+    assert VehicleParams.instant().rear_axle == 0.0
 
 
 def test_friction_caps_lateral_acceleration_at_full_lock():
@@ -265,13 +286,19 @@ def test_friction_caps_lateral_acceleration_at_full_lock():
 def test_noisy_steering_is_smoothed_by_the_rate_limit():
     rng = np.random.default_rng(0)
     commands = np.clip(rng.normal(0.0, 0.5, 100), -1, 1)
-    applied = []
-    state = VehicleState(0.0, 0.0, 0.0, 5.0)
-    for c in commands:
-        state = step_vehicle(state, float(c), 0.5)
-        applied.append(state.steer)
-    assert np.abs(np.diff(applied)).max() <= 0.25 * 2 + 1e-9  # <= 0.5 per step (fall rate)
-    assert np.abs(np.diff(applied)).mean() < 0.5 * np.abs(np.diff(commands)).mean()
+
+    def applied(p: VehicleParams) -> np.ndarray:
+        out, state = [], VehicleState(0.0, 0.0, 0.0, 5.0)
+        for c in commands:
+            state = step_vehicle(state, float(c), 0.5, 0.0, p)
+            out.append(state.steer)
+        return np.abs(np.diff(out))
+
+    limited = applied(VehicleParams())
+    free = applied(replace(VehicleParams(), steer_rise_rate=math.inf, steer_fall_rate=math.inf))
+    assert limited.max() <= 0.25 * 2 + 1e-9  # <= 0.5 per step (fall rate)
+    assert free.max() > 0.5
+    assert limited.mean() < 0.75 * free.mean()  # the same curve without the rate limit
 
 
 def test_body_outline_is_the_carla_bounding_box():

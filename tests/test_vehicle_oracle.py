@@ -2,7 +2,8 @@
 
 d2bc integrates its own kinematic bicycle (10 sub-steps a control, rate-limited steering,
 speed-dependent steer, friction cap) because it is 20x cheaper per step than calling the
-library; CommonRoad's `vehicle_dynamics_ks` (reference point: rear axle, as ours) checks that
+library; CommonRoad's `vehicle_dynamics_ks` (reference point: the rear axle, which ours moves
+under its centre-referenced state) checks that
 the integration is the same motion for the same wheel angle and speed histories.
 """
 
@@ -36,14 +37,15 @@ def test_slalom_matches_commonroad_kinematic_single_track():
     p = replace(VehicleParams(), friction=math.inf)  # the kinematic regime: no tyre limit
     cr = _commonroad_params(p)
     h = p.dt / p.substeps
-    state = VehicleState(0.0, 0.0, 0.0, 5.0)
+    state = VehicleState(p.rear_axle, 0.0, 0.0, 5.0)  # rear axle at the origin
     # Record the wheel angle and speed at every sub-step (one control step per sub-step run).
     sub = replace(p, dt=h, substeps=1)
     ours, deltas, speeds = [], [0.0], [state.speed]
     for k in range(600):  # 6 s of a +-0.6 slalom with throttle
         steer = 0.6 * math.sin(2 * math.pi * k * h / 2.0)
         state = step_vehicle(state, steer, 0.6, 0.0, sub)
-        ours.append((state.x, state.y))
+        rear = p.rear_axle  # the state is the centre; CommonRoad's KS model, the rear axle
+        ours.append((state.x - rear * math.cos(state.yaw), state.y - rear * math.sin(state.yaw)))
         deltas.append(math.radians(p.max_steer_deg) * state.steer)
         speeds.append(state.speed)
     # CommonRoad: x = (x, y, delta, v, psi), inputs = (steering velocity, acceleration), RK4.

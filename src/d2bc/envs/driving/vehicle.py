@@ -11,13 +11,28 @@ Steering (what CARLA 0.9's UE4/PhysX vehicle does with `VehicleControl.steer`):
   `UWheeledVehicleMovementComponent`: `SteeringInputRate.RiseRate = 2.5`, `FallRate = 5.0`,
   applied by `FVehicleInputRate::InterpInputValue`); throttle likewise 6.0 / 10.0 /s;
 - speed-dependent maximum: the command is scaled by the steering curve, maximum steer vs
-  forward speed in km/h, (0, 1.0), (40, 0.7), (120, 0.6): UE4's `UWheeledVehicleMovementComponent4W`
-  default, which CARLA's car blueprints inherit (PhysX `SpeedSteerLookup`, keys in km/h);
+  forward speed in km/h, (0, 1.0), (20, 0.9), (60, 0.8), (120, 0.7): the default of UE4's
+  `UWheeledVehicleMovementComponent4W` (PhysXVehicles plugin,
+  `Source/PhysXVehicles/Private/WheeledVehicleMovementComponent4W.cpp`, constructor, the
+  "Init steering speed curve" block, lines 62-67 of the UE 4.17-4.24 file), passed to PhysX
+  as `SpeedSteerLookup` with keys in km/h. CARLA's car blueprints are binary assets; whether
+  the MKZ's overrides it is unverified without a server (`VehiclePhysicsControl.steering_curve`
+  reads it there). d2bc 0.1-0.2 used (0, 1.0), (40, 0.7), (120, 0.6), cited to the same
+  component but not its numbers: `STEERING_CURVE_D2BC_01` keeps them as an option;
 - wheel angle = 70 deg x input (CARLA `WheelPhysicsControl.max_steer_angle` default 70).
 Tyres: the path curvature is capped so that the lateral acceleration v^2 kappa never exceeds
 mu g, with mu = 1.0489 (CommonRoad vehicle models' tyre set, `p_dy1`); CARLA's own
 `tire_friction` (3.5) is a PhysX multiplier, not a friction coefficient.
 Body: CARLA `vehicle.lincoln.mkz2017` bounding box, extent 2.4508 x 1.0641 m (4.90 x 2.13 m).
+Wheelbase 2.85 m: the 2017 Lincoln MKZ's published specification, 112.2 in (2,850 mm). CARLA
+exposes no wheelbase (carla-simulator/carla issues #135, #1417, #9323: it follows from the
+wheel bones of each mesh, readable only from a server as `WheelPhysicsControl.position`).
+Reference point: the state's (x, y) is the vehicle's centre, as a CARLA actor's location is
+its origin (the MKZ's bounding box is centred on it), and the BEV, the lane checks and the
+collision proxy all use that point. The single-track model moves the rear axle, taken
+`rear_axle_m` behind the centre (half the wheelbase: the axles are assumed symmetric about the
+centre, which the server would confirm); `VehicleParams.instant()`, the d2bc 0.1 testbed,
+keeps 0 (the rear axle taken as the centre).
 Longitudinal (unchanged): acceleration = 3.5 m/s^2 x throttle; resistance 0.35 m/s^2 rolling +
 0.012 v^2 drag, plus 1.0 m/s^2 engine braking when the throttle is released; `brake` adds up to
 8 m/s^2. The speed never goes negative (no reverse). Positive steer turns right, as in CARLA.
@@ -30,6 +45,9 @@ from dataclasses import dataclass, replace
 from itertools import pairwise
 
 KMH = 3.6  # km/h per m/s
+# (forward speed km/h, share of full steer): UE4's default (see above) and d2bc 0.1-0.2's.
+STEERING_CURVE_UE4 = ((0.0, 1.0), (20.0, 0.9), (60.0, 0.8), (120.0, 0.7))
+STEERING_CURVE_D2BC_01 = ((0.0, 1.0), (40.0, 0.7), (120.0, 0.6))
 
 
 @dataclass(frozen=True)
@@ -41,7 +59,8 @@ class VehicleParams:
     throttle_rise_rate: float = 6.0
     throttle_fall_rate: float = 10.0
     # (forward speed km/h, fraction of full steer available); linear between keys, flat beyond.
-    steering_curve: tuple[tuple[float, float], ...] = ((0.0, 1.0), (40.0, 0.7), (120.0, 0.6))
+    steering_curve: tuple[tuple[float, float], ...] = STEERING_CURVE_UE4
+    rear_axle_m: float | None = None  # centre -> rear axle; None: wheelbase / 2
     friction: float = 1.0489  # tyre-road mu; lateral acceleration <= mu g
     gravity: float = 9.81
     substeps: int = 10
@@ -55,9 +74,14 @@ class VehicleParams:
     track: float = 1.6  # distance between left and right wheels
     dt: float = 0.1
 
+    @property
+    def rear_axle(self) -> float:
+        return self.wheelbase / 2 if self.rear_axle_m is None else self.rear_axle_m
+
     @classmethod
     def instant(cls) -> VehicleParams:
-        """The earlier model: the commanded wheel angle at once, at any speed, no tyre limit."""
+        """The earlier model: the commanded wheel angle at once, at any speed, no tyre limit,
+        the rear axle as the reference point."""
         inf = math.inf
         return replace(
             cls(),
@@ -66,6 +90,7 @@ class VehicleParams:
             throttle_rise_rate=inf,
             throttle_fall_rate=inf,
             steering_curve=((0.0, 1.0),),
+            rear_axle_m=0.0,
             friction=inf,
             substeps=1,
             length=4.6,
@@ -111,13 +136,15 @@ def step_vehicle(
     p: VehicleParams = VehicleParams(),
 ) -> VehicleState:
     """One control step of dt in `p.substeps` semi-implicit Euler sub-steps (speed first, then
-    the pose with the new speed)."""
+    the pose with the new speed). The rear axle is integrated; the state stays the centre."""
     steer = min(max(steer, -1.0), 1.0)
     throttle = min(max(throttle, 0.0), 1.0)
     brake = min(max(brake, 0.0), 1.0)
     h = p.dt / p.substeps
+    rear = p.rear_axle
     x, y, yaw, v, s_in, t_in = (
-        state.x, state.y, state.yaw, state.speed, state.steer, state.throttle
+        state.x - rear * math.cos(state.yaw), state.y - rear * math.sin(state.yaw),
+        state.yaw, state.speed, state.steer, state.throttle,
     )  # fmt: skip
     max_wheel = math.radians(p.max_steer_deg)
     lateral_limit = p.friction * p.gravity
@@ -133,7 +160,7 @@ def step_vehicle(
         new_yaw = yaw + v * curvature * h
         mid = 0.5 * (yaw + new_yaw)
         x, y, yaw = x + v * math.cos(mid) * h, y + v * math.sin(mid) * h, new_yaw
-    return VehicleState(x, y, yaw, v, s_in, t_in)
+    return VehicleState(x + rear * math.cos(yaw), y + rear * math.sin(yaw), yaw, v, s_in, t_in)
 
 
 def footprint(state: VehicleState, p: VehicleParams = VehicleParams()) -> list[tuple[float, float]]:
