@@ -288,10 +288,36 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
         assert (out / "figures" / f"{figure}.png").is_file(), figure
     compute = json.loads((out / "compute.json").read_text())
     assert set(compute["methods"]) == {"MSE-BC", "Diffusion-BC", "Diffusion-2BC"}
+    assert {"kerb_distance_m", "end_junction"} <= set(rows[0])
+    assert all(float(r["kerb_distance_m"]) <= float(r["distance_m"]) + 1e-6 for r in rows)
     # Rerunning finds everything done: same rollouts, nothing retrained or re-evaluated.
     before = (out / "rollouts.jsonl").read_text()
     FREE.reproduce(tiny_args(out, "tiny"))
     assert (out / "rollouts.jsonl").read_text() == before
+    # The dataset's junction coverage is written with it; the probe reads the runs.
+    coverage = read_csv(out / "data" / "coverage.csv")
+    assert len(coverage) >= 36 and sum(int(r["demos"]) for r in coverage) >= 2
+    assert store.metadata["junction_coverage"]["approaches"] == 36
+    assert store.metadata["junction_coverage"]["starts_in_junction"] == 0
+    runs = sorted(str(p) for p in (out / "runs").iterdir())
+    probe_args = ["--towns", "Town01", "--epochs", "2", "--samples", "4", "--data-dir", DATA,
+                  "--no-progress"]  # fmt: skip
+    assert main(["probe", "carla-free", *runs, "--out", str(tmp_path / "p1"), *probe_args]) == 0
+    pooled = read_csv(tmp_path / "p1" / "probe_pooled.csv")
+    methods = {"MSE-BC", "Diffusion-BC", "Diffusion-2BC"}
+    assert {(r["method"], r["scope"]) for r in pooled} == {
+        (m, s) for m in methods for s in ("all", "t_stems")
+    }
+    for r in pooled:
+        shares = [float(r[c]) for c in ("left", "right", "straight", "averaging", "outside")]
+        assert sum(shares) == pytest.approx(1.0, abs=1e-3)
+        assert float(r["ci_low"]) <= float(r["commitment"]) <= float(r["ci_high"])
+    assert (tmp_path / "p1" / "figures" / "probe_t_stems.png").is_file()
+    assert "Junction probe" in (tmp_path / "p1" / "probe.md").read_text()
+    main(["probe", "carla-free", *runs, "--out", str(tmp_path / "p2"), *probe_args])
+    again = read_csv(tmp_path / "p2" / "probe_approaches.csv")
+    assert again == read_csv(tmp_path / "p1" / "probe_approaches.csv")  # same seed, same shares
+    assert main(["probe", "carla-route", *runs, "--out", str(tmp_path / "p3"), *probe_args]) == 2
 
 
 def tiny_route_preset(horizon: int = 20, episode_steps: int = 40) -> driving.DrivingPreset:

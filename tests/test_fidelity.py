@@ -19,6 +19,7 @@ from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.infractions import InfractionMonitor, RouteLateral
 from d2bc.envs.driving.routes import leaderboard_routes, random_route
 from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, body_outline, step_vehicle
+from d2bc.errors import D2BCError
 from d2bc.evaluate.rollouts import rollout
 from d2bc.evaluate.sweep import top_checkpoints
 
@@ -61,6 +62,7 @@ def _monitor(town, raster, state, **kw) -> InfractionMonitor:
 def test_roadside_width_comes_from_opendrive(town01):
     town, _ = town01
     assert town.roadside_width == pytest.approx(4.3)  # shoulder 0.3 m + sidewalk 4.0 m
+    assert town.kerb_width == pytest.approx(0.3)  # the sidewalk (kerb) begins past the shoulder
     assert not town.has_parking
     assert load_town("Town02", DATA)[0].roadside_width == pytest.approx(4.3)
 
@@ -163,6 +165,50 @@ def test_roadside_collision_when_the_body_passes_the_sidewalk(town01):
         monitor = _monitor(town, raster, state, termination="authors")
         assert monitor.check(state, None) == expected, beyond
         assert monitor.counts["outside_lane"] == 1
+
+
+@needs_maps
+def test_kerb_collision_ends_at_the_sidewalk_and_is_counted_under_either_line(town01):
+    town, raster = town01
+    n = _straight_sample(town)
+    xy, yaw, width = town.lanes.xy[n], town.lanes.yaw[n], town.lanes.width[n]
+    half_body = VehicleParams().width / 2
+    for beyond, kerb, roadside in ((0.2, None, None), (0.5, "collision", None)):
+        x, y = xy + _right(yaw) * (width / 2 + beyond - half_body)
+        state = VehicleState(float(x), float(y), float(yaw), 5.0)
+        at_kerb = _monitor(town, raster, state, termination="authors", collision_at="kerb")
+        assert at_kerb.check(state, None) == kerb, beyond
+        at_roadside = _monitor(town, raster, state, termination="authors")
+        assert at_roadside.check(state, None) == roadside, beyond
+        assert at_roadside.counts["kerb_contact"] == (kerb is not None)
+    with pytest.raises(D2BCError, match="collision_at"):
+        InfractionConfig(collision_at="wall")
+
+
+@needs_maps
+def test_kerb_distance_is_the_distance_the_kerb_rule_would_end_at(town01):
+    """Driving off the road to the right: the kerb-line episode ends where the roadside-line
+    episode first touched the kerb, at exactly the distance it recorded."""
+
+    def drive(collision_at: str) -> dict:
+        config = DrivingConfig(town="Town01", horizon=200, data_dir=DATA).for_route_free()
+        config = replace(config, infractions=replace(config.infractions, termination="authors",
+                                                     collision_at=collision_at))  # fmt: skip
+        env = DrivingEnv(config)
+        x, y = town01[0].lanes.xy[_straight_sample(town01[0])]
+        env.reset(options={"start": (float(x), float(y), float(town01[0].lanes.yaw[
+            _straight_sample(town01[0])]))})  # fmt: skip
+        info = {}
+        for _ in range(200):
+            _, _, terminated, truncated, info = env.step([0.15, 0.5])
+            if terminated or truncated:
+                break
+        return info
+
+    roadside, kerb = drive("roadside"), drive("kerb")
+    assert kerb["ending"] == "collision" and kerb["distance"] < roadside["distance"]
+    assert roadside["kerb_distance"] == pytest.approx(kerb["distance"])
+    assert kerb["kerb_distance"] == pytest.approx(kerb["distance"])
 
 
 def test_route_deviation_threshold_adapts_as_the_authors_terminal_does():

@@ -74,6 +74,9 @@ class TrainConfig:
     channels_last: bool = True
     compile: bool = False
     tensorboard: bool = False
+    # Exponential moving average of the weights (`d2bc.train.ema`): 0 is off (the paper's
+    # runs); e.g. 0.999. Checkpoints then hold both weight sets and evaluation uses the EMA's.
+    ema_decay: float = field(default=0.0, metadata={"absent": 0.0})  # runs saved before: off
 
     def validate(self) -> None:
         _check(self.epochs >= 1, "train.epochs", self.epochs, "an integer >= 1")
@@ -104,6 +107,7 @@ class TrainConfig:
             self.device,
             "auto, cpu, cuda or cuda:N",
         )
+        _check(0.0 <= self.ema_decay < 1.0, "train.ema_decay", self.ema_decay, "in [0, 1) (0: off)")
         self.alpha.validate()
 
 

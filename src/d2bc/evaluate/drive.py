@@ -15,7 +15,7 @@ import numpy as np
 from PIL import Image
 
 from d2bc.envs.driving.bev import BEVConfig
-from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
+from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, palette_of
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.envs.driving.vector import DrivingVectorEnv
@@ -50,7 +50,7 @@ class MapInset:
     """The town map, scaled to `height` pixels, with a trajectory drawn on it."""
 
     def __init__(self, env: DrivingEnv, height: int) -> None:
-        rgb = env.raster.rgb()
+        rgb = env.raster.rgb(env.config.bev.palette)
         self.scale = height / rgb.shape[0]
         self.base = cv2.resize(
             rgb, (round(rgb.shape[1] * self.scale), height), interpolation=cv2.INTER_AREA
@@ -110,7 +110,10 @@ def drive(
         model = load_policy(policy, device, inference_precision)
         precision = precision_name(model.config.inference_precision, device)
     config = DrivingConfig(
-        town=town, bev=BEVConfig().scaled(spec.size), horizon=max_steps, data_dir=data_dir
+        town=town,
+        bev=BEVConfig(palette=palette_of(spec.env_id)).scaled(spec.size),
+        horizon=max_steps,
+        data_dir=data_dir,
     )
     if route_free:
         config = config.for_route_free()

@@ -32,7 +32,7 @@ from functools import cache
 import numpy as np
 
 from d2bc.envs.driving.bev import BEVConfig
-from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, load_town
+from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, load_town, palette_of
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.junctions import Approach, extend, junction_approaches
 from d2bc.envs.driving.routes import route_from_nodes
@@ -87,16 +87,20 @@ def record_frames(
 ) -> ProbeFrames:
     """Drive the expert through every approach of the town, once per exit, and keep the
     decisive frames of the window (see the module docstring)."""
+    palette = palette_of(spec.env_id)
     return _record(town_name, spec.frame_stack, spec.grayscale, spec.stack_start, spec.size,
-                   config, data_dir)  # fmt: skip
+                   palette, config, data_dir)  # fmt: skip
 
 
 @cache
-def _record(town_name, frame_stack, grayscale, stack_start, size, config, data_dir) -> ProbeFrames:
+def _record(
+    town_name, frame_stack, grayscale, stack_start, size, palette, config, data_dir
+) -> ProbeFrames:
     spec = ObservationSpec(frame_stack, grayscale, stack_start, None, (0, size, size))
     town, _ = load_town(town_name, data_dir)
+    bev = BEVConfig(palette=palette).scaled(size)
     env_config = DrivingConfig(
-        town=town_name, bev=BEVConfig().scaled(size), horizon=100_000, data_dir=data_dir
+        town=town_name, bev=bev, horizon=100_000, data_dir=data_dir
     ).for_route_free()
     env = DrivingEnv(env_config)
     approaches = list(junction_approaches(town))

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from d2bc.envs.driving.env import DrivingConfig
+from d2bc.envs.driving.junctions import junction_id
+from d2bc.envs.driving.town import Town
 from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.policies import Policy
@@ -27,6 +29,20 @@ class Rollout:
     steer_jitter: float = 0.0  # mean |steer_t - steer_t-1| of the commanded steering
     outside_lane_steps: int = 0  # steps the outside-lane criterion was active
     wrong_lane_steps: int = 0
+    kerb_distance_m: float | None = None  # the distance had the kerb ended it (`collision_at`)
+    end_junction: int = -1  # the junction within END_JUNCTION_M of where it ended, else -1
+
+
+END_JUNCTION_M = 8.0
+
+
+def end_junction(town: Town, xy) -> int:
+    """The junction whose nearest lane sample lies within END_JUNCTION_M of `xy`, else -1:
+    where a rollout that left the road at a junction ended."""
+    junctions = np.flatnonzero(town.lanes.junction)
+    d = np.hypot(*(town.lanes.xy[junctions] - np.asarray(xy, np.float64)).T)
+    nearest = int(np.argmin(d))
+    return junction_id(town, int(junctions[nearest])) if d[nearest] <= END_JUNCTION_M else -1
 
 
 def rollout(
@@ -64,6 +80,8 @@ def rollout(
                 steer_jitter=float(episodes.action_jitter[i, 0]),
                 outside_lane_steps=int(info.get("outside_lane_steps", 0)),
                 wrong_lane_steps=int(info.get("wrong_lane_steps", 0)),
+                kerb_distance_m=float(info.get("kerb_distance", info["distance"])),
+                end_junction=end_junction(env.town, env.trajectory[-1]),
             )
         )
     return results, episodes.policy_seconds

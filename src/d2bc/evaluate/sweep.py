@@ -124,6 +124,10 @@ class RolloutLog:
                 "steer_jitter": round(r.steer_jitter, 5),
                 "outside_lane_steps": r.outside_lane_steps,
                 "wrong_lane_steps": r.wrong_lane_steps,
+                "kerb_distance_m": None
+                if r.kerb_distance_m is None
+                else round(r.kerb_distance_m, 3),
+                "end_junction": r.end_junction,
                 "end_x": round(float(r.trajectory[-1, 0]), 2),
                 "end_y": round(float(r.trajectory[-1, 1]), 2),
                 "trajectory": f"trajectories/{ckpt.run}/{name}#arr_{i}",

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from d2bc.config import RunConfig, preset
-from d2bc.envs.driving.bev import BEVConfig
+from d2bc.envs.driving.bev import PALETTES, BEVConfig
 from d2bc.envs.driving.demonstrations import (
     DESIGN,
     ROUTE_FREE_COUNT,
@@ -38,8 +38,15 @@ from d2bc.envs.driving.demonstrations import (
     store_coverage,
     training_route,
 )
-from d2bc.envs.driving.env import TESTBEDS, DrivingConfig, load_town
-from d2bc.envs.driving.infractions import TERMINATIONS
+from d2bc.envs.driving.env import (
+    TESTBEDS,
+    DrivingConfig,
+    env_id,
+    load_town,
+    palette_of,
+    testbed_label,
+)
+from d2bc.envs.driving.infractions import COLLISION_LINES, TERMINATIONS
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import make_executor
@@ -88,6 +95,11 @@ class DrivingPreset:
     terminations: tuple[str, ...] = ("paper", "authors")
     selection: str = "per_model"  # route-free top-k: per trained model (the paper) | pooled
     samplers: bool = True  # each method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10
+    # BEV grey levels (`bev.PALETTES`): the paper's, or the authors' code's (an option).
+    bev_palette: str = "paper"
+    # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
+    # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
+    collision_at: str = "roadside"
 
     def __post_init__(self) -> None:
         if self.testbed not in TESTBEDS:
@@ -95,6 +107,12 @@ class DrivingPreset:
         bad = [t for t in self.terminations if t not in TERMINATIONS]
         if bad or not self.terminations:
             raise D2BCError(f"terminations {self.terminations!r}: expected some of {TERMINATIONS}")
+        if self.collision_at not in COLLISION_LINES:
+            raise D2BCError(
+                f"collision_at {self.collision_at!r}: expected one of {COLLISION_LINES}"
+            )
+        if self.bev_palette not in PALETTES:
+            raise D2BCError(f"bev_palette {self.bev_palette!r}: expected one of {sorted(PALETTES)}")
         if self.selection not in SELECTIONS:
             raise D2BCError(f"selection {self.selection!r}: expected one of {SELECTIONS}")
 
@@ -103,6 +121,7 @@ class DrivingPreset:
 
 
 SELECTIONS = ("per_model", "pooled")
+TOWNS = ("Town01", "Town02")
 # name -> diffusion-config fields: the paper's DDPM, the authors' CARLA sampler, a fast DDIM.
 SAMPLERS = {
     "ddpm": {"sampler": "ddpm", "extra_steps": 0},
@@ -164,7 +183,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             routes, max_steps = [training_route(town, data_dir)], exp.episode_steps or ROUTE_STEPS
         else:
             routes, max_steps = route_free_routes(town, seed, exp.demo_routes), exp.episode_steps
-        config = demonstration_config("Town01", resolution(exp), self.route_conditioned, data_dir)
+        config = demonstration_config(
+            "Town01", resolution(exp), self.route_conditioned, data_dir, exp.bev_palette
+        )
         path = out / "data" / "train.zarr"
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"seed": seed, "experiment": self.name, "max_steps": max_steps}
@@ -195,13 +216,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
-        variant = "Route" if self.route_conditioned else "RouteFree"
+        ids = tuple(env_id(t, self.route_conditioned, exp.bev_palette) for t in TOWNS)
         for ckpt in checkpoints:  # before any rollout: every policy must be one of ours
-            check_policy_fits(
-                ckpt.path,
-                tuple(f"d2bc/BEVDriving-{t}-{variant}-v0" for t in ("Town01", "Town02")),
-                f"evaluate {self.name}",
-            )
+            check_policy_fits(ckpt.path, ids, f"evaluate {self.name}")
         log = RolloutLog(out)
         main = exp.terminations[0]
 
@@ -311,12 +328,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             checkpoints = [c for c in checkpoints if c.epoch in epochs]
         if not checkpoints:
             raise D2BCError(f"no checkpoints of epochs {sorted(epochs or [])} in {runs}")
+        ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
         for ckpt in checkpoints:
-            check_policy_fits(
-                ckpt.path,
-                tuple(f"d2bc/BEVDriving-{t}-RouteFree-v0" for t in ("Town01", "Town02")),
-                f"probe {self.name}",
-            )
+            check_policy_fits(ckpt.path, ids, f"probe {self.name}")
         out, device = ctx.out, resolve_device("auto")
         out.mkdir(parents=True, exist_ok=True)
         approach_rows, pooled_rows, profile_rows, profiles = [], [], [], []
@@ -423,13 +437,15 @@ class _Evaluator:
         ]
         settings = {
             "experiment": self.experiment.name,
-            "testbed": self.exp.testbed,
+            "testbed": testbed_label(self.exp.testbed),
             "termination": self.termination,
             "sampler": self.sampler,
             "horizon": self.exp.horizon,
             "seed": self.seed,
             "options": sha256_json(options),
         }
+        if self.exp.collision_at != "roadside":
+            settings["collision_at"] = self.exp.collision_at
         if self.precision is not None:  # `sweep.fingerprint` puts it in the policy's identity
             settings["inference_precision"] = self.precision
         return settings
@@ -441,10 +457,13 @@ class _Evaluator:
         spec = read_observation_spec(ckpt.path)
         config = DrivingConfig(
             town=town,
-            bev=BEVConfig().scaled(int(policy.config.obs_shape[-1])),
+            bev=BEVConfig(palette=palette_of(spec.env_id)).scaled(spec.size),
             horizon=self.exp.horizon,
             data_dir=self.data_dir,
         ).with_testbed(self.exp.testbed, self.termination)
+        if self.exp.collision_at != "roadside":
+            inf = replace(config.infractions, collision_at=self.exp.collision_at)
+            config = replace(config, infractions=inf)
         if not self.experiment.route_conditioned:
             config = config.for_route_free()
         options = self.options(town)
@@ -456,7 +475,7 @@ class _Evaluator:
         steps = max(r.steps for r in results)
         d = policy.config.diffusion
         extra = {
-            "testbed": self.exp.testbed,
+            "testbed": testbed_label(self.exp.testbed),
             "termination": self.termination,
             "sampler": ""
             if policy.deterministic

@@ -3,6 +3,8 @@
 policy_dir/
   config.json        kind, architecture, schedule, normaliser, observation spec
   model.safetensors  inference weights (Diffusion-2BC's auxiliary head excluded)
+  ema.safetensors    the same tensors' exponential moving average, when trained with
+                     train.ema_decay > 0: what `load_policy` loads (weights="ema") when present
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ FORMAT = "d2bc-policy"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
+EMA_FILE = "ema.safetensors"
+WEIGHT_SETS = ("ema", "raw")  # ema: the moving average where saved, else the raw weights
 
 
 def save_policy(
@@ -33,17 +37,22 @@ def save_policy(
     path: str | Path,
     metadata: dict[str, Any] | None = None,
     observation: ObservationSpec | None = None,
+    ema: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     """Write the inference artefact of `policy` into directory `path`.
 
     `observation` records how frames become the policy input, so that a rollout can build the
-    same input from the environment.
+    same input from the environment; `ema` (the moving average of the inference tensors) is
+    saved beside the raw weights.
     """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.inference_state_dict().items()}
-    with atomic_path(path / WEIGHTS_FILE) as tmp:
-        save_file(tensors, str(tmp), metadata={"format": FORMAT})
+    weights = policy.inference_state_dict()
+    sets = [(WEIGHTS_FILE, weights)] + ([(EMA_FILE, {k: ema[k] for k in weights})] if ema else [])
+    for name, state in sets:
+        tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+        with atomic_path(path / name) as tmp:
+            save_file(tensors, str(tmp), metadata={"format": FORMAT})
     atomic_write_json(
         path / CONFIG_FILE,
         {
@@ -100,10 +109,14 @@ def check_precision_override(value: str | None) -> None:
 
 
 def load_policy(
-    path: str | Path, device: str | torch.device = "cpu", inference_precision: str | None = None
+    path: str | Path,
+    device: str | torch.device = "cpu",
+    inference_precision: str | None = None,
+    weights: str = "ema",
 ):
     """Load a saved policy, ready for `act`, in eval mode; `inference_precision` replaces the
-    saved one (an evaluation's `--inference-precision`)."""
+    saved one (an evaluation's `--inference-precision`); `weights="raw"` loads the raw weights
+    of a policy that also holds their moving average (which `"ema"` prefers)."""
     from d2bc.policies import build_policy  # the registry imports this module
 
     check_precision_override(inference_precision)
@@ -115,7 +128,7 @@ def load_policy(
         config.inference_precision = inference_precision
     normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
     policy = build_policy(config, normalizer, for_inference=True)
-    weights_path = directory / WEIGHTS_FILE
+    weights_path = weights_file(directory, weights)
     if not weights_path.is_file():
         raise D2BCError(f"{weights_path}: missing weights file")
     try:
@@ -152,10 +165,19 @@ def load_state_checked(
     module.load_state_dict(state)
 
 
+def weights_file(directory: Path, weights: str = "ema") -> Path:
+    """The weights file `load_policy` reads: the moving average where saved (unless "raw")."""
+    if weights not in WEIGHT_SETS:
+        raise D2BCError(f"weights {weights!r} is invalid: expected one of {WEIGHT_SETS}")
+    ema = directory / EMA_FILE
+    return ema if weights == "ema" and ema.is_file() else directory / WEIGHTS_FILE
+
+
 def weights_digest(path: str | Path) -> str:
-    """sha256 of a saved policy's weights: what identifies a checkpoint's results."""
+    """sha256 of the weights a saved policy is evaluated with (`weights_file`): what
+    identifies a checkpoint's results."""
     path = Path(path)
-    weights = (path if path.is_dir() else path.parent) / WEIGHTS_FILE
+    weights = weights_file(path if path.is_dir() else path.parent)
     if not weights.is_file():
         raise D2BCError(f"{weights}: missing weights file")
     return sha256_file(weights)

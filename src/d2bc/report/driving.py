@@ -7,7 +7,7 @@ report can be rewritten at any time, also while a sweep is still running.
 from __future__ import annotations
 
 import json
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import replace
 from functools import cache
@@ -46,7 +46,10 @@ PAPER_FREE = {
 }
 # Paper compute (RTX 3060): minutes per 10 epochs, seconds per 100 inference steps.
 PAPER_COMPUTE = {"MSE-BC": (1, 5), "Diffusion-BC": (10, 32), "Diffusion-2BC": (10, 32)}
-MAP_COLOURS = np.array([[255, 255, 255], [214, 214, 222], [150, 150, 160]], np.uint8)
+# Background, road, lane boundary, broken marking (bev's labels).
+MAP_COLOURS = np.array(
+    [[255, 255, 255], [214, 214, 222], [150, 150, 160], [150, 150, 160]], np.uint8
+)
 
 
 def _methods(rows: Sequence[dict]) -> list[str]:
@@ -172,6 +175,11 @@ def checkpoint_table(out: Path, rows: Sequence[dict], data_dir: str | None, with
             "termination": items[0].get("termination", "paper"),
             "testbed": items[0].get("testbed", "legacy"), "sampler": items[0].get("sampler", ""),
         }  # fmt: skip
+        kerb = [r.get("kerb_distance_m") for r in items]
+        if all(k not in (None, "") for k in kerb):  # rows written before the kerb line lack it
+            entry["kerb_distance_mean"] = float(np.mean([float(k) for k in kerb]))
+        ends = Counter(str(r.get("end_junction", "")) for r in items if r["ending"] != "horizon")
+        entry["end_junctions"] = " ".join(f"j{k}:{v}" for k, v in sorted(ends.items()) if k)
         if with_diversity:
             town_obj, _ = load_town(town, data_dir)
             trajectories = [load_trajectory(out, r["trajectory"]) for r in items]
@@ -220,6 +228,34 @@ def endings_table(table: Sequence[dict], stage: str = "sweep") -> str:
         endings = ", ".join(f"{k} {v}" for k, v in sorted(e["endings"].items()))
         lines.append(f"| {method} | {endings} | {np.nanmean(e['jitter']):.3f} |")
     return "\n".join(lines)
+
+
+def collision_lines_table(table: Sequence[dict], stage: str = "sweep") -> str:
+    """Per method and town: the peak mean distance over its checkpoints with the collision
+    line at the roadside (the run's) and at the kerb (each rollout's `kerb_distance_m`), and
+    the junctions near which the sweep's early endings lay."""
+    lines = ["| method | town | peak mean distance (m), roadside line | peak, kerb line | "
+             "early endings near junctions |", "|---|---|---|---|---|"]  # fmt: skip
+    found = False
+    for method in METHOD_ORDER:
+        for town in ("Town01", "Town02"):
+            rows = [r for r in table if r["stage"] == stage and r["method"] == method
+                    and r["town"] == town and "kerb_distance_mean" in r]  # fmt: skip
+            if not rows:
+                continue
+            found = True
+            road = max(rows, key=lambda r: (r["distance_mean"], -r["epoch"]))
+            kerb = max(rows, key=lambda r: (r["kerb_distance_mean"], -r["epoch"]))
+            ends: Counter = Counter()
+            for r in rows:
+                for item in str(r.get("end_junctions", "")).split():
+                    name, _, count = item.rpartition(":")
+                    ends[name] += int(count)
+            near = ", ".join(f"{k} {v}" for k, v in ends.most_common(4)) or "none"
+            lines.append(f"| {method} | {town} | {road['distance_mean']:.1f} (epoch "
+                         f"{road['epoch']}) | {kerb['kerb_distance_mean']:.1f} (epoch "
+                         f"{kerb['epoch']}) | {near} |")  # fmt: skip
+    return "\n".join(lines) if found else ""
 
 
 def _pm(values: np.ndarray) -> str:
@@ -449,6 +485,15 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
         endings_table(table),
         "",
     ]
+    lines_table = collision_lines_table(table)
+    if lines_table:
+        lines += ["## Collision at the roadside or at the kerb", "",
+                  "The same rollouts, scored with the collision line at the buildings (4.3 m "
+                  "past the lane edge, this testbed's default) and at the kerb (0.3 m: where "
+                  "Roach's collision test, which keeps sidewalk contacts, would likely have "
+                  "ended them; `d2bc.envs.driving.infractions`). Early endings: the junction "
+                  "within 8 m of where a rollout ended before the horizon.", "",
+                  lines_table, ""]  # fmt: skip
     variants = stage_table(table, "variant-", "termination")
     if variants:
         lines += ["## The other termination variant", "",

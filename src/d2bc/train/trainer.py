@@ -43,6 +43,7 @@ from d2bc.policies.registry import policy_class
 from d2bc.progress import tqdm
 from d2bc.runs import RunDir
 from d2bc.train import distributed
+from d2bc.train.ema import WeightAverage
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
@@ -142,6 +143,7 @@ class Trainer:
         # The training step calls the loss through a module (under DDP when distributed).
         loss_module = distributed.wrap(self.policy, self.world, self.device)
         self.loss_fn = torch.compile(loss_module) if cfg.train.compile else loss_module
+        self.ema = WeightAverage(self.policy, cfg.train.ema_decay) if cfg.train.ema_decay else None
         self.epoch = 0
         self._tensorboard = None
         distributed.barrier(self.world)  # every rank has checked the folder before rank 0 writes
@@ -153,6 +155,7 @@ class Trainer:
             "model": self.policy.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict() if self.scheduler else None,
+            "ema": self.ema.state_dict() if self.ema else None,
         }
 
     def _save_state(self) -> None:
@@ -171,6 +174,10 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         if self.scheduler and state["scheduler"]:
             self.scheduler.load_state_dict(state["scheduler"])
+        if self.ema is not None:
+            if not state.get("ema"):
+                raise D2BCError(f"{path}: train.ema_decay is set but the state holds no EMA")
+            self.ema.load_state_dict(state["ema"])
         self.epoch = int(state["epoch"])
 
     def _write_manifest(self, resumes: list[dict[str, Any]]) -> None:
@@ -308,6 +315,7 @@ class Trainer:
                     self.run.checkpoint(epoch),
                     {"epoch": epoch, **row},
                     self._observation_spec(),
+                    self.ema.shadow if self.ema else None,
                 )
                 if self.evaluate and cfg.eval_every and epoch % cfg.eval_every == 0:
                     row.update(self.evaluate(self.policy, epoch, ckpt))
@@ -320,7 +328,11 @@ class Trainer:
             self._tensorboard.close()
         if main:
             save_policy(
-                self.policy, self.run.policy_dir, {"epoch": self.epoch}, self._observation_spec()
+                self.policy,
+                self.run.policy_dir,
+                {"epoch": self.epoch},
+                self._observation_spec(),
+                self.ema.shadow if self.ema else None,
             )
         distributed.barrier(self.world)
         return self.run.policy_dir
@@ -384,6 +396,8 @@ class Trainer:
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
             self.optimizer.step()
+            if self.ema is not None:
+                self.ema.update(self.policy)
             n = batch["action"].shape[0]
             count += n
             for key, value in terms.items():

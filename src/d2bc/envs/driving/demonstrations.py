@@ -17,6 +17,7 @@ import numpy as np
 from d2bc.data.store import EpisodeStore, EpisodeWriter, StoreSpec
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv
+from d2bc.envs.driving.env import env_id as driving_env_id
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.junctions import MANOEUVRES, Manoeuvre, extend, junction_manoeuvres
 from d2bc.envs.driving.routes import Route, leaderboard_routes, route_from_nodes
@@ -102,8 +103,7 @@ def collect_driving(
     that ends in an infraction is an error naming the route (demonstrations must be clean).
     """
     path = Path(path)
-    variant = "Route" if config.route_conditioned else "RouteFree"
-    env_id = f"d2bc/BEVDriving-{config.town}-{variant}-v0"
+    env_id = driving_env_id(config.town, config.route_conditioned, config.bev.palette)
     spec = driving_spec(env_id, config.bev.size)
     if path.exists():
         store = EpisodeStore.open(path, mode="a")
@@ -179,9 +179,10 @@ def store_coverage(store: EpisodeStore, data_dir: str | None) -> tuple[list[dict
     return rows, coverage_summary(rows, starts_in_junction(town, paths))
 
 
-def demonstration_config(town: str, size: int, route_conditioned: bool, data_dir: str | None):
+def demonstration_config(
+    town: str, size: int, route_conditioned: bool, data_dir: str | None, palette: str = "paper"
+):
     """The environment the expert is recorded in: the run's resolution, no horizon cut."""
-    config = DrivingConfig(
-        town=town, bev=BEVConfig().scaled(size), horizon=100_000, data_dir=data_dir
-    )
+    bev = BEVConfig(palette=palette).scaled(size)
+    config = DrivingConfig(town=town, bev=bev, horizon=100_000, data_dir=data_dir)
     return config if route_conditioned else config.for_route_free()

@@ -5,8 +5,8 @@ applied for 0.1 s (`vehicle.py`: CARLA's steering response by default). Episodes
 infraction that the termination variant counts (terminated; `infractions.py`), at route
 completion (terminated, not an infraction; route-conditioned only) or at the horizon
 (truncated). `info` reports the distance travelled (m, sum of planar displacements), route
-completion, the ending, the pose, the applied steering and how many steps the outside-lane and
-wrong-lane criteria were active.
+completion, the ending, the pose, the applied steering, how many steps the outside-lane and
+wrong-lane criteria were active and the distance at the first kerb contact.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import ClassVar
 import gymnasium as gym
 import numpy as np
 
-from d2bc.envs.driving.bev import BEVConfig, BEVRenderer, TownRaster
+from d2bc.envs.driving.bev import PALETTES, BEVConfig, BEVRenderer, TownRaster
 from d2bc.envs.driving.infractions import CONTROL_HZ, InfractionConfig, InfractionMonitor
 from d2bc.envs.driving.routes import Route, random_route
 from d2bc.envs.driving.town import Town
@@ -27,6 +27,17 @@ from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, step_vehicle
 from d2bc.errors import D2BCError
 
 TESTBEDS = ("carla", "legacy")
+# What a testbed's name stands for changed: results of another revision are never mixed in
+# (the evaluation fingerprint names it). carla r2: UE4's default steering curve, the state at
+# the vehicle centre with the rear axle integrated behind it (r1: the d2bc 0.2 curve, the rear
+# axle as the centre); legacy is d2bc 0.1's testbed, unchanged.
+TESTBED_REVISIONS = {"carla": 2, "legacy": 1}
+
+
+def testbed_label(testbed: str) -> str:
+    revision = TESTBED_REVISIONS[testbed]
+    return testbed if revision == 1 else f"{testbed}-r{revision}"
+
 
 __all__ = ["CONTROL_HZ", "DrivingConfig", "DrivingEnv", "InfractionConfig", "load_town"]
 
@@ -36,11 +47,14 @@ class DrivingConfig:
     town: str = "Town01"
     route_conditioned: bool = True
     bev: BEVConfig = field(default_factory=BEVConfig)
+    # The paper's 3,000 steps (stated for the route-conditioned protocol; route-free uses it
+    # too, this project's choice: the authors' evaluation timeout was 1,200 s = 12,000 steps,
+    # an option through the experiment preset's `horizon`).
     horizon: int = 3000
     infractions: InfractionConfig = field(default_factory=InfractionConfig)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
-    random_route_length: tuple[float, float] = (300.0, 1500.0)
-    route_ahead_m: float = 60.0  # how much of the route is drawn
+    random_route_length: tuple[float, float] = (300.0, 1500.0)  # this project's choice
+    route_ahead_m: float = 60.0  # how much of the route is drawn (this project's choice)
     data_dir: str | None = None
 
     def with_testbed(self, testbed: str, termination: str | None = None) -> DrivingConfig:
@@ -62,6 +76,22 @@ class DrivingConfig:
             route_conditioned=False,
             infractions=replace(self.infractions, route_deviation_m=None, wrong_lane_relaxed=True),
         )
+
+
+def env_id(town: str, route_conditioned: bool, palette: str = "paper") -> str:
+    """The environment id recorded with a store and every policy trained on it: another
+    palette is another observation, so it is part of the id (paper's palette: no suffix)."""
+    variant = "Route" if route_conditioned else "RouteFree"
+    suffix = "" if palette == "paper" else f"-{palette}"
+    return f"d2bc/BEVDriving-{town}-{variant}{suffix}-v0"
+
+
+def palette_of(environment: str | None) -> str:
+    """The BEV palette of a driving environment id (`env_id`)."""
+    for palette in PALETTES:
+        if palette != "paper" and f"-{palette}-v0" in (environment or ""):
+            return palette
+    return "paper"
 
 
 @cache
@@ -120,6 +150,7 @@ class DrivingEnv(gym.Env):
         )
         self.steps = 0
         self.distance = 0.0
+        self.kerb_distance: float | None = None  # distance at the first kerb contact
         self.route_index = 0
         self.trajectory = [(self.state.x, self.state.y)]
         return self._observation(), self._info(None)
@@ -133,6 +164,8 @@ class DrivingEnv(gym.Env):
         self.distance += moved
         self.trajectory.append((self.state.x, self.state.y))
         ending = self._check_ending()
+        if self.kerb_distance is None and self.monitor.counts["kerb_contact"]:
+            self.kerb_distance = self.distance
         terminated = ending not in (None, "horizon")
         truncated = ending == "horizon"
         return self._observation(), moved, terminated, truncated, self._info(ending)
@@ -194,6 +227,9 @@ class DrivingEnv(gym.Env):
             "steps": self.steps,
             "outside_lane_steps": self.monitor.counts["outside_lane"],
             "wrong_lane_steps": self.monitor.counts["wrong_lane"],
+            # The distance had the kerb ended the episode (`collision_at="kerb"`): the same
+            # rollout up to its first kerb contact.
+            "kerb_distance": self.distance if self.kerb_distance is None else self.kerb_distance,
         }
 
     def render(self):

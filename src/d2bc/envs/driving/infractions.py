@@ -15,19 +15,26 @@ follow it, computed from the `carla.Map` itself:
   + 0.5 m after a jump of more than 0.8 m;
 - blocked (Roach `Blocked`): below 0.1 m/s for 90 s;
 - collision: CARLA's collision sensor has no counterpart without a server; the proxy is the
-  body (corners and edge midpoints) reaching past the roadside, i.e. farther from the driving
-  lanes than the OpenDRIVE shoulder + sidewalk (+ border) width of the town (4.3 m in Town01
-  and Town02), where kerbside buildings, walls and fences stand. It leaves out poles, trees,
-  signs and hydrants standing on the sidewalk, and other vehicles (there are none).
+  body (corners and edge midpoints) reaching past a line parallel to the driving lanes:
+  `collision_at="roadside"` (default) past the OpenDRIVE shoulder + sidewalk (+ border) width
+  of the town (4.3 m in Town01 and Town02), where kerbside buildings, walls and fences stand;
+  `"kerb"` past the shoulder alone (0.3 m), where the raised sidewalk begins. Roach's
+  `CollisionTest` registers every collision-sensor event with intensity above its threshold
+  of 0, `static.sidewalk` included, and the authors' terminal ends on any collision, so their
+  rollouts probably ended at the kerb; unverified: whether the MKZ chassis registers a kerb
+  contact in CARLA 0.9.10 (its wheels climb kerbs). Every episode records the distance at its
+  first kerb contact (`kerb_distance`) whichever proxy ends it, so both are reported from one
+  rollout. Left out: poles, trees, signs and hydrants on the sidewalk; other vehicles (none).
 
 Two termination variants, since the paper's text and the authors' code disagree:
 `paper` (Sec. 5.3-5.5: a rollout ends at an infraction; every criterion above terminates) and
 `authors` (their terminal file: blocked, collision, route deviation for the route-conditioned
 protocol, timeout; outside-lane and wrong-lane are recorded but end nothing).
 The paper's route-free protocol "relaxes the wrong-lane rule to allow wider turns" without a
-definition; here (`wrong_lane_relaxed`) a wrong lane entered on leaving a junction is forgiven
-if the vehicle is back in its lane within `relaxed_steps` (2 s), while crossing the centre
-line anywhere else still ends the episode at once.
+definition; here (`wrong_lane_relaxed`, this project's choice) a wrong lane entered on leaving a
+junction is forgiven if the vehicle is back in its lane within `relaxed_steps` (2 s, also this
+project's choice; `relaxed_steps=0` is the strict rule, `wrong_lane=False` no rule at all),
+while crossing the centre line anywhere else still ends the episode at once.
 The earlier rule (`lane_rule="wheel"`: a wheel more than 0.25 m outside the driving lanes)
 stays as an option.
 """
@@ -46,6 +53,7 @@ from d2bc.errors import D2BCError
 
 TERMINATIONS = ("paper", "authors")
 LANE_RULES = ("roach", "wheel")
+COLLISION_LINES = ("roadside", "kerb")
 CONTROL_HZ = 10.0
 
 
@@ -64,6 +72,7 @@ class InfractionConfig:
     relaxed_steps: int = 20  # 2 s back into the lane after a junction, when relaxed
     route_deviation_m: float | None = 3.5  # None: not checked (route-free)
     collision: bool = True
+    collision_at: str = "roadside"  # roadside (buildings, 4.3 m out) | kerb (0.3 m out)
     blocked_seconds: float = 90.0
     blocked_speed: float = 0.1
 
@@ -71,6 +80,11 @@ class InfractionConfig:
         if self.termination not in TERMINATIONS:
             raise D2BCError(
                 f"infractions.termination = {self.termination!r} is invalid: expected one of {TERMINATIONS}"
+            )
+        if self.collision_at not in COLLISION_LINES:
+            raise D2BCError(
+                f"infractions.collision_at = {self.collision_at!r} is invalid: expected one of "
+                f"{COLLISION_LINES}"
             )
         if self.lane_rule not in LANE_RULES:
             raise D2BCError(
@@ -188,14 +202,18 @@ class InfractionMonitor:
         self.slow_steps = 0
         self.wrong_lane_steps = 0
         # Steps each criterion was active, whether or not it ended the episode.
-        self.counts = {"outside_lane": 0, "wrong_lane": 0}
+        self.counts = {"outside_lane": 0, "wrong_lane": 0, "kerb_contact": 0}
 
     def check(self, state: VehicleState, route_lateral: float | None) -> str | None:
         cfg = self.config
         ended: list[str] = []
         if cfg.collision:
             body = np.array(body_outline(state, self.vehicle))
-            if self.raster.distance_outside(body).max() > self.town.roadside_width:
+            outside = float(self.raster.distance_outside(body).max())
+            if outside > self.town.kerb_width:
+                self.counts["kerb_contact"] += 1
+            line = self.town.kerb_width if cfg.collision_at == "kerb" else self.town.roadside_width
+            if outside > line:
                 ended.append("collision")
         if self.lanes is not None:
             outside, wrong = self.lanes.tick(state)

@@ -35,15 +35,19 @@ def _carla():
 ROADSIDE_TYPES = ("shoulder", "sidewalk", "border")
 
 
-def roadside(xodr: str) -> tuple[float, bool]:
+def roadside(xodr: str) -> tuple[float, float, bool]:
     """(narrowest shoulder + sidewalk + border width beside the outermost driving lane of any
-    road outside junctions, metres; whether the map has Parking lanes), read from OpenDRIVE.
+    road outside junctions; narrowest width from that lane to the first sidewalk, i.e. to the
+    kerb; both metres; whether the map has Parking lanes), read from OpenDRIVE.
 
-    Beyond that width lies what the collision proxy treats as an obstacle (kerbside buildings,
-    walls, fences). Widths are the lanes' constant `a` coefficients at each lane section.
+    Beyond the first width lies what the `roadside` collision proxy treats as an obstacle
+    (kerbside buildings, walls, fences); the second is where the `kerb` proxy ends an episode
+    (the raised sidewalk, which CARLA registers as a `static.sidewalk` collision). Widths are
+    the lanes' constant `a` coefficients at each lane section (Town01/02: shoulder 0.3 m,
+    sidewalk 4.0 m everywhere).
     """
     root = ET.fromstring(xodr)
-    widths, parking = [], False
+    widths, kerbs, parking = [], [], False
     for road in root.iter("road"):
         for section in road.iter("laneSection"):
             for side in ("left", "right"):
@@ -54,13 +58,17 @@ def roadside(xodr: str) -> tuple[float, bool]:
                 parking = parking or "parking" in types
                 if road.get("junction", "-1") != "-1" or "driving" not in types:
                     continue
-                width = 0.0
-                for lane in lanes.iter("lane"):
+                width, kerb = 0.0, None
+                outward = sorted(lanes.iter("lane"), key=lambda lane: abs(int(lane.get("id"))))
+                for lane in outward:
                     w = lane.find("width")
+                    if lane.get("type") == "sidewalk" and kerb is None:
+                        kerb = width
                     if lane.get("type") in ROADSIDE_TYPES and w is not None:
                         width += float(w.get("a", 0.0))
                 widths.append(width)
-    return (min(widths) if widths else 0.0), parking
+                kerbs.append(width if kerb is None else kerb)
+    return (min(widths) if widths else 0.0), (min(kerbs) if kerbs else 0.0), parking
 
 
 @dataclass
@@ -72,6 +80,7 @@ class LaneSamples:
     width: np.ndarray  # (N,) lane width, metres
     road_lane: np.ndarray  # (N, 2) int: road_id, lane_id
     junction: np.ndarray  # (N,) bool
+    broken_left: np.ndarray  # (N,) bool: the lane's left marking is broken (a centre line)
 
 
 class Town:
@@ -93,14 +102,17 @@ class Town:
         self.path = resolve_asset(name, xodr, data_dir) if known else Path(xodr)
         xodr_text = self.path.read_text()
         self.map = carla.Map(name, xodr_text)
-        self.roadside_width, self.has_parking = roadside(xodr_text)
+        self.roadside_width, self.kerb_width, self.has_parking = roadside(xodr_text)
         self.resolution = resolution
         self.lanes, self.graph = self._build_graph(resolution)
         self._tree = cKDTree(self.lanes.xy)
 
     # ------------------------------------------------------------------ graph
     def _build_graph(self, resolution: float) -> tuple[LaneSamples, nx.DiGraph]:
-        xy, yaw, width, road_lane, junction = [], [], [], [], []
+        xy, yaw, width, road_lane, junction, broken = [], [], [], [], [], []
+        carla = _carla()
+        broken_types = {carla.LaneMarkingType.Broken, carla.LaneMarkingType.BrokenBroken,
+                        carla.LaneMarkingType.BrokenSolid}  # fmt: skip
         segments: list[tuple[int, int, tuple[float, float]]] = []  # first, last node, exit xy
         graph = nx.DiGraph()
         for entry, exit_ in self.map.get_topology():
@@ -113,6 +125,7 @@ class Town:
                 width.append(wp.lane_width)
                 road_lane.append((wp.road_id, wp.lane_id))
                 junction.append(wp.is_junction)
+                broken.append(wp.left_lane_marking.type in broken_types)
             stop = len(xy) - 1
             for i in range(start, stop):
                 graph.add_edge(i, i + 1, length=float(np.hypot(*np.subtract(xy[i + 1], xy[i]))))
@@ -133,6 +146,7 @@ class Town:
             np.asarray(width, np.float64),
             np.asarray(road_lane, np.int64),
             np.asarray(junction, bool),
+            np.asarray(broken, bool),
         )
         for n in range(len(lanes.xy)):
             graph.add_node(n)

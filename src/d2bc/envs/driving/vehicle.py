@@ -33,9 +33,13 @@ collision proxy all use that point. The single-track model moves the rear axle, 
 `rear_axle_m` behind the centre (half the wheelbase: the axles are assumed symmetric about the
 centre, which the server would confirm); `VehicleParams.instant()`, the d2bc 0.1 testbed,
 keeps 0 (the rear axle taken as the centre).
-Longitudinal (unchanged): acceleration = 3.5 m/s^2 x throttle; resistance 0.35 m/s^2 rolling +
+Longitudinal, this project's choice (CARLA's engine, gearbox and tyre model need a server;
+these are round numbers for a mid-size sedan that let the expert's PID hold 6 m/s as in the
+authors' recordings): acceleration = 3.5 m/s^2 x throttle; resistance 0.35 m/s^2 rolling +
 0.012 v^2 drag, plus 1.0 m/s^2 engine braking when the throttle is released; `brake` adds up to
 8 m/s^2. The speed never goes negative (no reverse). Positive steer turns right, as in CARLA.
+Track 1.6 m (the wheel footprint of the legacy `wheel` lane rule only): this project's choice,
+a mid-size sedan's track, not read from CARLA's mesh.
 """
 
 from __future__ import annotations
