@@ -241,7 +241,7 @@ def tiny_args(out: Path, preset: str) -> argparse.Namespace:
 def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     tiny = driving.DrivingPreset(
         "carla-free/quick", trainings=1, horizon=30, rollouts=2, top_k=1, overlay_rollouts=3,
-        demo_routes=2, episode_steps=25, overrides=TINY,
+        demo_routes=2, episode_steps=25, overrides=TINY, multi_start=(2, 1),
     )  # fmt: skip
     monkeypatch.setitem(FREE.presets, "tiny", tiny)
     out = tmp_path / "free"
@@ -256,7 +256,9 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert stages == {("sweep", "Town01"): 12, ("transfer", "Town02"): 6,
                       ("overlay", "Town01"): 9, ("overlay", "Town02"): 9,
                       ("variant-authors", "Town01"): 6, ("variant-authors", "Town02"): 6,
-                      ("sampler-ddpm", "Town01"): 4, ("sampler-ddim-10", "Town01"): 4}  # fmt: skip
+                      ("sampler-ddpm", "Town01"): 4, ("sampler-ddim-10", "Town01"): 4,
+                      ("multistart", "Town01"): 6, ("multistart", "Town02"): 6}  # fmt: skip
+    assert {r["route"] for r in rows if r["stage"] == "multistart"} == {"start-0", "start-1"}
     assert {r["termination"] for r in rows if r["stage"] == "sweep"} == {"paper"}
     assert {r["termination"] for r in rows if r["stage"] == "variant-authors"} == {"authors"}
     assert {r["sampler"] for r in rows if r["stage"] == "sampler-ddim-10"} == {"ddim-10"}
@@ -282,6 +284,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert "Table 6" in page and "304.697" in page
     assert "Termination variant of the tables above: **paper**" in page
     assert "## The other termination variant" in page and "## Samplers" in page
+    assert "## Several starts" in page and "## Collision at the roadside or at the kerb" in page
     assert "ddpm+x16 (the sweep)" in page  # the preset's own sampler, from the sweep rows
     for figure in ("dataset_routes", "distance_vs_epoch", "completion_vs_epoch", "top_town01",
                    "top_town02", "overlay_town01", "overlay_town02"):  # fmt: skip
@@ -296,7 +299,8 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert (out / "rollouts.jsonl").read_text() == before
     # The dataset's junction coverage is written with it; the probe reads the runs.
     coverage = read_csv(out / "data" / "coverage.csv")
-    assert len(coverage) >= 36 and sum(int(r["demos"]) for r in coverage) >= 2
+    assert len(coverage) == 36  # every approach listed; 25-step episodes cross no junction
+    assert all(int(r["demos"]) == 0 for r in coverage)
     assert store.metadata["junction_coverage"]["approaches"] == 36
     assert store.metadata["junction_coverage"]["starts_in_junction"] == 0
     runs = sorted(str(p) for p in (out / "runs").iterdir())

@@ -37,6 +37,7 @@ from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.junctions import Approach, extend, junction_approaches
 from d2bc.envs.driving.routes import route_from_nodes
 from d2bc.errors import D2BCError
+from d2bc.evaluate.stats import bootstrap_ci
 from d2bc.policies.observation import ObservationSpec
 
 CATEGORIES = ("left", "right", "straight", "averaging", "outside")
@@ -247,14 +248,13 @@ class ProbeResult:
     def approach_rows(self, config: ProbeConfig) -> list[dict]:
         """One row per approach: mean shares over its frames, commitment with its 95% CI."""
         rows = []
-        rng = np.random.default_rng(config.seed)
         for a_index, approach in enumerate(self.frames.approaches):
             mine = self.frames.approach == a_index
             if not mine.any():
                 continue
             shares = self.shares[mine]
             committed = shares[:, :3].sum(1)
-            lo, hi = _bootstrap(committed, rng, config.bootstrap)
+            lo, hi = _bootstrap(committed, config.seed + a_index, config.bootstrap)
             row = {
                 "town": self.town,
                 "approach": approach.name,
@@ -277,20 +277,16 @@ def pooled(rows: list[dict], config: ProbeConfig, t_stems_only: bool = False) ->
     if not chosen:
         return {"approaches": 0}
     committed = np.array([r["commitment"] for r in chosen])
-    lo, hi = _bootstrap(committed, np.random.default_rng(config.seed), config.bootstrap)
+    lo, hi = _bootstrap(committed, config.seed, config.bootstrap)
     out = {"approaches": len(chosen), "frames": sum(r["frames"] for r in chosen)}
     out.update({c: round(float(np.mean([r[c] for r in chosen])), 4) for c in CATEGORIES})
     out.update(commitment=round(float(committed.mean()), 4), ci_low=lo, ci_high=hi)
     return out
 
 
-def _bootstrap(values: np.ndarray, rng: np.random.Generator, draws: int) -> tuple[float, float]:
-    if len(values) < 2:
-        v = round(float(values.mean()), 4) if len(values) else float("nan")
-        return v, v
-    means = values[rng.integers(len(values), size=(draws, len(values)))].mean(1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return round(float(lo), 4), round(float(hi), 4)
+def _bootstrap(values: np.ndarray, seed: int, draws: int) -> tuple[float, float]:
+    lo, hi = bootstrap_ci(values, seed, draws)
+    return round(lo, 4), round(hi, 4)
 
 
 def probe(frames: ProbeFrames, steerer: Steerer, config: ProbeConfig) -> ProbeResult:

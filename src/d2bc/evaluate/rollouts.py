@@ -76,7 +76,7 @@ def rollout(
                 infraction=info["infraction"],
                 steps=int(info["steps"]),
                 trajectory=np.asarray(env.trajectory, np.float32),
-                route=opts["route"].name if "route" in opts else "",
+                route=opts["route"].name if "route" in opts else opts.get("name", ""),
                 steer_jitter=float(episodes.action_jitter[i, 0]),
                 outside_lane_steps=int(info.get("outside_lane_steps", 0)),
                 wrong_lane_steps=int(info.get("wrong_lane_steps", 0)),

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from d2bc.config import RunConfig, preset
 from d2bc.envs.driving.bev import PALETTES, BEVConfig
@@ -47,6 +48,7 @@ from d2bc.envs.driving.env import (
     testbed_label,
 )
 from d2bc.envs.driving.infractions import COLLISION_LINES, TERMINATIONS
+from d2bc.envs.driving.junctions import CLEAR_M
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import make_executor
@@ -86,6 +88,10 @@ class DrivingPreset:
     rollouts: int = 10  # route-conditioned: random routes per model; route-free: per start
     top_k: int = 5  # route-free: Town01 checkpoints transferred to Town02, per method
     overlay_rollouts: int = 10  # route-free: rollouts drawn from one start (Fig. 6)
+    # Route-free, beside the paper's one fixed start: (starts, rollouts per start) seeded over
+    # each town (`multi_starts`) for each method's best Town01 checkpoint (stage multistart);
+    # None: off.
+    multi_start: tuple[int, int] | None = None
     demo_routes: int = ROUTE_FREE_COUNT  # route-free: expert routes recorded
     episode_steps: int | None = None  # cap per expert episode (route-conditioned: 1,900)
     overrides: tuple[str, ...] = field(default_factory=tuple)  # "section.field=value"
@@ -107,6 +113,13 @@ class DrivingPreset:
         bad = [t for t in self.terminations if t not in TERMINATIONS]
         if bad or not self.terminations:
             raise D2BCError(f"terminations {self.terminations!r}: expected some of {TERMINATIONS}")
+        if self.multi_start is not None and (
+            len(self.multi_start) != 2 or min(self.multi_start) < 1
+        ):
+            raise D2BCError(
+                f"multi_start {self.multi_start!r}: expected (starts, rollouts per start), "
+                "both >= 1, or None"
+            )
         if self.collision_at not in COLLISION_LINES:
             raise D2BCError(
                 f"collision_at {self.collision_at!r}: expected one of {COLLISION_LINES}"
@@ -150,6 +163,32 @@ def evaluation_routes(
                 Route(route.town, route.nodes, route.xy, route.yaw, f"eval-{len(routes)}")
             )
     return routes
+
+
+MULTI_START_SEPARATION_M = 60.0  # starts lie at least this far apart (this project's choice)
+
+
+def multi_starts(
+    town_name: str, count: int, seed: int, data_dir: str | None
+) -> list[tuple[float, float, float]]:
+    """`count` seeded starts spread over the town: lane samples at least CLEAR_M from any
+    junction, at least MULTI_START_SEPARATION_M apart (relaxed by 20% at a time where the town
+    has no room), in a seeded order."""
+    town, _ = load_town(town_name, data_dir)
+    lanes = town.lanes
+    clear = cKDTree(lanes.xy[lanes.junction]).query(lanes.xy)[0] > CLEAR_M
+    candidates = np.flatnonzero(clear & ~lanes.junction)
+    order = np.random.default_rng([seed, 104_729, TOWNS.index(town_name)]).permutation(candidates)
+    separation = MULTI_START_SEPARATION_M
+    while True:
+        chosen: list[int] = []
+        for node in order:
+            if all(np.hypot(*(lanes.xy[node] - lanes.xy[c])) >= separation for c in chosen):
+                chosen.append(int(node))
+                if len(chosen) == count:
+                    return [(float(lanes.xy[n, 0]), float(lanes.xy[n, 1]), float(lanes.yaw[n]))
+                            for n in chosen]  # fmt: skip
+        separation *= 0.8
 
 
 def route_free_start(town_name: str, data_dir: str | None) -> tuple[float, float, float]:
@@ -258,6 +297,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         best = [
             by_key[keys[0]] for keys in top_checkpoints(log.select("sweep", "Town01"), 1).values()
         ]
+        if not self.route_conditioned and exp.multi_start is not None:
+            several = evaluator_with(starts=exp.multi_start)
+            sweep(log, "multistart", best, towns, several, progress, executor)
         for variant in exp.terminations[1:]:
             other = evaluator_with(termination=variant)
             sweep(log, f"variant-{variant}", best, towns, other, progress, executor)
@@ -394,10 +436,12 @@ class _Evaluator:
         termination: str | None = None,
         sampler: dict | None = None,
         precision: str | None = None,
+        starts: tuple[int, int] | None = None,
     ) -> None:
         self.experiment, self.exp, self.seed = experiment, exp, seed
         self.data_dir, self.progress = data_dir, progress
         self.rollouts = rollouts or exp.rollouts
+        self.starts = starts  # route-free: (starts, rollouts each) instead of the fixed start
         self.termination = termination or exp.terminations[0]
         self.sampler = sampler
         self.precision = precision  # --inference-precision: replaces the saved one
@@ -427,6 +471,11 @@ class _Evaluator:
                 town, self.rollouts, self.exp.horizon, self.seed, self.data_dir, train_route
             )
             return [{"route": r} for r in routes]
+        if self.starts is not None:
+            count, each = self.starts
+            poses = multi_starts(town, count, self.seed, self.data_dir)
+            return [{"start": p, "name": f"start-{i}"} for i, p in enumerate(poses)
+                    for _ in range(each)]  # fmt: skip
         return [{"start": route_free_start(town, self.data_dir)}] * self.rollouts
 
     def settings(self, town: str) -> dict:

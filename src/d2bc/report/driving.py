@@ -20,6 +20,7 @@ from d2bc.envs.driving.bev import TownRaster
 from d2bc.envs.driving.diversity import diversity
 from d2bc.envs.driving.env import load_town
 from d2bc.errors import D2BCError
+from d2bc.evaluate.stats import bootstrap_ci
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
 from d2bc.files import atomic_write_bytes
 from d2bc.hardware import resolve_device
@@ -227,6 +228,45 @@ def endings_table(table: Sequence[dict], stage: str = "sweep") -> str:
         e = by_method[method]
         endings = ", ".join(f"{k} {v}" for k, v in sorted(e["endings"].items()))
         lines.append(f"| {method} | {endings} | {np.nanmean(e['jitter']):.3f} |")
+    return "\n".join(lines)
+
+
+def multistart_table(rows: Sequence[dict]) -> str:
+    """The multi-start protocol (stage multistart): per method and town, the mean distance with
+    a 95% bootstrap interval over starts, each start's mean, how the rollouts ended and near
+    which junctions."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in rows:
+        if r["stage"] == "multistart":
+            groups[(r["method"], r["town"], r["run"], int(r["epoch"]))].append(r)
+    if not groups:
+        return ""
+    lines = ["| method | town | checkpoint | starts x rollouts | mean distance (m), 95% CI | "
+             "kerb line | per start (m) | endings | early endings near |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    order = {m: i for i, m in enumerate(METHOD_ORDER)}
+    for (method, town, run, epoch), items in sorted(
+        groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1:])
+    ):
+        by_start: dict[str, list[float]] = defaultdict(list)
+        for r in items:
+            by_start[r["route"]].append(float(r["distance_m"]))
+        starts = sorted(by_start, key=lambda s: int(s.rpartition("-")[2] or 0))
+        means = np.array([np.mean(by_start[s]) for s in starts])
+        lo, hi = bootstrap_ci(means)
+        kerb = [r.get("kerb_distance_m") for r in items]
+        kerb_mean = (f"{np.mean([float(k) for k in kerb]):.1f}"
+                     if all(k not in (None, "") for k in kerb) else "")  # fmt: skip
+        endings = Counter(r["ending"] for r in items)
+        near = Counter(f"j{r['end_junction']}" for r in items
+                       if r["ending"] != "horizon" and str(r.get("end_junction", "-1")) != "-1")  # fmt: skip
+        lines.append(
+            f"| {method} | {town} | {run} epoch {epoch} | {len(starts)} x "
+            f"{len(items) // max(len(starts), 1)} | {means.mean():.1f} ({lo:.1f}-{hi:.1f}) | "
+            f"{kerb_mean} | {' / '.join(f'{m:.0f}' for m in means)} | "
+            f"{', '.join(f'{k} {v}' for k, v in sorted(endings.items()))} | "
+            f"{', '.join(f'{k} {v}' for k, v in near.most_common(3)) or 'none'} |"
+        )
     return "\n".join(lines)
 
 
@@ -485,6 +525,13 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
         endings_table(table),
         "",
     ]
+    several = multistart_table(log.rows)
+    if several:
+        lines += ["## Several starts", "",
+                  "Beside the paper's one fixed start: each method's best Town01 checkpoint "
+                  "driven from seeded starts spread over each town (`multi_start` of the "
+                  "preset: starts x rollouts each). The interval is a percentile bootstrap "
+                  "over starts.", "", several, ""]  # fmt: skip
     lines_table = collision_lines_table(table)
     if lines_table:
         lines += ["## Collision at the roadside or at the kerb", "",
