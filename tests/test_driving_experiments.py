@@ -324,6 +324,36 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert main(["probe", "carla-route", *runs, "--out", str(tmp_path / "p3"), *probe_args]) == 2
 
 
+def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch):
+    """The ablation's machinery at test size: variants of one method train side by side, keep
+    their own names in every table and are probed in the evaluate stage."""
+    variants = (
+        ("diffusion-2bc", "diffusion_2bc", ()),
+        ("diffusion-2bc-cosine", "diffusion_2bc", ("train.alpha.name=cosine",)),
+        ("diffusion-bc-ema", "diffusion_bc", ("train.ema_decay=0.9",)),
+    )
+    tiny = driving.DrivingPreset(
+        "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=1,
+        demo_routes=2, episode_steps=20, overrides=(*TINY, "train.epochs=1"),
+        terminations=("paper",), samplers=False, variants=variants, probe=True,
+    )  # fmt: skip
+    monkeypatch.setitem(FREE.presets, "tiny-variants", tiny)
+    out = tmp_path / "variants"
+    assert FREE.reproduce(tiny_args(out, "tiny-variants")) == 0
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "diffusion-2bc-0", "diffusion-2bc-cosine-0", "diffusion-bc-ema-0"
+    ]  # fmt: skip
+    names = {"Diffusion-2BC", "Diffusion-2BC (cosine)", "Diffusion-BC (EMA 0.9)"}
+    rows = read_csv(out / "rollouts.csv")
+    assert {r["method"] for r in rows} == names
+    assert (out / "runs" / "diffusion-bc-ema-0" / "policy" / "ema.safetensors").is_file()
+    pooled = read_csv(out / "probe" / "probe_pooled.csv")
+    assert {r["method"] for r in pooled} == names
+    assert {r["town"] for r in pooled} == {"Town01", "Town02"}
+    page = (out / "report.md").read_text()
+    assert all(name in page for name in names)
+
+
 def tiny_route_preset(horizon: int = 20, episode_steps: int = 40) -> driving.DrivingPreset:
     """carla-route at test size: one 1-epoch model per method, 2 routes, the paper variant."""
     return driving.DrivingPreset(

@@ -6,7 +6,9 @@ Beside it, each method's best Town01 checkpoint is driven from 10 seeded starts 
 d2bc reproduce carla-free --preset quick|paper --out DIR
 """
 
+from d2bc.config import QUICK_FREE_EPOCHS
 from d2bc.experiments.driving import DrivingExperiment, DrivingPreset
+from d2bc.policies.alpha import AlphaSchedule, matched_epochs
 
 # Beside the paper's fixed start: 10 seeded starts x 3 rollouts for each method's best Town01
 # checkpoint, in both towns (this project's protocol; one vector of 30 vehicles per checkpoint).
@@ -32,5 +34,30 @@ PRESETS = {
         multi_start=MULTI_START,
     ),
 }
+
+# Which factor moves Diffusion-2BC's commitment and distance: the quick preset's runs beside
+# Diffusion-2BC with other alpha schedules, with its diffusion loss budget matched to
+# Diffusion-BC's (the exponential schedule still decays over the quick preset's 8 epochs, and
+# training goes on at alpha = 0.01 until the summed diffusion weight, sum of 1 - alpha_e,
+# equals Diffusion-BC's 8 epochs: 11 epochs), and both diffusion methods with an exponential
+# moving average of their weights (decay 0.999, this project's choice: a 1,000-step horizon
+# over the quick run's ~4,000 steps). One model per variant and seed: run --seed 0 and
+# --seed 1 into two folders and compare them with `d2bc seeds`.
+MATCHED = matched_epochs(AlphaSchedule("exponential"), QUICK_FREE_EPOCHS)
+ABLATION = (
+    ("mse-bc", "mse_bc", ()),
+    ("diffusion-bc", "diffusion_bc", ()),
+    ("diffusion-2bc", "diffusion_2bc", ()),
+    ("diffusion-2bc-fixed", "diffusion_2bc", ("train.alpha.name=fixed", "train.alpha.value=0.3")),
+    ("diffusion-2bc-cosine", "diffusion_2bc", ("train.alpha.name=cosine",)),
+    ("diffusion-2bc-matched", "diffusion_2bc",
+     (f"train.epochs={MATCHED}", f"train.alpha.decay_epochs={QUICK_FREE_EPOCHS}")),
+    ("diffusion-bc-ema", "diffusion_bc", ("train.ema_decay=0.999",)),
+    ("diffusion-2bc-ema", "diffusion_2bc", ("train.ema_decay=0.999",)),
+)  # fmt: skip
+PRESETS["quick-ablation"] = DrivingPreset(
+    "carla-free/quick", trainings=1, horizon=3000, rollouts=5, top_k=2, multi_start=MULTI_START,
+    variants=ABLATION, probe=True, samplers=False,
+)  # fmt: skip
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)

@@ -33,6 +33,7 @@ from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_path, atomic_write_bytes
 from d2bc.hardware import precision_name, resolve_device
 from d2bc.policies import AlphaSchedule, Policy, load_policy
+from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, inference_precision, read_policy_config
 from d2bc.policies.registry import method_slug, policy_class, policy_kinds
 from d2bc.report.claw import plot_samples
@@ -66,10 +67,6 @@ def methods() -> tuple[Method, ...]:
                 Method(f"{cls.name} ({alpha_label(alpha)})", f"{slug}-{suffix}", kind, alpha)
             )
     return tuple(rows)
-
-
-def alpha_label(alpha: AlphaSchedule) -> str:
-    return "fixed " + format(alpha.value, "g") if alpha.name == "fixed" else alpha.name
 
 
 # Paper Table 4: mean distance, full data / 90% data.

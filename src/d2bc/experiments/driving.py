@@ -63,11 +63,12 @@ from d2bc.evaluate.probe import (
 )
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
-from d2bc.experiments.common import method_of
+from d2bc.experiments.common import Training, method_trainings, train_all
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_write_bytes, atomic_write_json, sha256_json
 from d2bc.hardware import describe, precision_name, resolve_device
 from d2bc.policies import Policy, load_policy
+from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
 from d2bc.policies.registry import method_name, policy_class
 from d2bc.progress import tqdm
@@ -103,6 +104,11 @@ class DrivingPreset:
     samplers: bool = True  # each method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10
     # BEV grey levels (`bev.PALETTES`): the paper's, or the authors' code's (an option).
     bev_palette: str = "paper"
+    # Trained instead of the registered methods, each `trainings` times: (run-folder slug,
+    # policy kind, "section.field=value" overrides of the run preset). Tables name a variant
+    # by what it changes (`DrivingExperiment.method_of`). Empty: every registered method.
+    variants: tuple[tuple[str, str, tuple[str, ...]], ...] = ()
+    probe: bool = False  # the junction probe of every checkpoint (DIR/probe/), in evaluate
     # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
     # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
     collision_at: str = "roadside"
@@ -131,6 +137,21 @@ class DrivingPreset:
 
     def run_config(self) -> RunConfig:
         return preset(self.run_preset).with_overrides(list(self.overrides))
+
+    def plan(self, store: Path, seed: int) -> list[Training]:
+        """The runs `reproduce` trains: every registered method, or the preset's variants."""
+        if not self.variants:
+            return method_trainings(self.run_config, store, self.trainings, seed)
+        plan = []
+        for k in range(self.trainings):
+            for slug, kind, overrides in self.variants:
+                config = self.run_config().with_overrides(list(overrides))
+                config.policy.kind = kind
+                config.data.store = str(store)
+                config.train.seed = seed + k
+                config.validate()
+                plan.append(Training(f"{slug}-{k}", f"{slug} #{k}", config))
+        return plan
 
 
 SELECTIONS = ("per_model", "pooled")
@@ -214,6 +235,29 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         super().__init__(name, presets)
         self.route_conditioned = route_conditioned
 
+    def method_of(self, exp: DrivingPreset):
+        """The table name of a run: its method, plus what it changes against the preset
+        (alpha schedule, weight averaging), so that a preset's variants stay apart."""
+        base = exp.run_config().train
+
+        def name(config: RunConfig) -> str:
+            label, extra = method_name(config.policy.kind), []
+            alpha = config.train.alpha
+            if policy_class(config.policy.kind).uses_alpha and alpha != base.alpha:
+                extra.append(alpha_label(alpha))
+            if config.train.epochs != base.epochs:
+                extra.append(f"{config.train.epochs} epochs")
+            if config.train.ema_decay != base.ema_decay:
+                extra.append(
+                    f"EMA {config.train.ema_decay:g}" if config.train.ema_decay else "no EMA"
+                )
+            return f"{label} ({', '.join(extra)})" if extra else label
+
+        return name
+
+    def train_stage(self, ctx: Context, exp: DrivingPreset, store: Path) -> list[Path]:
+        return train_all(self.name, ctx.out, exp.plan(store, ctx.seed), ctx.progress)
+
     # ------------------------------------------------------------------ stages
     def collect_stage(self, ctx: Context, exp: DrivingPreset) -> Path:
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
@@ -252,6 +296,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         """Every stage of the sweep (see the module docstring), resumable, into rollouts.jsonl."""
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         executor = make_executor(ctx.executor, ctx.address, ctx.workers)
+        method_of = self.method_of(exp)
         checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
@@ -313,6 +358,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress, executor)
         write_csv(out / "rollouts.csv", log.rows)
         self.compute_stage(out, runs, exp)
+        if exp.probe and not self.route_conditioned:
+            probe_ctx = replace(ctx, out=out / "probe")
+            self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), ProbeConfig(seed=seed))
         return log
 
     def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
@@ -323,7 +371,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         for run in map(Path, runs):
             seconds = [row["epoch_seconds"] for row in RunDir(run).metrics()]
             policy_dir = RunDir(run).policy_dir
-            method = method_name(read_policy_config(policy_dir)["policy"]["kind"])
+            method = self.method_of(exp)(RunDir(run).config())
             entry = table.setdefault(method, {"epoch_seconds": [], "policy": str(policy_dir)})
             entry["epoch_seconds"] += seconds
         for entry in table.values():
@@ -343,16 +391,18 @@ class DrivingExperiment(Experiment[DrivingPreset]):
 
     def probe(self, args) -> int:
         ctx = Context.of(args)
-        self.check(ctx)
+        exp = self.check(ctx)
         config = ProbeConfig(samples=args.samples, seed=ctx.seed)
         epochs = set(args.epochs) if args.epochs else None
-        page = self.probe_stage(ctx, [Path(r) for r in args.runs], epochs, args.towns, config)
+        runs = [Path(r) for r in args.runs]
+        page = self.probe_stage(ctx, exp, runs, epochs, args.towns, config)
         print(f"probe: {page}")
         return 0
 
     def probe_stage(
         self,
         ctx: Context,
+        exp: DrivingPreset,
         runs: list[Path],
         epochs: set[int] | None,
         towns: list[str],
@@ -365,6 +415,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 f"probe {self.name}: the probe shows no route, so it measures route-free "
                 "policies (carla-free); a route-conditioned policy sees its exit in the route"
             )
+        method_of = self.method_of(exp)
         checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
         if epochs is not None:
             checkpoints = [c for c in checkpoints if c.epoch in epochs]

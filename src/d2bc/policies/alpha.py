@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from d2bc.errors import D2BCError
 
@@ -22,25 +22,57 @@ class AlphaSchedule:
     value: float = 0.3
     start: float = 1.0
     end: float = 0.01
+    # The epochs the schedule decays over (None: the run's train.epochs); a run longer than
+    # this holds `end` afterwards, e.g. to match Diffusion-BC's diffusion budget
+    # (`matched_epochs`).
+    decay_epochs: int | None = field(default=None, metadata={"absent": None})
 
     def validate(self) -> None:
         if self.name not in ALPHA_SCHEDULES:
             raise D2BCError(
                 f"alpha.name = {self.name!r} is invalid: expected one of {ALPHA_SCHEDULES}"
             )
-        for field in ("value", "start", "end"):
-            v = getattr(self, field)
+        for name in ("value", "start", "end"):
+            v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
-                raise D2BCError(f"alpha.{field} = {v!r} is invalid: expected a weight in [0, 1]")
+                raise D2BCError(f"alpha.{name} = {v!r} is invalid: expected a weight in [0, 1]")
         if self.name == "exponential" and not (self.start > 0 and self.end > 0):
             raise D2BCError("alpha: the exponential schedule needs start > 0 and end > 0")
+        if self.decay_epochs is not None and self.decay_epochs < 1:
+            raise D2BCError(
+                f"alpha.decay_epochs = {self.decay_epochs!r} is invalid: expected >= 1 or null"
+            )
 
     def __call__(self, epoch: int, total_epochs: int) -> float:
         if self.name == "fixed":
             return self.value
-        progress = min(max(epoch / max(total_epochs, 1), 0.0), 1.0)
+        total = self.decay_epochs or total_epochs
+        progress = min(max(epoch / max(total, 1), 0.0), 1.0)
         if self.name == "exponential":
             return self.start * math.exp(-math.log(self.start / self.end) * progress)
         if self.name == "cosine":
             return self.end + (self.start - self.end) * 0.5 * (1.0 + math.cos(math.pi * progress))
         return self.start + (self.end - self.start) * progress
+
+
+def alpha_label(alpha: AlphaSchedule) -> str:
+    """How tables name a schedule: "fixed 0.3", "exponential", "exponential, 11 epochs"..."""
+    label = "fixed " + format(alpha.value, "g") if alpha.name == "fixed" else alpha.name
+    return label if alpha.decay_epochs is None else f"{label} over {alpha.decay_epochs} epochs"
+
+
+def diffusion_budget(alpha: AlphaSchedule, epochs: int) -> float:
+    """The diffusion loss's weight summed over a run, sum of (1 - alpha_e), in epochs:
+    Diffusion-BC's is `epochs`; the paper's exponential schedule over 8 epochs gives 5.74."""
+    return sum(1.0 - alpha(e, epochs) for e in range(epochs))
+
+
+def matched_epochs(alpha: AlphaSchedule, epochs: int) -> int:
+    """The fewest epochs over which `alpha`, still decaying over `epochs` and holding its end
+    value afterwards, gives the diffusion loss Diffusion-BC's budget of `epochs` epochs: the
+    definition of the "budget-matched" Diffusion-2BC of the driving ablation."""
+    fixed = AlphaSchedule(alpha.name, alpha.value, alpha.start, alpha.end, epochs)
+    total = epochs
+    while diffusion_budget(fixed, total) < epochs - 1e-9:
+        total += 1
+    return total

@@ -53,9 +53,19 @@ MAP_COLOURS = np.array(
 )
 
 
+def _ordered(names) -> list[str]:
+    """Method names in registration order, each method's variants ("Diffusion-2BC (cosine)")
+    after it, unknown names last."""
+
+    def key(name: str) -> tuple[int, str]:
+        base = name.split(" (")[0]
+        return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), name)
+
+    return sorted(set(names), key=key)
+
+
 def _methods(rows: Sequence[dict]) -> list[str]:
-    present = {r["method"] for r in rows}
-    return [m for m in METHOD_ORDER if m in present] + sorted(present - set(METHOD_ORDER))
+    return _ordered(r["method"] for r in rows)
 
 
 def _map_axes(ax, raster: TownRaster, trajectories: Sequence[np.ndarray], margin_m: float | None):
@@ -224,7 +234,7 @@ def endings_table(table: Sequence[dict], stage: str = "sweep") -> str:
             entry["endings"][name] += int(count)
         entry["jitter"].append(float(r["steer_jitter"]))
     lines = ["| method | endings over the sweep | mean steer jitter |", "|---|---|---|"]
-    for method in [m for m in METHOD_ORDER if m in by_method]:
+    for method in _ordered(by_method):
         e = by_method[method]
         endings = ", ".join(f"{k} {v}" for k, v in sorted(e["endings"].items()))
         lines.append(f"| {method} | {endings} | {np.nanmean(e['jitter']):.3f} |")
@@ -244,7 +254,7 @@ def multistart_table(rows: Sequence[dict]) -> str:
     lines = ["| method | town | checkpoint | starts x rollouts | mean distance (m), 95% CI | "
              "kerb line | per start (m) | endings | early endings near |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    order = {m: i for i, m in enumerate(METHOD_ORDER)}
+    order = {m: i for i, m in enumerate(_ordered(k[0] for k in groups))}
     for (method, town, run, epoch), items in sorted(
         groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1:])
     ):
@@ -277,7 +287,7 @@ def collision_lines_table(table: Sequence[dict], stage: str = "sweep") -> str:
     lines = ["| method | town | peak mean distance (m), roadside line | peak, kerb line | "
              "early endings near junctions |", "|---|---|---|---|---|"]  # fmt: skip
     found = False
-    for method in METHOD_ORDER:
+    for method in _ordered(r["method"] for r in table):
         for town in ("Town01", "Town02"):
             rows = [r for r in table if r["stage"] == stage and r["method"] == method
                     and r["town"] == town and "kerb_distance_mean" in r]  # fmt: skip
@@ -363,7 +373,7 @@ def free_table(table: Sequence[dict]) -> str:
     Town01: the checkpoint with the highest mean distance over the whole sweep; Town02: the
     highest mean among the transferred checkpoints.
     """
-    methods = [m for m in METHOD_ORDER if any(r["method"] == m for r in table)]
+    methods = _ordered(r["method"] for r in table)
     header = ["town", "metric"] + [x for m in methods for x in (m, "paper")]
     lines = []
     for town, stage, offset in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
@@ -456,10 +466,10 @@ def compute_table(out: Path) -> str:
         return "(no compute.json yet)"
     data = json.loads(path.read_text())
     lines = []
-    for method in METHOD_ORDER:
+    for method in _ordered(data["methods"]):
         entry = data["methods"].get(method)
-        if entry:
-            paper = PAPER_COMPUTE[method]
+        paper = PAPER_COMPUTE.get(method.split(" (")[0])
+        if entry and paper:
             lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s",
                           f"{entry['inference_s_per_100_steps']:.2f} s",
                           f"{paper[0]} min", f"{paper[1]} s"])  # fmt: skip

@@ -227,7 +227,11 @@ class Trainer:
         cfg = self.config.train
         if "train.epochs" in changes and (
             cfg.lr_schedule != "fixed"
-            or (self.policy_class.uses_alpha and cfg.alpha.name != "fixed")
+            or (
+                self.policy_class.uses_alpha
+                and cfg.alpha.name != "fixed"
+                and cfg.alpha.decay_epochs is None
+            )
         ):
             refused.append("train.epochs (the lr or alpha schedule is planned over the epochs)")
         if refused:
