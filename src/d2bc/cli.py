@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -331,11 +332,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as SIGINT is: finished work is kept and the user told how to go on."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
+# How each command continues after an interruption.
+CONTINUE = {
+    "train": "rerun it with --resume",
+    "teleop": "rerun it: finished episodes are kept in the store",
+    "info": "rerun it",
+    "drive": "rerun it",
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = argv
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args) or 0)
     except D2BCError as exc:
@@ -345,12 +364,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"d2bc {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(
-            f"d2bc {args.command}: interrupted; finished work is kept (use --resume)",
-            file=sys.stderr,
-        )
-        return 130
+    except KeyboardInterrupt as exc:
+        how = CONTINUE.get(args.command, "run the same command again to continue where it stopped")
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"d2bc {args.command}: {what}; finished work is kept ({how})", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

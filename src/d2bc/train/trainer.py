@@ -285,7 +285,7 @@ class Trainer:
         if self.resume:
             self._load_state()
             if main:
-                remove_leftovers(self.run_dir)
+                remove_leftovers(self.run_dir, recursive=True)  # checkpoints too
                 self._trim_metrics()
             resumes = read_json(self.run.config_file).get("resumes", [])
             changes = self._changes
