@@ -136,8 +136,8 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
     if (path / "zarr.json").is_file():
         store = EpisodeStore.open(path)
         summary = {"kind": "episode store", **store.summary()}
-        if "BEVDriving" in store.spec.env_id:
-            summary["junction_coverage"] = _junction_coverage(store)
+        if "BEVDriving" in store.spec.env_id and "junction_coverage" not in store.metadata:
+            summary["junction_coverage"] = _junction_coverage(store)  # recorded: in metadata
         if check:
             summary["checked_chunks"] = store.check()
         return summary
@@ -201,11 +201,8 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
 
 
 def _junction_coverage(store) -> dict[str, Any]:
-    """A driving store's junction coverage: recorded at collection, else computed from its
-    poses (needs the town's map: $D2BC_DATA_DIR or the download cache)."""
-    recorded = store.metadata.get("junction_coverage")
-    if recorded:
-        return recorded
+    """A driving store's junction coverage, computed from its poses for a store collected
+    before it was recorded (needs the town's map: $D2BC_DATA_DIR or the download cache)."""
     from d2bc.envs.driving.demonstrations import store_coverage
 
     try:
