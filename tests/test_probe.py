@@ -32,7 +32,7 @@ from d2bc.policies.observation import ObservationSpec
 
 DATA = driving_data_or_skip()
 SPEC = ObservationSpec(4, True, "current", None, (4, 32, 32))
-CONFIG = ProbeConfig(samples=32, frame_every=3)
+CONFIG = ProbeConfig(samples=32)
 
 
 @pytest.fixture(scope="module")
@@ -106,6 +106,12 @@ def test_probe_validated_on_a_mixture_of_experts_and_on_their_mean(frames01):
     mean = pooled(probe(frames01, mean_steerer(CONFIG), CONFIG).approach_rows(CONFIG), CONFIG)
     assert mean["commitment"] == 0.0 and mean["averaging"] == 1.0
     assert mean["ci_low"] == mean["ci_high"] == 0.0
+    # The ambiguous frames (the turn barely begun) lie at T-stems, before or at the entry.
+    early = pooled(mixture, CONFIG, t_stems_only=True, frame_set="ambiguous")
+    assert early["approaches"] >= 6 and early["commitment"] == 1.0
+    stems = np.array([a.t_stem for a in frames01.approaches])[frames01.approach]
+    assert frames01.ambiguous.any() and stems[frames01.ambiguous].all()
+    assert frames01.along_m[frames01.ambiguous].max() <= 0.5
 
 
 def test_probe_is_deterministic_and_refuses_a_wrong_steerer(frames01):

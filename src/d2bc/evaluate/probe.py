@@ -15,7 +15,13 @@ these reference steerings define the modes, never the policy.
     outside      beyond every mode
     commitment   the share of samples in some mode (1: a mixture of the experts; 0: their mean)
 
-Each decisive frame gets `samples` steering samples from the policy (its own sampler, one
+A decisive frame is *ambiguous* when every exit's recording was at nearly the same poses over
+its whole frame stack (within `alike_m` = 0.5 m and `alike_deg` = 5 deg, under a pixel at 64 px):
+the turn has barely begun, the frame hardly shows which exit is taken, and the choice is the
+policy's. Later frames show the turn begun, and even a single-mode policy follows it there.
+The expert's steering for the two ways of a T-stem parts slowly (a 0.15 gap only some 3 m
+before the junction), so a T-stem has a few ambiguous frames; approaches with a straight exit,
+whose recordings part in speed first, have none. Both sets are reported. Each decisive frame gets `samples` steering samples from the policy (its own sampler, one
 generator seeded with `seed`; a deterministic policy's one action counts as all of them). A
 frame's shares are averaged per approach and pooled over approaches; confidence intervals are
 percentile bootstraps over frames (per approach) and over approaches (pooled), since samples of
@@ -24,6 +30,7 @@ one frame are not independent.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,10 +56,12 @@ class ProbeConfig:
     after_m: float = 4.0  # ... to this far inside it
     settle_m: float = 40.0  # approach driven before the window (the expert settles, stacks fill)
     onward_m: float = 20.0  # route past the exit (the expert's look-ahead needs it)
-    frame_every: int = 2  # keep every k-th frame of the window
+    frame_every: int = 1  # keep every k-th frame of the window
     samples: int = 64  # policy samples per frame
     min_gap: float = 0.15  # reference steerings this far apart tell the exits apart
     band: float = 1 / 3  # a mode's half-width, as a share of the gap to the next mode
+    alike_m: float = 0.5  # recordings this close (and alike_deg) over a stack: ambiguous frame
+    alike_deg: float = 5.0
     bootstrap: int = 1000
     seed: int = 0
 
@@ -78,6 +87,9 @@ class ProbeFrames:
     exit_kind: np.ndarray  # (F,) the exit the expert drove to in this frame's recording
     along_m: np.ndarray  # (F,) metres past the junction entry (negative: before it)
     references: np.ndarray  # (F, 3) each kind's reference steering (NaN: not an exit here)
+    # (F,) the exits' recordings were at nearly the same poses over the frame's stack
+    # (`_alike`): the frame hardly shows which exit is being taken; the choice is the policy's.
+    ambiguous: np.ndarray
 
     def __len__(self) -> int:
         return len(self.approach)
@@ -106,7 +118,7 @@ def _record(
     env = DrivingEnv(env_config)
     approaches = list(junction_approaches(town))
     kinds = ("left", "right", "straight")
-    obs, approach_ix, exit_kind, along, refs = [], [], [], [], []
+    obs, approach_ix, exit_kind, along, refs, ambiguous = [], [], [], [], [], []
     for a_index, approach in enumerate(approaches):
         rng = np.random.default_rng([config.seed, a_index])
         lead = extend(town, [approach.entry], config.settle_m, rng, forward=False)
@@ -115,12 +127,16 @@ def _record(
             nodes = extend(town, [*lead, *m.nodes[1:]], config.onward_m, rng, forward=True)
             routes[m.kind] = route_from_nodes(town, nodes, name=f"{approach.name}-{m.kind}")
         entry_s = {k: float(r.cumulative[r.nodes.index(approach.entry)]) for k, r in routes.items()}
+        poses: dict[str, list[tuple[float, float, float]]] = {}
+        kept: list[tuple[str, int]] = []  # (exit, step) of this approach's kept frames
         for kind, route in routes.items():
             frame, _ = env.reset(options={"route": route})
             stack = spec.frame_stack_for_rollout()
             stack.reset(frame)
             experts = {k: PIDExpert(r.xy) for k, r in routes.items()}
+            poses[kind] = []
             for step in range(100_000):
+                poses[kind].append((env.state.x, env.state.y, env.state.yaw))
                 actions = {k: e.act(env.state) for k, e in experts.items()}
                 s = float(experts[kind].cumulative[experts[kind].progress]) - entry_s[kind]
                 if s > config.after_m:
@@ -131,6 +147,7 @@ def _record(
                     exit_kind.append(kind)
                     along.append(s)
                     refs.append([actions[k][0] if k in actions else np.nan for k in kinds])
+                    kept.append((kind, step))
                 frame, _, terminated, truncated, info = env.step(actions[kind])
                 if info["infraction"] is not None or terminated or truncated:
                     raise D2BCError(
@@ -138,6 +155,7 @@ def _record(
                         f"{info['ending']} at step {info['steps']}"
                     )
                 stack.push(frame)
+        ambiguous += [_alike(poses, kind, step, frame_stack, config) for kind, step in kept]
     frames = ProbeFrames(
         town_name,
         approaches,
@@ -146,9 +164,27 @@ def _record(
         np.asarray(exit_kind),
         np.asarray(along, np.float64),
         np.asarray(refs, np.float64).reshape(-1, 3),
+        np.asarray(ambiguous, bool),
     )
     keep = decisive(frames.references, config.min_gap)
     return subset(frames, keep)
+
+
+def _alike(poses: dict, kind: str, step: int, stack: int, config: ProbeConfig) -> bool:
+    """Whether every exit's recording was at nearly the same poses over this frame's stack:
+    then the frame hardly tells the exits apart, and the policy must choose."""
+    mine = np.asarray(poses[kind][max(0, step - stack + 1) : step + 1])
+    for other, track in poses.items():
+        if other == kind:
+            continue
+        theirs = np.asarray(track[max(0, step - stack + 1) : step + 1])
+        if len(theirs) != len(mine):
+            return False
+        apart = np.hypot(*(mine[:, :2] - theirs[:, :2]).T).max()
+        turned = np.abs(np.angle(np.exp(1j * (mine[:, 2] - theirs[:, 2])))).max()
+        if apart > config.alike_m or np.degrees(turned) > config.alike_deg:
+            return False
+    return True
 
 
 def subset(frames: ProbeFrames, keep: np.ndarray) -> ProbeFrames:
@@ -160,6 +196,7 @@ def subset(frames: ProbeFrames, keep: np.ndarray) -> ProbeFrames:
         frames.exit_kind[keep],
         frames.along_m[keep],
         frames.references[keep],
+        frames.ambiguous[keep],
     )
 
 
@@ -246,10 +283,14 @@ class ProbeResult:
     seconds: float  # spent in the steerer
 
     def approach_rows(self, config: ProbeConfig) -> list[dict]:
-        """One row per approach: mean shares over its frames, commitment with its 95% CI."""
+        """One row per approach and frame set (every decisive frame; the ambiguous ones alone):
+        mean shares over its frames, commitment with its 95% CI."""
         rows = []
-        for a_index, approach in enumerate(self.frames.approaches):
-            mine = self.frames.approach == a_index
+        sets = (("decisive", np.ones(len(self.frames), bool)), ("ambiguous", self.frames.ambiguous))
+        for (frame_set, chosen), (a_index, approach) in itertools.product(
+            sets, enumerate(self.frames.approaches)
+        ):
+            mine = (self.frames.approach == a_index) & chosen
             if not mine.any():
                 continue
             shares = self.shares[mine]
@@ -261,6 +302,7 @@ class ProbeResult:
                 "junction": approach.junction,
                 "exits": "/".join(approach.kinds),
                 "t_stem": approach.t_stem,
+                "frame_set": frame_set,
                 "frames": int(mine.sum()),
             }
             row.update(
@@ -271,11 +313,15 @@ class ProbeResult:
         return rows
 
 
-def pooled(rows: list[dict], config: ProbeConfig, t_stems_only: bool = False) -> dict:
+def pooled(
+    rows: list[dict], config: ProbeConfig, t_stems_only: bool = False, frame_set: str = "decisive"
+) -> dict:
     """Shares and commitment averaged over approaches, 95% CI by bootstrap over approaches."""
-    chosen = [r for r in rows if r["t_stem"] or not t_stems_only]
+    chosen = [r for r in rows if (r["t_stem"] or not t_stems_only) and r["frame_set"] == frame_set]
     if not chosen:
-        return {"approaches": 0}
+        nan = float("nan")
+        return {"approaches": 0, "frames": 0, **dict.fromkeys(CATEGORIES, nan),
+                "commitment": nan, "ci_low": nan, "ci_high": nan}  # fmt: skip
     committed = np.array([r["commitment"] for r in chosen])
     lo, hi = _bootstrap(committed, config.seed, config.bootstrap)
     out = {"approaches": len(chosen), "frames": sum(r["frames"] for r in chosen)}

@@ -18,6 +18,7 @@ DIR/report.md, DIR/figures/          the tables beside the paper's and all figur
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -436,9 +437,11 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch}
             rows = [{**who, **r} for r in result.approach_rows(config)]
             approach_rows += rows
-            for scope, stems in (("all", False), ("t_stems", True)):
-                pooled_rows.append({**who, "town": town, "scope": scope,
-                                    **pooled(rows, config, stems),
+            for frame_set, (scope, stems) in itertools.product(
+                ("ambiguous", "decisive"), (("all", False), ("t_stems", True))
+            ):
+                pooled_rows.append({**who, "town": town, "frame_set": frame_set, "scope": scope,
+                                    **pooled(rows, config, stems, frame_set),
                                     "seconds": round(result.seconds, 1)})  # fmt: skip
             shares = along_profile(result, bins)
             title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"

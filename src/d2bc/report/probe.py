@@ -28,10 +28,11 @@ SHARE_COLOURS = {
 
 def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
     """Markdown: the pooled table (all approaches, then T-stems) and how it was measured."""
-    header = ["method", "run", "epoch", "town", "scope", "approaches", "frames", "left",
+    header = ["method", "run", "epoch", "town", "frames of", "scope", "approaches", "frames", "left",
               "right", "straight", "averaging", "outside", "commitment (95% CI)", "s"]  # fmt: skip
     rows = [
-        [r["method"], r["run"], r["epoch"], r["town"], r["scope"], r["approaches"], r["frames"],
+        [r["method"], r["run"], r["epoch"], r["town"], r["frame_set"], r["scope"],
+         r["approaches"], r.get("frames", 0),
          r["left"], r["right"], r["straight"], r["averaging"], r["outside"],
          f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})", r["seconds"]]
         for r in pooled_rows
@@ -43,8 +44,12 @@ def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
         "steering samples in each exit's mode (bands around the expert's own steering for "
         "that exit), between them (averaging) or beyond them (outside). Commitment is the "
         "share in some mode: 1 for a 50/50 mixture of the experts, 0 for their mean. "
-        "Confidence intervals: percentile bootstrap over approaches. `s`: seconds the "
-        "policy took for all of a town's frames.",
+        "Frames of `ambiguous`: the frames that hardly show which exit is being taken (every "
+        "exit's recording within 0.5 m and 5 deg over the frame stack: the turn has barely "
+        "begun), where the choice is the policy's; `decisive`: every frame where the exits' "
+        "expert steering differs by 0.15 or more, including those where the turn is visible "
+        "and even a one-mode policy follows it. Confidence intervals: percentile "
+        "bootstrap over approaches. `s`: seconds the policy took for all of a town's frames.",
         "",
         markdown_table(header, rows),
         "",
