@@ -304,8 +304,8 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert store.metadata["junction_coverage"]["approaches"] == 36
     assert store.metadata["junction_coverage"]["starts_in_junction"] == 0
     runs = sorted(str(p) for p in (out / "runs").iterdir())
-    probe_args = ["--towns", "Town01", "--epochs", "2", "--samples", "4", "--data-dir", DATA,
-                  "--no-progress"]  # fmt: skip
+    probe_args = ["--towns", "Town01", "--epochs", "2", "--samples", "4", "--preset", "tiny",
+                  "--data-dir", DATA, "--no-progress"]  # fmt: skip
     assert main(["probe", "carla-free", *runs, "--out", str(tmp_path / "p1"), *probe_args]) == 0
     pooled = read_csv(tmp_path / "p1" / "probe_pooled.csv")
     methods = {"MSE-BC", "Diffusion-BC", "Diffusion-2BC"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -231,6 +232,24 @@ def test_resume_applies_a_permitted_change_openly_and_refuses_the_rest(tmp_path,
     cosine.train.epochs = 3
     with pytest.raises(D2BCError, match="the lr or alpha schedule is planned over the epochs"):
         train(cosine, tmp_path / "cosine", resume=True, progress=False)
+
+
+def test_resume_refuses_other_data_and_fewer_epochs_than_trained(tmp_path, store_path):
+    run = tmp_path / "run"
+    cfg = tiny_run(store_path, kind="mse_bc", epochs=2)
+    train(cfg, run, progress=False)
+    before = (run / "config.json").read_text()
+    cfg.train.epochs = 1  # a fixed schedule, but the run already has 2 epochs
+    with pytest.raises(D2BCError, match="has trained 2 epochs; a shorter run is a new run"):
+        train(cfg, run, resume=True, progress=False)
+    cfg.train.epochs = 3
+    for lengths in ((6, 5, 7, 4), (6, 5, 7, 4, 3)):  # collected anew; extended
+        shutil.rmtree(store_path)
+        make_store(store_path, episode_lengths=lengths, seed=1)
+        with pytest.raises(D2BCError, match="--resume cannot change the data"):
+            train(cfg, run, resume=True, progress=False)
+    assert (run / "config.json").read_text() == before  # nothing rewritten
+    assert _epochs(run) == [1, 2]
 
 
 def test_a_run_killed_before_its_first_state_starts_over_only_if_unchanged(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -326,7 +327,50 @@ def build_parser() -> argparse.ArgumentParser:
     _add_drive(sub)
     _add_teleop(sub)
     add_experiment_commands(sub)
+    _check_numbers(parser)
     return parser
+
+
+SEED_MAX = 2**63 - 1  # numpy's SeedSequence takes seeds >= 0, torch.manual_seed below 2**64
+
+
+def _seed(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{value} is not a seed: expected 0 to 2**63 - 1")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: expected a whole number >= 1")
+    return value
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text}: expected a finite number")
+    return value
+
+
+# Python's int/float names the type in argparse's message; the checked types keep it.
+_seed.__name__, _count.__name__, _finite.__name__ = "seed", "count", "number"
+
+
+def _check_numbers(parser: argparse.ArgumentParser) -> None:
+    """Every number a command takes is checked by meaning, by one rule: `--seed` is a seed,
+    every other whole number (counts, epochs, steps, workers) is >= 1, every other number
+    finite. A new option declared `type=int` or `type=float` is covered without a case."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for command in action.choices.values():
+                _check_numbers(command)
+        elif action.type is int:
+            action.type = _seed if action.dest == "seed" else _count
+        elif action.type is float:
+            action.type = _finite
 
 
 class Terminated(KeyboardInterrupt):

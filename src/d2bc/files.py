@@ -8,9 +8,12 @@ unreadable files into one-line errors that name the file.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
+import socket
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -111,3 +114,61 @@ def remove_leftovers(
     for path in found:
         path.unlink(missing_ok=True)
     return found
+
+
+WRITER = ".d2bc-writer"  # inside a folder being written: who holds its lock (pid, command)
+_held: dict[Path, int] = {}  # folder -> depth of this process's nested holds
+
+
+@contextlib.contextmanager
+def one_writer(folder: Path) -> Iterator[None]:
+    """Hold an advisory lock (flock) on `folder`, created if missing, for the block: a second
+    d2bc process that would write the same folder is refused with the holder's pid and command,
+    instead of both interleaving their files. The kernel drops the lock when the holder dies
+    (even by SIGKILL), so a stale `.d2bc-writer` never blocks anyone. Nested holds of one
+    process are allowed; a folder the block created and left empty is removed again."""
+    folder = Path(folder)
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    key = folder.resolve()
+    if key in _held:
+        _held[key] += 1
+        try:
+            yield
+        finally:
+            _held[key] -= 1
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise D2BCError(
+            f"{folder}: another d2bc process is writing this folder ({_holder(folder)}); "
+            "wait for it to finish, or write to another folder"
+        ) from None
+    _held[key] = 1
+    holder = folder / WRITER
+    try:
+        program = Path(sys.argv[0]).name if sys.argv else "python"
+        program = "python -m d2bc" if program == "__main__.py" else program
+        command = " ".join([program, *sys.argv[1:]])
+        holder.write_text(
+            json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "command": command})
+        )
+        yield
+    finally:
+        del _held[key]
+        holder.unlink(missing_ok=True)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+        if created and not any(folder.iterdir()):
+            folder.rmdir()
+
+
+def _holder(folder: Path) -> str:
+    try:
+        info = json.loads((folder / WRITER).read_text())
+        return f"pid {info['pid']} on {info['host']}: {info['command']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "its holder did not say who it is"

@@ -20,6 +20,7 @@ finished episodes survive a kill at any point. Stores written before the commit 
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -31,7 +32,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from d2bc.errors import D2BCError
-from d2bc.files import remove_leftovers
+from d2bc.files import remove_leftovers, sha256_json
 
 FORMAT = "d2bc-episodes"
 FORMAT_VERSION = 1
@@ -317,6 +318,14 @@ class EpisodeStore:
 
     def size_on_disk(self) -> int:
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+
+    def fingerprint(self) -> str:
+        """What identifies this data without reading its frames: the spec, the committed
+        episode ends and a digest of every action (a store collected anew, extended or swapped
+        for another at the same path gets another fingerprint)."""
+        actions = hashlib.sha256(np.ascontiguousarray(self.read("action")).tobytes()).hexdigest()
+        return sha256_json({"spec": asdict(self.spec), "ends": self.episode_ends.tolist(),
+                            "actions": actions})  # fmt: skip
 
     def summary(self) -> dict[str, Any]:
         ends = self.episode_ends

@@ -90,7 +90,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                    choices=["Town01", "Town02"])  # fmt: skip
     p.add_argument("--samples", type=int, default=64, help="steering samples per frame")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", default="quick", help=argparse.SUPPRESS)
+    p.add_argument("--preset", default="quick",
+                   help="the preset the runs were trained with: a run that differs from its "
+                   "configuration is named by what it changes (default: quick)")  # fmt: skip
     p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
     p.add_argument(
         "--inference-precision",

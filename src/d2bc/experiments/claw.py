@@ -179,10 +179,11 @@ def evaluate_stage(
 ) -> list[dict]:
     scenes = load_scenes(scenes_path)
     rows, scene_rows = [], []
-    (out / "samples").mkdir(parents=True, exist_ok=True)
-    for run in runs:
-        run_dir, policy_dir = resolve_policy_dir(run)
+    policies = [resolve_policy_dir(run) for run in runs]  # every one checked before any work
+    for _, policy_dir in policies:
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate claw")
+    (out / "samples").mkdir(parents=True, exist_ok=True)
+    for run_dir, policy_dir in policies:
         config = run_dir.config()
         device = resolve_device("auto")
         policy = load_policy(policy_dir, device, precision)

@@ -66,7 +66,7 @@ from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
 from d2bc.experiments.common import Training, method_trainings, train_all
 from d2bc.experiments.protocol import Context, Experiment
-from d2bc.files import atomic_write_bytes, atomic_write_json, sha256_json
+from d2bc.files import atomic_write_bytes, atomic_write_json, one_writer, sha256_json
 from d2bc.hardware import describe, precision_name, resolve_device
 from d2bc.policies import Policy, load_policy
 from d2bc.policies.alpha import alpha_label
@@ -396,7 +396,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         config = ProbeConfig(samples=args.samples, seed=ctx.seed)
         epochs = set(args.epochs) if args.epochs else None
         runs = [Path(r) for r in args.runs]
-        page = self.probe_stage(ctx, exp, runs, epochs, args.towns, config)
+        with one_writer(ctx.out):
+            page = self.probe_stage(ctx, exp, runs, epochs, args.towns, config)
         print(f"probe: {page}")
         return 0
 

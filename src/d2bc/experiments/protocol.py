@@ -28,7 +28,7 @@ from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import check_executor
 from d2bc.experiments.common import choose_preset, method_trainings, train_all
-from d2bc.files import atomic_write_json
+from d2bc.files import atomic_write_json, one_writer
 from d2bc.policies.io import check_precision_override
 
 if TYPE_CHECKING:
@@ -125,24 +125,31 @@ class Experiment(ABC, Generic[P]):
     # ------------------------------------------------------------------ command line
     def collect(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
-        store = EpisodeStore.open(self.collect_stage(ctx, self.check(ctx)))
+        exp = self.check(ctx)
+        with one_writer(ctx.out):
+            store = EpisodeStore.open(self.collect_stage(ctx, exp))
         print(f"{self.name} data: {store.path} ({store.num_episodes} episodes, "
               f"{store.num_steps} steps)")  # fmt: skip
         return 0
 
     def evaluate(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
-        print(self.evaluate_stage(ctx, self.check(ctx), [Path(r) for r in args.runs]))
+        exp = self.check(ctx)
+        with one_writer(ctx.out):
+            print(self.evaluate_stage(ctx, exp, [Path(r) for r in args.runs]))
         return 0
 
     def report(self, args: argparse.Namespace) -> int:
-        print(f"report: {self.report_stage(Context.of(args))}")
+        ctx = Context.of(args)
+        with one_writer(ctx.out):
+            print(f"report: {self.report_stage(ctx)}")
         return 0
 
     def seeds(self, args: argparse.Namespace) -> int:
         from d2bc.report.seeds import write_seeds
 
-        print(f"seeds: {write_seeds(self, [Path(d) for d in args.dirs], Path(args.out))}")
+        with one_writer(Path(args.out)):
+            print(f"seeds: {write_seeds(self, [Path(d) for d in args.dirs], Path(args.out))}")
         return 0
 
     def probe(self, args: argparse.Namespace) -> int:
@@ -153,7 +160,10 @@ class Experiment(ABC, Generic[P]):
     def reproduce(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)
-        ctx.out.mkdir(parents=True, exist_ok=True)
+        with one_writer(ctx.out):
+            return self._reproduce(ctx, exp)
+
+    def _reproduce(self, ctx: Context, exp: P) -> int:
         record: dict[str, Any] = {"experiment": self.name, "preset": ctx.preset,
                                   "seed": ctx.seed, "settings": asdict(exp)}  # type: ignore[call-overload]  # fmt: skip
         atomic_write_json(ctx.out / "experiment.json", record)

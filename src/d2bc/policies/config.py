@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -201,13 +202,17 @@ def _typed(value: Any, hint: Any, name: str, complete: bool) -> Any:
         if not isinstance(value, list | tuple):
             raise D2BCError(f"{name} = {value!r} is invalid: expected a list")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_typed(v, args[0], f"{name}[{i}]", complete) for i, v in enumerate(value))
+            args = (args[0],) * len(value)
         if len(value) != len(args):
             raise D2BCError(f"{name} = {list(value)!r} is invalid: expected {len(args)} entries")
-        return tuple(
+        entries = tuple(
             _typed(v, a, f"{name}[{i}]", complete)
             for i, (v, a) in enumerate(zip(value, args, strict=True))
         )
+        if any(a is int for a in args) and not all(v >= 1 for v in entries):
+            # the rule for every list of whole numbers: sizes (widths, shapes, hidden layers)
+            raise D2BCError(f"{name} = {list(value)!r} is invalid: expected sizes >= 1")
+        return entries
     if hint is bool:
         ok = isinstance(value, bool)
     elif hint is int:
@@ -224,4 +229,10 @@ def _typed(value: Any, hint: Any, name: str, complete: bool) -> Any:
         raise D2BCError(
             f"{name} = {value!r} ({type(value).__name__}) is invalid: expected {expected[hint]}"
         )
+    # The rules for every number, before each field's own check of its meaning: no whole
+    # number in a configuration is negative (counts, sizes, seeds), none is infinite or NaN.
+    if hint is int and value < 0:
+        raise D2BCError(f"{name} = {value!r} is invalid: expected an integer >= 0")
+    if hint is float and not math.isfinite(value):
+        raise D2BCError(f"{name} = {value!r} is invalid: expected a finite number")
     return value

@@ -32,6 +32,7 @@ from d2bc.files import (
     append_jsonl,
     atomic_path,
     atomic_write_json,
+    one_writer,
     read_json,
     remove_leftovers,
     rewrite_jsonl,
@@ -200,6 +201,7 @@ class Trainer:
                 },
                 "data": {
                     "store": str(self.store.path),
+                    "fingerprint": self.store.fingerprint(),
                     "env_id": self.store.spec.env_id,
                     "train_episodes": len(self.train_set.episodes),
                     "train_steps": len(self.train_set),
@@ -224,6 +226,14 @@ class Trainer:
             )
         changes = config_differences(self.run.config(), self.config)
         refused = [k for k in changes if k not in RESUME_SETTABLE]
+        data = read_json(self.run.config_file).get("data")
+        saved = data.get("fingerprint") if isinstance(data, dict) else None
+        if saved is not None and saved != self.store.fingerprint():  # runs before it: unchecked
+            raise D2BCError(
+                f"{self.run_dir}: --resume cannot change the data: {self.store.path} is not the "
+                "store this run started on (its episodes, spec or collection differ); train a "
+                "new run on it instead"
+            )
         cfg = self.config.train
         if "train.epochs" in changes and (
             cfg.lr_schedule != "fixed"
@@ -284,6 +294,11 @@ class Trainer:
         main = self.world.main
         if self.resume:
             self._load_state()
+            if self.epoch > cfg.epochs:
+                raise D2BCError(
+                    f"{self.run_dir}: --resume cannot set train.epochs = {cfg.epochs}: the run "
+                    f"has trained {self.epoch} epochs; a shorter run is a new run"
+                )
             if main:
                 remove_leftovers(self.run_dir, recursive=True)  # checkpoints too
                 self._trim_metrics()
@@ -534,8 +549,11 @@ def train(
 ) -> Path:
     """Train (or resume) one run; returns the final policy folder."""
     world = distributed.World.from_env()
+    # One writer per run folder: rank 0 holds it (the other ranks never write there).
+    holding = one_writer(Path(run_dir)) if world.main else nullcontext()
     try:
-        final = Trainer(config, run_dir, evaluate, progress, resume).fit()
+        with holding:
+            final = Trainer(config, run_dir, evaluate, progress, resume).fit()
     except BaseException:
         distributed.abort(world)
         raise
