@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 
+from d2bc.cli import main
 from d2bc.data.dataset import StackedFrameDataset
 from d2bc.data.frames import FrameStack
 from d2bc.data.store import EpisodeStore
@@ -156,3 +157,14 @@ def test_a_tracks_episode_does_not_depend_on_the_other_tracks():
     first = carracing.rollout_policy(stochastic, [5, 6], spec, 3, False, "s", max_steps=25)
     again = carracing.rollout_policy(stochastic, [5, 6], spec, 3, False, "s", max_steps=25)
     np.testing.assert_array_equal(first, again)
+
+
+def test_teleop_without_a_display_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    for name in ("DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    out = tmp_path / "human.zarr"
+    assert main(["teleop", "--out", str(out), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "teleop needs a display" in err[0], err
+    assert not out.exists()

@@ -131,3 +131,21 @@ def test_a_bad_configuration_number_is_refused_naming_the_field(name, kind):
     for value in bad:
         with pytest.raises(D2BCError, match="^" + re.escape(f"override.{name}")):
             base.with_overrides([f"{name}={value}"]).validate()
+
+
+@pytest.mark.parametrize(("raw", "expected"), [("abc", 30.0), ("-1", 30.0), ("inf", 30.0),
+                                               ("5", 5.0), (None, 30.0)])  # fmt: skip
+def test_a_bad_progress_interval_is_ignored_with_one_warning(monkeypatch, capsys, raw, expected):
+    from d2bc import progress
+
+    if raw is None:
+        monkeypatch.delenv("TQDM_MININTERVAL", raising=False)
+    else:
+        monkeypatch.setenv("TQDM_MININTERVAL", raw)
+    progress.log_interval.cache_clear()
+    try:
+        assert progress.log_interval() == expected
+        err = capsys.readouterr().err
+        assert ("TQDM_MININTERVAL" in err) == (raw is not None and expected == 30.0)
+    finally:
+        progress.log_interval.cache_clear()

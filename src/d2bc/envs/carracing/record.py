@@ -121,6 +121,9 @@ def collect_expert(
     return store, tried
 
 
+HEADLESS_DRIVERS = ("offscreen", "dummy")  # SDL video drivers that show nothing
+
+
 class Keyboard:
     """Arrow keys -> (steer, gas, brake), from pygame key events; draws the frame it is given."""
 
@@ -128,8 +131,19 @@ class Keyboard:
         import pygame
 
         self.pygame = pygame
-        pygame.init()
-        self.screen = pygame.display.set_mode((96 * scale, 96 * scale))
+        pygame.display.init()  # the window and its key events; no audio
+        try:
+            self.screen = pygame.display.set_mode((96 * scale, 96 * scale))
+        except pygame.error as exc:
+            pygame.quit()
+            raise D2BCError(f"teleop needs a display to show the track (pygame: {exc})") from exc
+        driver = pygame.display.get_driver()
+        if script is None and driver in HEADLESS_DRIVERS:
+            pygame.quit()  # nobody could see the track or press a key: refuse, record nothing
+            raise D2BCError(
+                f"teleop needs a display: SDL chose its {driver!r} video "
+                "driver (no DISPLAY or WAYLAND_DISPLAY); run it in a desktop session"
+            )
         pygame.display.set_caption(
             "d2bc CarRacing teleop: arrows drive, Backspace discards, Esc stops"
         )
@@ -176,8 +190,8 @@ def teleop(
     """Record up to `episodes` human episodes on tracks seed, seed + 1, ...; an episode is
     kept when it ends (and scores above `min_score`, if given)."""
     path = Path(path)
+    keyboard = keyboard or Keyboard()  # a missing display is refused before the store exists
     store = open_store(path, {"expert": "human (keyboard teleop)"})
-    keyboard = keyboard or Keyboard()
     env = make_carracing()
     try:
         for i in range(episodes):
