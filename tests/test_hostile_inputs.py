@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from safetensors.torch import load_file, save_file
 
 from conftest import find_driving_data, make_store, tiny_policy_config
 from d2bc.config import DataConfig, RunConfig, TrainConfig
@@ -54,6 +56,31 @@ def _copy_run(fx: Path, scratch: Path, edit: Callable[[Path], None] | None = Non
     return str(run)
 
 
+def _edit_policy(change: Callable[[dict], None]) -> Callable[[Path], None]:
+    def edit(run: Path) -> None:
+        path = run / "policy" / "config.json"
+        payload = json.loads(path.read_text())
+        change(payload)
+        path.write_text(json.dumps(payload))
+
+    return edit
+
+
+def _edit_weights(change: Callable[[dict], dict]) -> Callable[[Path], None]:
+    def edit(run: Path) -> None:
+        path = run / "policy" / "model.safetensors"
+        save_file(change(load_file(str(path))), str(path))
+
+    return edit
+
+
+def _save_tensors(name: str, payload: dict) -> Callable[[Path], None]:
+    def edit(run: Path) -> None:
+        torch.save(payload, run / name)
+
+    return edit
+
+
 def _edit_config(change: Callable[[dict], None]) -> Callable[[Path], None]:
     def edit(run: Path) -> None:
         payload = json.loads((run / "config.json").read_text())
@@ -83,6 +110,28 @@ def _store_with_bad_chunk(fx: Path, scratch: Path) -> str:
     return str(store)
 
 
+def _store_edited(fx: Path, scratch: Path, edit: Callable[[Path], None]) -> str:
+    store = scratch / "store.zarr"
+    shutil.copytree(fx / "store.zarr", store)
+    edit(store)
+    return str(store)
+
+
+def _action_out_of_bounds(store: Path) -> None:
+    import zarr
+
+    zarr.open_group(str(store), mode="r+")["data/action"][3] = 50.0
+
+
+def _commit_record(value: object) -> Callable[[Path], None]:
+    def edit(store: Path) -> None:
+        payload = json.loads((store / "zarr.json").read_text())
+        payload["attributes"]["committed"] = value
+        (store / "zarr.json").write_text(json.dumps(payload))
+
+    return edit
+
+
 def _truncated_policy(fx: Path, scratch: Path) -> str:
     policy = scratch / "policy"
     shutil.copytree(fx / "run" / "policy", policy)
@@ -102,6 +151,11 @@ def _claw_store_seed0(scratch: Path) -> str:
 
     collect_claw(scratch / "out" / "data" / "train.zarr", 8, seed=0, progress=False)
     return str(scratch / "out")
+
+
+def _train_on(store: str, scratch: Path) -> list[str]:
+    return ["train", store, "--out", f"{scratch}/r", "--preset", "claw/quick", "--set",
+            "policy.obs_shape=[2,16,16]", "--set", "data.frame_stack=2", "--epochs", "1"]  # fmt: skip
 
 
 def _train(fx: Path, *extra: str) -> list[str]:
@@ -183,6 +237,14 @@ CASES = [
          "not a zarr episode store"),
     Case("store-shape", lambda f, s: _train(f, "--out", f"{s}/r"),
          "policy.obs_shape = (3, 32, 32) does not match the store"),
+    Case("train-bad-chunk", lambda f, s: _train_on(_store_with_bad_chunk(f, s), s),
+         "data/action cannot be decoded"),
+    Case("train-action-outside", lambda f, s: _train_on(_store_edited(
+        f, s, _action_out_of_bounds), s), "action 'a0' at step 3 is 50: expected within"),
+    Case("info-check-action-outside", lambda f, s: ["info", "--check", _store_edited(
+        f, s, _action_out_of_bounds)], "action 'a0' at step 3 is 50: expected within"),
+    Case("store-commit-record", lambda f, s: ["info", _store_edited(f, s, _commit_record("x"))],
+         "committed = 'x' is invalid"),
     Case("info-missing-chunk", lambda f, s: ["info", _store_without_chunk(f, s)],
          "data/obs is missing chunk file(s) ['c/0/0/0']"),
     Case("info-check-bad-chunk", lambda f, s: ["info", "--check", _store_with_bad_chunk(f, s)],
@@ -213,6 +275,30 @@ CASES = [
          lambda f, s: ["train", "--resume", "--out",
                        _copy_run(f, s, _edit_config(lambda c: c["run"]["train"].update(lr="1")))],
          "train.lr = '1' (str) is invalid: expected a number"),
+    Case("resumes-text",
+         lambda f, s: ["train", "--resume", "--epochs", "3", "--out",
+                       _copy_run(f, s, _edit_config(lambda c: c.update(resumes="x")))],
+         "resumes = 'x' is invalid: expected a list"),
+    Case("state-garbage",
+         lambda f, s: ["train", "--resume", "--epochs", "3", "--out",
+                       _copy_run(f, s, lambda r: _write(r / "trainer_state.pt", b"garbage"))],
+         "trainer_state.pt: unreadable trainer state"),
+    Case("state-foreign", lambda f, s: ["info", "--check", _copy_run(f, s, _save_tensors(
+        "trainer_state.pt", {"model": {"w": 1}}))],
+         "not a d2bc trainer state (missing ['optimizer', 'scheduler', 'epoch'])"),
+    Case("state-other-model", lambda f, s: ["train", "--resume", "--epochs", "3", "--out",
+                                            _copy_run(f, s, _save_tensors("trainer_state.pt", {
+        "model": {"w": torch.zeros(3)}, "optimizer": {}, "scheduler": None, "epoch": 2}))],
+         "trainer_state.pt: weights do not match the config: missing"),
+    Case("policy-normalizer-empty", lambda f, s: ["info", "--check", _copy_run(
+        f, s, _edit_policy(lambda c: c.update(normalizer={})))],
+         "normalizer = {} is invalid"),
+    Case("weights-nan", lambda f, s: ["info", "--check", _copy_run(f, s, _edit_weights(
+        lambda w: {k: v.fill_(float("nan")) if v.is_floating_point() else v for k, v in w.items()}))],
+         "non-finite weights (NaN or inf)"),
+    Case("weights-int32", lambda f, s: ["info", "--check", _copy_run(f, s, _edit_weights(
+        lambda w: {k: v.to(torch.int32) for k, v in w.items()}))],
+         "file torch.int32 vs model torch.float32"),
     Case("resume-architecture",
          lambda f, s: ["train", "--resume", "--out", _copy_run(f, s), "--set",
                        "policy.embed_dim=64"],

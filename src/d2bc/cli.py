@@ -213,12 +213,9 @@ def _junction_coverage(store) -> dict[str, Any]:
 
 
 def _check_trainer_state(path: Path) -> None:
-    import torch
+    from d2bc.train.trainer import read_trainer_state
 
-    try:
-        torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise D2BCError(f"{path}: unreadable trainer state ({exc})") from exc
+    read_trainer_state(path)
 
 
 def _cmd_info(args: argparse.Namespace) -> int:

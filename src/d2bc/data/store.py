@@ -188,7 +188,17 @@ class EpisodeStore:
         if record is None:
             valid = np.diff(stored, prepend=0) > 0
             return stored[: int(np.argmin(valid)) if not valid.all() else stored.size]
-        episodes, steps = int(record["episodes"]), int(record["steps"])
+        if not (
+            isinstance(record, dict)
+            and all(
+                isinstance(record.get(k), int) and record[k] >= 0 for k in ("episodes", "steps")
+            )
+        ):
+            raise D2BCError(
+                f"{self.path / 'zarr.json'}: committed = {record!r} is invalid: expected "
+                '{"episodes": E, "steps": S}, two whole numbers >= 0 (the commit record)'
+            )
+        episodes, steps = record["episodes"], record["steps"]
         ends = stored[:episodes]
         if ends.size != episodes or (episodes and int(ends[-1]) != steps):
             raise D2BCError(
@@ -262,6 +272,9 @@ class EpisodeStore:
                         f"{self.path}: {name} rows {start}..{start + len(values) - 1} hold "
                         "non-finite values"
                     )
+                outside = self._outside_bounds(values, start) if name == "data/action" else None
+                if outside:
+                    raise D2BCError(f"{self.path}: {outside}: the store is damaged")
             read[name] = math.ceil(steps / rows)
         return read
 
@@ -304,8 +317,25 @@ class EpisodeStore:
         return int(ends[-1]) if ends.size else 0
 
     def read(self, name: str) -> np.ndarray:
-        """All committed steps of `data/<name>` (obs, action or an extra) as one array."""
-        return self._array(f"data/{name}")[: self.num_steps]
+        """All committed steps of `data/<name>` (obs, action or an extra) as one array;
+        actions are checked against the spec (finite, within bounds) as they are read."""
+        try:
+            values = self._array(f"data/{name}")[: self.num_steps]
+        except Exception as exc:  # zarr/blosc: a truncated or overwritten chunk file
+            raise D2BCError(
+                f"{self.path}: data/{name} cannot be decoded ({exc}): the store is damaged "
+                f"(`d2bc info --check {self.path}` names the rows)"
+            ) from exc
+        if name == "action":
+            bad = ~np.isfinite(values)
+            outside = (
+                f"action step {int(np.argwhere(bad)[0][0])} is not finite"
+                if bad.any()
+                else self._outside_bounds(values)
+            )
+            if outside:
+                raise D2BCError(f"{self.path}: {outside}: the store is damaged")
+        return values
 
     def episode(self, index: int) -> dict[str, np.ndarray]:
         ends = self.episode_ends
@@ -413,17 +443,24 @@ class EpisodeStore:
                     f"{self.path}: {name} step {row} is {values[row].tolist()}: expected finite "
                     "values (nothing was written)"
                 )
+        outside = self._outside_bounds(action)
+        if outside:
+            raise D2BCError(f"{self.path}: {outside} (nothing was written)")
+
+    def _outside_bounds(self, action: np.ndarray, first_step: int = 0) -> str | None:
+        """The first action outside the spec's bounds, described; None when all are within."""
         low = np.asarray(self.spec.action_low, np.float32)
         high = np.asarray(self.spec.action_high, np.float32)
         slack = 1e-5 * np.maximum(high - low, 1.0)
         outside = (action < low - slack) | (action > high + slack)
-        if outside.any():
-            row, col = (int(v) for v in np.argwhere(outside)[0])
-            raise D2BCError(
-                f"{self.path}: action {self.spec.action_names[col]!r} at step {row} is "
-                f"{float(action[row, col]):g}: expected within the declared bounds "
-                f"[{low[col]:g}, {high[col]:g}] (nothing was written)"
-            )
+        if not outside.any():
+            return None
+        row, col = (int(v) for v in np.argwhere(outside)[0])
+        return (
+            f"action {self.spec.action_names[col]!r} at step {first_step + row} is "
+            f"{float(action[row, col]):g}: expected within the declared bounds "
+            f"[{low[col]:g}, {high[col]:g}]"
+        )
 
 
 def _append_after(arr: zarr.Array, committed: int, values: np.ndarray) -> None:

@@ -9,6 +9,7 @@ policy_dir/
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -97,7 +98,33 @@ def read_policy_config(path: str | Path) -> dict[str, Any]:
     for key in ("policy", "normalizer"):
         if key not in payload:
             raise D2BCError(f"{config_path}: missing field {key!r}")
+    _check_normalizer(payload["normalizer"], config_path)
     return payload
+
+
+def _check_normalizer(value: Any, source: Path) -> None:
+    """The saved action range: {"low": [...], "high": [...]}, finite, low < high."""
+
+    def numbers(entries: Any) -> bool:
+        return (
+            isinstance(entries, list)
+            and bool(entries)
+            and all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in entries
+            )
+        )
+
+    ok = isinstance(value, dict) and numbers(value.get("low")) and numbers(value.get("high"))
+    if ok:
+        ok = len(value["low"]) == len(value["high"]) and all(
+            lo < hi for lo, hi in zip(value["low"], value["high"], strict=True)
+        )
+    if not ok:
+        raise D2BCError(
+            f'{source}: normalizer = {value!r} is invalid: expected {{"low": [...], "high": '
+            "[...]}, finite numbers of equal length with low < high"
+        )
 
 
 def check_precision_override(value: str | None) -> None:
@@ -146,6 +173,9 @@ def load_state_checked(
 ) -> None:
     """load_state_dict with an error that names the file and the mismatching tensors."""
     own = module.state_dict()
+    foreign = sorted(k for k, v in state.items() if not isinstance(v, torch.Tensor))
+    if foreign:
+        raise D2BCError(f"{source}: weights {foreign[:5]} are not tensors")
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
     shapes = [
@@ -153,6 +183,12 @@ def load_state_checked(
         for k in own.keys() & state.keys()
         if own[k].shape != state[k].shape
     ]
+    dtypes = [
+        f"{k}: file {state[k].dtype} vs model {own[k].dtype}"
+        for k in own.keys() & state.keys()
+        if own[k].dtype != state[k].dtype
+    ]
+    shapes += dtypes
     if missing or unexpected or shapes:
         details = []
         if missing:
@@ -160,8 +196,14 @@ def load_state_checked(
         if unexpected:
             details.append(f"unexpected {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
         if shapes:
-            details.append(f"shape mismatch {shapes[:5]}")
+            details.append(f"shape or dtype mismatch {shapes[:5]}")
         raise D2BCError(f"{source}: weights do not match the config: {'; '.join(details)}")
+    broken = [k for k, v in state.items() if v.is_floating_point() and not v.isfinite().all()]
+    if broken:
+        raise D2BCError(
+            f"{source}: non-finite weights (NaN or inf) in {broken[:5]}"
+            f"{' ...' if len(broken) > 5 else ''}: the file is damaged, or the run diverged"
+        )
     module.load_state_dict(state)
 
 

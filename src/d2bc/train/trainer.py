@@ -39,6 +39,7 @@ from d2bc.files import (
 )
 from d2bc.policies import ActionNormalizer, Policy, build_policy, save_policy
 from d2bc.policies.base import evaluation_mode
+from d2bc.policies.io import load_state_checked
 from d2bc.policies.observation import ObservationSpec
 from d2bc.policies.registry import policy_class
 from d2bc.progress import tqdm
@@ -167,14 +168,16 @@ class Trainer:
         path = self.run.state_file
         if not path.is_file():
             raise D2BCError(f"{path}: nothing to resume from (no trainer state in this run)")
+        state = read_trainer_state(path, self.device)
+        load_state_checked(self.policy, state["model"], path)
         try:
-            state = torch.load(path, map_location=self.device, weights_only=True)
-        except Exception as exc:
-            raise D2BCError(f"{path}: unreadable trainer state ({exc})") from exc
-        self.policy.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        if self.scheduler and state["scheduler"]:
-            self.scheduler.load_state_dict(state["scheduler"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            if self.scheduler and state["scheduler"]:
+                self.scheduler.load_state_dict(state["scheduler"])
+        except (ValueError, KeyError, RuntimeError) as exc:
+            raise D2BCError(
+                f"{path}: the optimiser state does not fit this run ({_first_line(exc)})"
+            ) from exc
         if self.ema is not None:
             if not state.get("ema"):
                 raise D2BCError(f"{path}: train.ema_decay is set but the state holds no EMA")
@@ -226,7 +229,14 @@ class Trainer:
             )
         changes = config_differences(self.run.config(), self.config)
         refused = [k for k in changes if k not in RESUME_SETTABLE]
-        data = read_json(self.run.config_file).get("data")
+        manifest = read_json(self.run.config_file)
+        resumes = manifest.get("resumes", [])
+        if not (isinstance(resumes, list) and all(isinstance(r, dict) for r in resumes)):
+            raise D2BCError(
+                f"{self.run.config_file}: resumes = {resumes!r} is invalid: expected a list "
+                "of {epoch, changes} objects (d2bc writes it)"
+            )
+        data = manifest.get("data")
         saved = data.get("fingerprint") if isinstance(data, dict) else None
         if saved is not None and saved != self.store.fingerprint():  # runs before it: unchecked
             raise D2BCError(
@@ -538,6 +548,36 @@ def _tensorboard_writer(run_dir: Path):
             "train.tensorboard = true needs the tensorboard package: pip install tensorboard"
         ) from exc
     return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+STATE_KEYS = ("model", "optimizer", "scheduler", "epoch")
+
+
+def read_trainer_state(path: Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """A trainer_state.pt, or a one-line error naming the file: unreadable, or not a state
+    this trainer wrote (its keys and epoch checked; the model's tensors by `_load_state`)."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:
+        why = _first_line(exc)
+        if why.startswith("Weights only load failed"):  # torch's advice does not apply here
+            why = "it holds more than tensors and numbers: not a state d2bc wrote"
+        raise D2BCError(f"{path}: unreadable trainer state ({why})") from exc
+    missing = [k for k in STATE_KEYS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise D2BCError(f"{path}: not a d2bc trainer state (missing {missing})")
+    if (
+        not isinstance(state["epoch"], int)
+        or state["epoch"] < 0
+        or not isinstance(state["model"], dict)
+    ):
+        raise D2BCError(f"{path}: not a d2bc trainer state (epoch {state['epoch']!r})")
+    return state
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def train(
