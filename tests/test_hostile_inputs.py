@@ -132,6 +132,14 @@ def _commit_record(value: object) -> Callable[[Path], None]:
     return edit
 
 
+CLAW_HEADER = "method,run,data_fraction,mean_distance,mode_coverage,inside_rate,samples_per_scene"
+
+
+def _results_dir(scratch: Path, name: str, text: str) -> str:
+    _write(scratch / "out" / name, text.encode())
+    return str(scratch / "out")
+
+
 def _truncated_policy(fx: Path, scratch: Path) -> str:
     policy = scratch / "policy"
     shutil.copytree(fx / "run" / "policy", policy)
@@ -245,6 +253,21 @@ CASES = [
         f, s, _action_out_of_bounds)], "action 'a0' at step 3 is 50: expected within"),
     Case("store-commit-record", lambda f, s: ["info", _store_edited(f, s, _commit_record("x"))],
          "committed = 'x' is invalid"),
+    # ------------------------------------------------------------ results files
+    Case("report-claw-header-only", lambda f, s: ["report", "claw", "--out", _results_dir(
+        s, "results.csv", CLAW_HEADER + "\n")], "results.csv: holds no rows (header only)"),
+    Case("report-claw-not-a-number", lambda f, s: ["report", "claw", "--out", _results_dir(
+        s, "results.csv", CLAW_HEADER + "\nMSE-BC,r,1.0,far,0.5,0.1,8\n")],
+         "line 2, mean_distance = 'far': expected a number"),
+    Case("report-claw-short-row", lambda f, s: ["report", "claw", "--out", _results_dir(
+        s, "results.csv", CLAW_HEADER + "\nMSE-BC,r,1.0\n")],
+         "line 2 ends before column 'mean_distance'"),
+    Case("report-claw-foreign-results", lambda f, s: ["report", "claw", "--out", _results_dir(
+        s, "results.csv", "name,value\nx,1\n")],
+         "no column(s) ['method', 'run', 'data_fraction'"),
+    Case("report-carla-rollout-row", lambda f, s: ["report", "carla-free", "--out", _results_dir(
+        s, "rollouts.jsonl", '{"stage": "sweep", "run": "r"}\n')],
+         "rollouts.jsonl: line 1, method = None: expected a string"),
     Case("info-missing-chunk", lambda f, s: ["info", _store_without_chunk(f, s)],
          "data/obs is missing chunk file(s) ['c/0/0/0']"),
     Case("info-check-bad-chunk", lambda f, s: ["info", "--check", _store_with_bad_chunk(f, s)],

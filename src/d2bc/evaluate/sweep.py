@@ -59,6 +59,12 @@ def run_checkpoints(run_dir: Path, method_of: Callable[[RunConfig], str]) -> lis
     return found
 
 
+# What every rollout row holds (d2bc 0.1's rows included): checked when a log is opened, so a
+# damaged or foreign rollouts.jsonl is one error naming the line, not a KeyError in a report.
+ROW_SCHEMA = {"stage": str, "method": str, "run": str, "epoch": int, "town": str,
+              "rollout": int, "distance_m": float, "completion": float, "ending": str}  # fmt: skip
+
+
 class RolloutLog:
     """The append-only record of a sweep, one JSON object per rollout.
 
@@ -73,6 +79,8 @@ class RolloutLog:
         self.out = out
         self.path = out / "rollouts.jsonl"
         rows, torn = read_jsonl(self.path)
+        for line, row in enumerate(rows, 1):
+            self._check_row(row, line)
         groups: dict[tuple, list[dict]] = defaultdict(list)
         for row in rows:
             groups[self.row_key(row)].append(row)
@@ -80,6 +88,21 @@ class RolloutLog:
         self.rows = [r for r in rows if self.row_key(r) in complete]
         if torn or len(self.rows) != len(rows):
             rewrite_jsonl(self.path, self.rows)
+
+    def _check_row(self, row: dict, line: int) -> None:
+        for name, kind in ROW_SCHEMA.items():
+            value = row.get(name)
+            ok = (
+                isinstance(value, int | float) and not isinstance(value, bool)
+                if kind is float
+                else isinstance(value, kind) and not isinstance(value, bool)
+            )
+            if not ok:
+                raise D2BCError(
+                    f"{self.path}: line {line}, {name} = {value!r}: expected "
+                    f"{ {str: 'a string', int: 'a whole number', float: 'a number'}[kind] } "
+                    "(a row d2bc did not write; evaluate into another --out)"
+                )
 
     @staticmethod
     def key(stage: str, run: str, epoch: int, town: str) -> tuple[str, str, int, str]:

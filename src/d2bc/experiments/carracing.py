@@ -217,6 +217,9 @@ def evaluate_stage(
     return rows
 
 
+RESULTS = {"method": str, "run": str, "track_seed": int, "score": float}  # checked on read
+
+
 def method_scores(rows: list[dict]) -> dict[str, np.ndarray]:
     """Every method's episode scores, the expert first, then the registered methods."""
     order = ["expert", *method_order()]
@@ -231,7 +234,7 @@ def report_stage(out: Path) -> Path:
     results = out / "results.csv"
     if not results.is_file():
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate carracing` first")
-    rows = read_csv(results)
+    rows = read_csv(results, RESULTS)
     by_method = method_scores(rows)
     methods = list(by_method)
     table = []
@@ -285,7 +288,7 @@ def headline(out: Path) -> list[Headline]:
     if not results.is_file():
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate carracing` first")
     found = []
-    for method, scores in method_scores(read_csv(results)).items():
+    for method, scores in method_scores(read_csv(results, RESULTS)).items():
         paper = PAPER.get(method)
         found += [
             Headline(method, "reward", float(scores.mean()),

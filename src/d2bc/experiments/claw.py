@@ -180,6 +180,8 @@ def evaluate_stage(
     scenes = load_scenes(scenes_path)
     rows, scene_rows = [], []
     policies = [resolve_policy_dir(run) for run in runs]  # every one checked before any work
+    _merge_rows(out / "results.csv", [], samples, seed, RESULTS)  # rows it would add to
+    _merge_rows(out / "results_per_scene.csv", [], samples, seed, PER_SCENE)
     for _, policy_dir in policies:
         check_policy_fits(policy_dir, (ENV_ID,), "evaluate claw")
     (out / "samples").mkdir(parents=True, exist_ok=True)
@@ -217,20 +219,30 @@ def evaluate_stage(
             }
         )
     # Runs evaluated before (another `evaluate claw` into the same folder) are kept.
-    write_csv(out / "results.csv", _merge_rows(out / "results.csv", rows, samples, seed))
-    write_csv(
-        out / "results_per_scene.csv",
-        _merge_rows(out / "results_per_scene.csv", scene_rows, samples, seed),
+    results = _merge_rows(out / "results.csv", rows, samples, seed, RESULTS)
+    per_scene_rows = _merge_rows(
+        out / "results_per_scene.csv", scene_rows, samples, seed, PER_SCENE
     )
+    write_csv(out / "results.csv", results)
+    write_csv(out / "results_per_scene.csv", per_scene_rows)
     return rows
 
 
-def _merge_rows(path: Path, new: list[dict], samples: int, seed: int) -> list[dict]:
+# What a results file must hold to be read (d2bc 0.1's files included); checked on every read.
+RESULTS = {"method": str, "run": str, "data_fraction": float, "mean_distance": float,
+           "mode_coverage": float, "inside_rate": float, "samples_per_scene": int}  # fmt: skip
+PER_SCENE = {"method": str, "run": str, "scene": int, "mean_distance": float,
+             "mode_coverage": float}  # fmt: skip
+
+
+def _merge_rows(
+    path: Path, new: list[dict], samples: int, seed: int, columns: dict[str, type]
+) -> list[dict]:
     """The rows of `path` whose run is not in `new`, then `new`; refuses rows evaluated with
     another sampling seed or sample count (they could not be compared)."""
     if not path.is_file():
         return new
-    old = read_csv(path)
+    old = read_csv(path, columns)
     for row in old:
         settings = (row.get("eval_seed"), row.get("samples_per_scene"))
         if row.get("eval_seed") and settings != (str(seed), str(samples)):
@@ -247,9 +259,9 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
     results = out / "results.csv"
     if not results.is_file():
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate claw` first")
-    rows = read_csv(results)
+    rows = read_csv(results, RESULTS)
     scenes = load_scenes(scenes_path)
-    per_scene = read_csv(out / "results_per_scene.csv")
+    per_scene = read_csv(out / "results_per_scene.csv", PER_SCENE)
     lines = [
         "# Claw (paper Table 4)",
         "",
@@ -296,7 +308,7 @@ def headline(out: Path) -> list[Headline]:
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate claw` first")
     trained = {p.name for p in (out / "runs").iterdir()} if (out / "runs").is_dir() else set()
     found = []
-    for row in read_csv(results):
+    for row in read_csv(results, RESULTS):
         if row["run"] not in trained:
             continue
         frac = float(row["data_fraction"])

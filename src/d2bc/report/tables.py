@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from d2bc.errors import D2BCError
 from d2bc.files import atomic_write_bytes
 
 
@@ -23,9 +24,39 @@ def write_csv(
     atomic_write_bytes(path, buffer.getvalue().encode())
 
 
-def read_csv(path: Path) -> list[dict[str, str]]:
+def read_csv(path: Path, columns: Mapping[str, type] | None = None) -> list[dict[str, str]]:
+    """The rows of a CSV file d2bc wrote. With `columns` (name -> str, int or float), a file
+    without rows or without one of them, a short row, or a value that is not of its column's
+    type is an error naming the file, the line and the column."""
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        header = reader.fieldnames or []
+    if columns is None:
+        return rows
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise D2BCError(
+            f"{path}: no column(s) {missing} (its header: {header}): not a results file of "
+            "this d2bc command; write to another --out"
+        )
+    if not rows:
+        raise D2BCError(f"{path}: holds no rows (header only); evaluate into it again")
+    for line, row in enumerate(rows, 2):
+        for name, kind in columns.items():
+            value = row.get(name)
+            if value is None:
+                raise D2BCError(f"{path}: line {line} ends before column {name!r}")
+            if kind is str:
+                continue
+            try:
+                kind(value)
+            except ValueError:
+                raise D2BCError(
+                    f"{path}: line {line}, {name} = {value!r}: expected "
+                    f"{'a whole number' if kind is int else 'a number'}"
+                ) from None
+    return rows
 
 
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
