@@ -237,6 +237,12 @@ CASES = [
     Case("probe-samples-zero", lambda f, s: ["probe", "carla-free", str(f / "run"), "--out",
                                              f"{s}/p", "--samples", "0"],
          "argument --samples: 0: expected a whole number >= 1"),
+    Case("set-action-bounds",
+         lambda f, s: _train(f, "--out", f"{s}/r", "--set", "policy.action_low=[-2]"),
+         "--set policy.action_low: the action space comes from the store's spec"),
+    Case("val-fraction-no-training",
+         lambda f, s: [*_train_on(str(f / "store.zarr"), s), "--set", "data.val_fraction=0.9"],
+         "data.val_fraction = 0.9 leaves no training episode"),
     # ------------------------------------------------------------ stores
     Case("store-missing", lambda f, s: ["train", f"{s}/none.zarr", "--out", f"{s}/r"],
          "none.zarr: no episode store here"),

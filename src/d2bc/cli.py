@@ -85,6 +85,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
         value = getattr(args, flag)
         if value is not None:
             overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
+    from_store = [o.partition("=")[0].strip() for o in overrides
+                  if o.partition("=")[0].strip() in FROM_STORE]  # fmt: skip
+    if from_store:
+        raise D2BCError(
+            f"--set {from_store[0]}: the action space comes from the store's spec (its names, "
+            "bounds and size), never from the configuration; to normalise by the range the data "
+            "covers instead of the declared bounds, --set data.normalize=data"
+        )
     config = config.with_overrides(overrides).validate()
     if args.nproc is not None and "WORLD_SIZE" not in os.environ:
         from d2bc.train.distributed import launch
@@ -93,6 +101,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     final = train(config, out, resume=args.resume, progress=not args.no_progress)
     print(f"trained {config.policy.kind} for {config.train.epochs} epochs -> {final}")
     return 0
+
+
+# Filled from the store by the trainer (`resolve_config`): an override would be replaced.
+FROM_STORE = ("policy.action_dim", "policy.action_names", "policy.action_low", "policy.action_high")
 
 
 def _without_nproc(argv: list[str]) -> list[str]:

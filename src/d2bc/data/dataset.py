@@ -38,6 +38,11 @@ def split_episodes(
     n_val = round(val_fraction * len(episodes))
     if val_fraction > 0 and len(episodes) > 1:
         n_val = max(1, n_val)
+    if len(episodes) and n_val >= len(episodes):
+        raise D2BCError(
+            f"data.val_fraction = {val_fraction!r} leaves no training episode of "
+            f"{len(episodes)}: expected a fraction that keeps at least one for training"
+        )
     order = np.random.default_rng(seed + 1).permutation(len(episodes))
     val = np.sort(np.asarray(episodes)[order[:n_val]])
     train = np.sort(np.asarray(episodes)[order[n_val:]])
