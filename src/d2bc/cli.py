@@ -85,8 +85,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         value = getattr(args, flag)
         if value is not None:
             overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
+    from d2bc.train.trainer import STORE_DERIVED  # an override of these would be replaced
+
     from_store = [o.partition("=")[0].strip() for o in overrides
-                  if o.partition("=")[0].strip() in FROM_STORE]  # fmt: skip
+                  if o.partition("=")[0].strip() in STORE_DERIVED]  # fmt: skip
     if from_store:
         raise D2BCError(
             f"--set {from_store[0]}: the action space comes from the store's spec (its names, "
@@ -101,10 +103,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
     final = train(config, out, resume=args.resume, progress=not args.no_progress)
     print(f"trained {config.policy.kind} for {config.train.epochs} epochs -> {final}")
     return 0
-
-
-# Filled from the store by the trainer (`resolve_config`): an override would be replaced.
-FROM_STORE = ("policy.action_dim", "policy.action_names", "policy.action_low", "policy.action_high")
 
 
 def _without_nproc(argv: list[str]) -> list[str]:
