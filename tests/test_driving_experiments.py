@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from collections import Counter
 from pathlib import Path
 
@@ -322,6 +323,14 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     again = read_csv(tmp_path / "p2" / "probe_approaches.csv")
     assert again == read_csv(tmp_path / "p1" / "probe_approaches.csv")  # same seed, same shares
     assert main(["probe", "carla-route", *runs, "--out", str(tmp_path / "p3"), *probe_args]) == 2
+    # A run that has not finished is refused before any rollout, nothing written.
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(runs[0], unfinished)
+    shutil.rmtree(unfinished / "policy")
+    evaluate = ["evaluate", "carla-free", str(unfinished), "--preset", "tiny", "--data-dir", DATA,
+                "--out", str(tmp_path / "e"), "--no-progress"]  # fmt: skip
+    assert main(evaluate) == 2
+    assert not (tmp_path / "e").exists()
 
 
 def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch):

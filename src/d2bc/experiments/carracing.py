@@ -172,6 +172,10 @@ def evaluate_stage(
     # episodes of the earlier variable-batch loop are evaluated again, never mixed in.
     settings = {"tracks": seeds, "max_steps": exp.max_steps, "seed": seed}
     policy_settings = {**settings, "rollouts": "batch-independent"}
+    for run in map(Path, runs):  # every run checked before the expert's episodes
+        if not RunDir(run).finished:
+            raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
+        check_policy_fits(RunDir(run).policy_dir, (ENV_ID,), "evaluate carracing")
     expert_file = out / "episodes" / "expert.npz"
     if not _reusable(expert_file, sha256_json(settings)):
         _save_rewards(
@@ -182,10 +186,7 @@ def evaluate_stage(
         )
     todo = []
     for run in map(Path, runs):
-        if not RunDir(run).finished:
-            raise D2BCError(f"{run}: not a finished training run (no policy/model.safetensors)")
         policy_dir = RunDir(run).policy_dir
-        check_policy_fits(policy_dir, (ENV_ID,), "evaluate carracing")
         identity = results_identity(policy_dir, device, precision)
         fingerprint = sha256_json({**policy_settings, **identity})
         file = out / "episodes" / f"{run.name}.npz"

@@ -304,6 +304,12 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         ids = tuple(env_id(t, self.route_conditioned, exp.bev_palette) for t in TOWNS)
         for ckpt in checkpoints:  # before any rollout: every policy must be one of ours
             check_policy_fits(ckpt.path, ids, f"evaluate {self.name}")
+        unfinished = [str(run) for run in runs if not RunDir(run).finished]
+        if unfinished:  # compute_stage times each run's final policy, after the sweep
+            raise D2BCError(
+                f"{unfinished[0]}: the training has not finished (no policy/ yet); finish it "
+                f"with `d2bc train --resume --out {unfinished[0]}`, then evaluate"
+            )
         log = RolloutLog(out)
         main = exp.terminations[0]
 
