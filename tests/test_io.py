@@ -171,3 +171,20 @@ def test_an_evaluation_can_replace_the_saved_inference_precision(tmp_path):
     assert key("fp32", {"seed": 0, "inference_precision": "bf16"}) == key("bf16", {"seed": 0})
     with pytest.raises(D2BCError, match=r"--inference-precision 'fp16' is invalid.*one of"):
         load_policy(tmp_path / "bf16", "cpu", "fp16")
+
+
+def test_an_evaluation_can_replace_the_saved_sampler(tmp_path):
+    """`load_policy(sampler=...)`: the policy is built with the evaluation's sampler, the saved
+    file unchanged, and a sampler the schedule cannot run is refused by its field."""
+    policy = trained_like("diffusion_bc")
+    save_policy(policy, tmp_path / "p")
+    saved = (tmp_path / "p" / "config.json").read_text()
+    ddim = load_policy(tmp_path / "p", sampler={"sampler": "ddim", "ddim_steps": 5})
+    assert (ddim.config.diffusion.sampler, ddim.config.diffusion.ddim_steps) == ("ddim", 5)
+    obs = torch.randint(0, 255, (1, 2, 16, 16), dtype=torch.uint8)
+    generator = torch.Generator().manual_seed(0)
+    assert torch.isfinite(ddim.act(obs, 4, generator)).all()
+    assert load_policy(tmp_path / "p").config.diffusion == policy.config.diffusion
+    assert (tmp_path / "p" / "config.json").read_text() == saved
+    with pytest.raises(D2BCError, match=r"diffusion\.ddim_steps = 500 is invalid"):
+        load_policy(tmp_path / "p", sampler={"sampler": "ddim", "ddim_steps": 500})

@@ -561,9 +561,7 @@ class _Evaluator:
         return settings
 
     def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]:
-        policy: Policy = load_policy(ckpt.path, self.device, self.precision)
-        if self.sampler is not None:
-            policy.config.diffusion = replace(policy.config.diffusion, **self.sampler)
+        policy: Policy = load_policy(ckpt.path, self.device, self.precision, sampler=self.sampler)
         spec = read_observation_spec(ckpt.path)
         config = DrivingConfig(
             town=town,

@@ -9,7 +9,9 @@ policy_dir/
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -140,10 +142,13 @@ def load_policy(
     device: str | torch.device = "cpu",
     inference_precision: str | None = None,
     weights: str = "ema",
+    sampler: Mapping[str, Any] | None = None,
 ):
     """Load a saved policy, ready for `act`, in eval mode; `inference_precision` replaces the
-    saved one (an evaluation's `--inference-precision`); `weights="raw"` loads the raw weights
-    of a policy that also holds their moving average (which `"ema"` prefers)."""
+    saved one (an evaluation's `--inference-precision`); `sampler` replaces fields of its
+    `policy.diffusion` (an evaluation's sampler, e.g. {"sampler": "ddim", "ddim_steps": 10});
+    `weights="raw"` loads the raw weights of a policy that also holds their moving average
+    (which `"ema"` prefers)."""
     from d2bc.policies import build_policy  # the registry imports this module
 
     check_precision_override(inference_precision)
@@ -153,6 +158,9 @@ def load_policy(
     config = _saved_policy_config(directory, payload)
     if inference_precision is not None:
         config.inference_precision = inference_precision
+    if sampler:
+        config.diffusion = dataclasses.replace(config.diffusion, **sampler)
+        config.validate()
     normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
     policy = build_policy(config, normalizer, for_inference=True)
     weights_path = weights_file(directory, weights)
