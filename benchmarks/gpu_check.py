@@ -163,7 +163,7 @@ def end_to_end(args, device: torch.device, out: Path) -> dict:
                       "policy.diffusion.extra_steps=0"]  # fmt: skip
         horizon, rollouts, steps = 30, 2, 64
     exp = driving.DrivingPreset("carla-route/paper", trainings=1, horizon=horizon,
-                                rollouts=rollouts, episode_steps=steps,
+                                rollouts=rollouts, episode_steps=steps, samplers=False,
                                 overrides=tuple(overrides))  # fmt: skip
     ctx = Context(out, "gpu-check", 0, data_dir, progress=False)
     timings = {}

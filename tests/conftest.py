@@ -15,7 +15,8 @@ from d2bc.envs.driving.assets import ASSETS, resolve_asset
 from d2bc.errors import D2BCError
 from d2bc.policies import DiffusionConfig, PolicyConfig
 
-torch.set_num_threads(2)
+# `make test` runs two pytest workers (pytest-xdist) on the 2 cores: one thread each.
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 
 def tiny_policy_config(kind: str, channels: int = 2, size: int = 16, **diffusion) -> PolicyConfig:

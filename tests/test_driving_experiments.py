@@ -242,7 +242,8 @@ def tiny_args(out: Path, preset: str) -> argparse.Namespace:
 def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     tiny = driving.DrivingPreset(
         "carla-free/quick", trainings=1, horizon=30, rollouts=2, top_k=1, overlay_rollouts=3,
-        demo_routes=2, episode_steps=25, overrides=TINY, multi_start=(2, 1),
+        demo_routes=2, episode_steps=25, multi_start=(2, 1),
+        overrides=(*TINY, "policy.diffusion.num_steps=10"),  # DDIM-10 needs 10 steps
     )  # fmt: skip
     monkeypatch.setitem(FREE.presets, "tiny", tiny)
     out = tmp_path / "free"
@@ -333,6 +334,11 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert not (tmp_path / "e").exists()
 
 
+def test_a_preset_whose_schedule_cannot_run_a_compared_sampler_is_refused():
+    with pytest.raises(D2BCError, match="samplers: ddim-10 cannot run on this preset"):
+        driving.DrivingPreset("carla-free/quick", trainings=1, overrides=TINY)
+
+
 def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch):
     """The ablation's machinery at test size: variants of one method train side by side, keep
     their own names in every table and are probed in the evaluate stage."""
@@ -344,7 +350,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     tiny = driving.DrivingPreset(
         "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=1,
         demo_routes=2, episode_steps=20, overrides=(*TINY, "train.epochs=1"),
-        terminations=("paper",), samplers=False, variants=variants, probe=True,
+        terminations=("paper",), samplers=False, variants=variants, probe=True, probe_samples=2,
     )  # fmt: skip
     monkeypatch.setitem(FREE.presets, "tiny-variants", tiny)
     out = tmp_path / "variants"

@@ -33,7 +33,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 
 import numpy as np
@@ -101,8 +101,9 @@ def record_frames(
     """Drive the expert through every approach of the town, once per exit, and keep the
     decisive frames of the window (see the module docstring)."""
     palette = palette_of(spec.env_id)
+    recording = replace(config, samples=1)  # the frames do not depend on the policy's samples
     return _record(town_name, spec.frame_stack, spec.grayscale, spec.stack_start, spec.size,
-                   palette, config, data_dir)  # fmt: skip
+                   palette, recording, data_dir)  # fmt: skip
 
 
 @cache

@@ -110,6 +110,7 @@ class DrivingPreset:
     # by what it changes (`DrivingExperiment.method_of`). Empty: every registered method.
     variants: tuple[tuple[str, str, tuple[str, ...]], ...] = ()
     probe: bool = False  # the junction probe of every checkpoint (DIR/probe/), in evaluate
+    probe_samples: int = 64  # steering samples per probe frame (the issue suggests up to 256)
     # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
     # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
     collision_at: str = "roadside"
@@ -135,6 +136,13 @@ class DrivingPreset:
             raise D2BCError(f"bev_palette {self.bev_palette!r}: expected one of {sorted(PALETTES)}")
         if self.selection not in SELECTIONS:
             raise D2BCError(f"selection {self.selection!r}: expected one of {SELECTIONS}")
+        if self.samplers:  # each compared sampler must run on the preset's noise schedule
+            own = self.run_config().policy.diffusion
+            for name, fields in SAMPLERS.items():
+                try:
+                    replace(own, **fields).validate()
+                except D2BCError as exc:
+                    raise D2BCError(f"samplers: {name} cannot run on this preset ({exc})") from exc
 
     def run_config(self) -> RunConfig:
         return preset(self.run_preset).with_overrides(list(self.overrides))
@@ -367,7 +375,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         self.compute_stage(out, runs, exp)
         if exp.probe and not self.route_conditioned:
             probe_ctx = replace(ctx, out=out / "probe")
-            self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), ProbeConfig(seed=seed))
+            config = ProbeConfig(samples=exp.probe_samples, seed=seed)
+            self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), config)
         return log
 
     def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
