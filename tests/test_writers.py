@@ -46,7 +46,8 @@ def _hold(folder: Path) -> subprocess.Popen:
 def test_a_second_trainer_on_a_folder_in_use_is_refused_and_names_the_holder(tmp_path):
     make_store(tmp_path / "store.zarr", episode_lengths=(6, 5, 7))
     out = tmp_path / "run"
-    first = subprocess.Popen(_train_argv(tmp_path / "store.zarr", out, seed=1), env=ENV,
+    # 10 epochs: the holder must still be training when the poll below sees its claim.
+    first = subprocess.Popen(_train_argv(tmp_path / "store.zarr", out, seed=1, epochs=10), env=ENV,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         _wait_for(out / WRITER, first)
