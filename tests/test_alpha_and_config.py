@@ -6,8 +6,9 @@ import math
 
 import pytest
 
-from d2bc.config import RunConfig, preset
+from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
+from d2bc.experiments import run_preset as preset
 from d2bc.policies import AlphaSchedule
 
 

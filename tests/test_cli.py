@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import importlib
+import sys
+
 import pytest
 
 from d2bc.cli import main
+from d2bc.experiments import EXPERIMENTS, load_experiment, run_presets
 
 
 @pytest.mark.parametrize(
@@ -44,3 +48,28 @@ def test_info_on_something_else(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("hello")
     assert main(["info", str(tmp_path)]) == 2
     assert "not an episode store, policy or run folder" in capsys.readouterr().err
+
+
+def test_each_experiment_owns_the_run_configurations_its_presets_train():
+    for name, module in EXPERIMENTS.items():
+        runs = importlib.import_module(module).RUNS
+        assert runs and all(key.startswith(f"{name}/") for key in runs)
+        for preset in load_experiment(name).presets.values():
+            assert preset.run_preset in runs  # no preset trains another experiment's runs
+            preset.run_config().validate()
+    assert set(run_presets()) == {k for m in EXPERIMENTS.values()
+                                  for k in importlib.import_module(m).RUNS}  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["reproduce", "train", "probe"])
+def test_help_lists_every_preset(command, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["d2bc", command, "--help"])
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, even inside names
+    if command == "train":
+        wanted = list(run_presets())
+    else:
+        wanted = [f"{name}: {', '.join(load_experiment(name).presets)}" for name in EXPERIMENTS]
+    missing = [w for w in wanted if "".join(w.split()) not in text]
+    assert not missing, f"`d2bc {command} --help` does not list {missing}"

@@ -11,8 +11,7 @@ from pathlib import Path
 import pytest
 
 from d2bc.cli import build_parser
-from d2bc.config import PRESETS
-from d2bc.experiments import EXPERIMENTS, load_experiment
+from d2bc.experiments import EXPERIMENTS, load_experiment, run_presets
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").rglob("*.md"))]
@@ -73,7 +72,7 @@ def test_every_documented_command_parses(where, command, whole, capsys):
             presets = load_experiment(args.experiment).presets
             assert args.preset in presets, f"{where}: unknown preset {args.preset!r}"
     elif args.command == "train" and "--preset" in words:
-        assert args.preset in PRESETS, f"{where}: unknown run preset {args.preset!r}"
+        assert args.preset in run_presets(), f"{where}: unknown run preset {args.preset!r}"
 
 
 def test_a_wrong_preset_or_option_is_caught():

@@ -63,7 +63,7 @@ def test_the_command_line_finds_a_policy_named_in_d2bc_plugins(tmp_path):
            "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}  # fmt: skip
     command = [sys.executable, "-m", "d2bc.cli", "train", str(tmp_path / "s.zarr"), "--out",
                str(tmp_path / "run"), "--preset", "claw/quick", "--policy", "nearest_corner",
-               "--epochs", "1", "--set", "policy.obs_shape=[1,16,16]", "--set",
+               "--epochs", "1", "--set",
                "data.frame_stack=1", "--set", "data.grayscale=true", "--no-progress"]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr

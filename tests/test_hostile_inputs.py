@@ -163,7 +163,7 @@ def _claw_store_seed0(scratch: Path) -> str:
 
 def _train_on(store: str, scratch: Path) -> list[str]:
     return ["train", store, "--out", f"{scratch}/r", "--preset", "claw/quick", "--set",
-            "policy.obs_shape=[2,16,16]", "--set", "data.frame_stack=2", "--epochs", "1"]  # fmt: skip
+            "data.frame_stack=2", "--epochs", "1"]  # fmt: skip
 
 
 def _train(fx: Path, *extra: str) -> list[str]:
@@ -211,6 +211,11 @@ CASES = [
     Case("ddim-steps", lambda f, s: _train(f, "--out", f"{s}/r", "--set",
                                            "policy.diffusion.ddim_steps=500"),
          "diffusion.ddim_steps = 500 is invalid"),
+    Case("train-no-preset", lambda f, s: ["train", str(f / "store.zarr"), "--out", f"{s}/r"],
+         "--preset is required for a new run"),
+    Case("set-obs-shape", lambda f, s: _train(f, "--out", f"{s}/r", "--set",
+                                              "policy.obs_shape=[1,8,8]"),
+         "--set policy.obs_shape: the policy's input comes from the store's frames"),
     Case("preset", lambda f, s: ["train", str(f / "store.zarr"), "--out", f"{s}/r", "--preset", "x"],
          "preset 'x' is unknown"),
     Case("policy-choice", lambda f, s: _train(f, "--out", f"{s}/r", "--policy", "gan"),
@@ -244,13 +249,14 @@ CASES = [
          lambda f, s: [*_train_on(str(f / "store.zarr"), s), "--set", "data.val_fraction=0.9"],
          "data.val_fraction = 0.9 leaves no training episode"),
     # ------------------------------------------------------------ stores
-    Case("store-missing", lambda f, s: ["train", f"{s}/none.zarr", "--out", f"{s}/r"],
+    Case("store-missing", lambda f, s: ["train", f"{s}/none.zarr", "--out", f"{s}/r", "--preset",
+                                        "claw/quick"],
          "none.zarr: no episode store here"),
     Case("store-not-zarr", lambda f, s: ["train", str(_write(s / "x.zarr" / "a", b"").parent),
-                                         "--out", f"{s}/r"],
+                                         "--out", f"{s}/r", "--preset", "claw/quick"],
          "not a zarr episode store"),
-    Case("store-shape", lambda f, s: _train(f, "--out", f"{s}/r"),
-         "policy.obs_shape = (3, 32, 32) does not match the store"),
+    Case("store-shape", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "policy.encoder_pool=8"),
+         "policy.obs_shape = (1, 16, 16) is invalid: expected height and width of at least 32"),
     Case("train-bad-chunk", lambda f, s: _train_on(_store_with_bad_chunk(f, s), s),
          "data/action cannot be decoded"),
     Case("train-action-outside", lambda f, s: _train_on(_store_edited(
@@ -348,7 +354,7 @@ CASES = [
          "nothing to resume from"),
     Case("run-folder-taken", lambda f, s: ["train", str(f / "store.zarr"), "--out", _copy_run(
         f, s, _edit_config(lambda c: c["run"]["train"].update(epochs=9))), "--preset",
-        "claw/quick", "--set", "policy.obs_shape=[2,16,16]", "--set", "data.frame_stack=2",
+        "claw/quick", "--set", "data.frame_stack=2",
         "--set", "data.grayscale=true"],
          "already holds a training run"),
     # ------------------------------------------------------------ evaluation
@@ -393,8 +399,7 @@ CASES = [
                                        "--workers", "0", "--out", f"{s}/e"],
          "argument --workers: 0: expected a whole number >= 1"),
     Case("nproc-zero", lambda f, s: ["train", str(f / "store.zarr"), "--nproc", "0", "--out",
-                                     f"{s}/r", "--preset", "claw/quick", "--set",
-                                     "policy.obs_shape=[2,16,16]", "--set", "data.frame_stack=2",
+                                     f"{s}/r", "--preset", "claw/quick", "--set", "data.frame_stack=2",
                                      "--set", "data.grayscale=true"],
          "argument --nproc: 0: expected a whole number >= 1"),
     # ------------------------------------------------------------ drive

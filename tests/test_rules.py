@@ -14,8 +14,9 @@ import typing
 import pytest
 
 from d2bc.cli import SEED_MAX, build_parser
-from d2bc.config import RunConfig, preset
+from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
+from d2bc.experiments import run_preset as preset
 
 
 def _commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()):

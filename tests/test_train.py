@@ -109,13 +109,14 @@ def test_validation_split_logs_val_loss(tmp_path, store_path):
     assert row["val_loss"] > 0
 
 
-def test_observation_shape_must_match_store(tmp_path, store_path):
+def test_observation_shape_comes_from_the_store_and_the_frame_stack(tmp_path, store_path):
     cfg = tiny_run(store_path)
     cfg.data.frame_stack = 4
-    with pytest.raises(
-        D2BCError, match=r"policy\.obs_shape = \(2, 16, 16\) does not match the store"
-    ):
-        Trainer(cfg, tmp_path / "run")
+    cfg.policy.obs_shape = (7, 99, 99)  # whatever a preset said: the store and data decide
+    assert Trainer(cfg, tmp_path / "run").config.policy.obs_shape == (4, 16, 16)
+    cfg.policy.encoder_pool = 8  # 16 px frames are too small for this encoder
+    with pytest.raises(D2BCError, match=r"policy\.obs_shape = \(4, 16, 16\) is invalid"):
+        Trainer(cfg, tmp_path / "run2")
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_state(tmp_path, store_path):
@@ -146,9 +147,7 @@ def test_cli_train_resume_and_info(tmp_path, store_path, capsys):
         "1",
         "--no-progress",
         "--set",
-        "policy.obs_shape=[2,16,16]",
-        "--set",
-        "data.frame_stack=2",
+        "data.frame_stack=2",  # the policy's input follows: (2, 16, 16) from the 16 px store
         "--set",
         "policy.encoder_channels=[8,16]",
         "--set",
@@ -159,6 +158,11 @@ def test_cli_train_resume_and_info(tmp_path, store_path, capsys):
         "train.device=cpu",
     ]
     assert main(args) == 0
+    assert json.loads((run / "config.json").read_text())["run"]["policy"]["obs_shape"] == [
+        2,
+        16,
+        16,
+    ]
     assert main(["train", "--out", str(run), "--resume", "--epochs", "2", "--no-progress"]) == 0
     capsys.readouterr()
     assert main(["info", str(run), "--json"]) == 0
@@ -172,11 +176,13 @@ def test_cli_train_resume_and_info(tmp_path, store_path, capsys):
 
 
 def test_cli_reports_bad_config_before_work(tmp_path, store_path, capsys):
-    code = main(
-        ["train", str(store_path), "--out", str(tmp_path / "r"), "--set", "train.alpha.name=expo"]
-    )
-    assert code == 2
-    assert "alpha.name = 'expo' is invalid" in capsys.readouterr().err
+    train = ["train", str(store_path), "--out", str(tmp_path / "r")]
+    assert main([*train, "--preset", "claw/quick", "--set", "train.alpha.name=expo"]) == 2
+    assert "train.alpha.name = 'expo' is invalid" in capsys.readouterr().err
+    assert main(train) == 2  # a new run names its run configuration
+    assert "--preset is required for a new run" in capsys.readouterr().err
+    assert main([*train, "--preset", "claw/quick", "--set", "policy.obs_shape=[4,8,8]"]) == 2
+    assert "set those instead" in capsys.readouterr().err  # derived from the store and data.*
     assert not (tmp_path / "r").exists()
 
 

@@ -24,7 +24,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 def _train_argv(store: Path, out: Path, seed: int, epochs: int = 2) -> list[str]:
     return [sys.executable, "-m", "d2bc.cli", "train", str(store), "--out", str(out),
             "--preset", "claw/quick", "--seed", str(seed), "--epochs", str(epochs),
-            "--set", "policy.obs_shape=[2,16,16]", "--set", "data.frame_stack=2",
+            "--set", "data.frame_stack=2",
             "--set", "train.batch_size=4", "--set", "train.device=cpu", "--no-progress"]  # fmt: skip
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from d2bc.errors import D2BCError
+from d2bc.experiments import preset_help
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +22,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="train a policy on an episode store",
         description=(
             "Train MSE-BC, Diffusion-BC or Diffusion-2BC on an episode store. Configuration comes "
-            "from a preset (EXPERIMENT/paper or EXPERIMENT/quick) plus --set overrides; the "
+            "from a run preset of the experiment that collected the store (EXPERIMENT/NAME, e.g. "
+            "claw/quick) plus --set overrides; the "
             "resolved configuration is saved in the run folder. --resume continues a run from "
             "its folder alone."
         ),
@@ -31,7 +33,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--policy", help="policy kind: mse_bc, diffusion_bc, diffusion_2bc or one you registered"
     )
-    p.add_argument("--preset", default="carla-route/paper", help="configuration preset")
+    p.add_argument("--preset", help=preset_help("runs") + " (required unless --resume)")
     p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
     p.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")
     p.add_argument("--device", help="shortcut for --set train.device=DEV (auto, cpu, cuda)")
@@ -55,7 +57,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from d2bc.config import RunConfig, preset
+    from d2bc.config import RunConfig
+    from d2bc.experiments import run_preset
     from d2bc.train import train
 
     out = Path(args.out)
@@ -73,7 +76,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         if not args.store:
             raise D2BCError("train: give the episode store to train on (or --resume)")
-        config = preset(args.preset)
+        if not args.preset:
+            raise D2BCError(
+                "train: --preset is required for a new run: the run configuration of the "
+                "experiment that collected the store, e.g. --preset claw/quick (d2bc train "
+                "--help lists them)"
+            )
+        config = run_preset(args.preset)
         config.data.store = args.store
     overrides = list(args.overrides)
     for flag, key in (
@@ -89,6 +98,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from_store = [o.partition("=")[0].strip() for o in overrides
                   if o.partition("=")[0].strip() in STORE_DERIVED]  # fmt: skip
+    if from_store and from_store[0] == "policy.obs_shape":
+        raise D2BCError(
+            "--set policy.obs_shape: the policy's input comes from the store's frames, stacked "
+            "by data.frame_stack and data.grayscale; set those instead"
+        )
     if from_store:
         raise D2BCError(
             f"--set {from_store[0]}: the action space comes from the store's spec (its names, "

@@ -1,4 +1,7 @@
-"""Run configuration (policy + data + training), validation, command-line overrides and presets.
+"""Run configuration (policy + data + training), validation and command-line overrides.
+
+The named run configurations (`claw/quick`, `carla-free/paper`, ...) belong to the
+experiments that train them: `d2bc.experiments.run_preset`.
 
 A run is fully described by one `RunConfig`; it is saved resolved into the run folder, so a run
 can be inspected, resumed and repeated from that file alone.
@@ -8,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +21,9 @@ from d2bc.errors import D2BCError
 from d2bc.files import read_json
 from d2bc.hardware import PRECISIONS
 from d2bc.policies.alpha import AlphaSchedule
-from d2bc.policies.config import DiffusionConfig, PolicyConfig, from_dict
+from d2bc.policies.config import PolicyConfig
+from d2bc.typed import check as _check
+from d2bc.typed import from_dict
 
 LR_SCHEDULES = ("fixed", "cosine")
 NORMALIZE_MODES = ("bounds", "data")
@@ -37,6 +42,11 @@ class DataConfig:
     fraction: float = 1.0  # seeded subset of episodes (Claw's 90% runs)
     val_fraction: float = 0.0
     normalize: str = "bounds"  # actions to [-1, 1] from the store's bounds, or the data's min/max
+
+    def input_shape(self, height: int, width: int, colours: int = 3) -> tuple[int, int, int]:
+        """The policy's input (channels, H, W) for frames of this size: `frame_stack` frames of
+        1 channel (grayscale) or `colours`; `policy.obs_shape` is always this, never set alone."""
+        return (self.frame_stack * (1 if self.grayscale else colours), height, width)
 
     def validate(self) -> None:
         _check(self.frame_stack >= 1, "data.frame_stack", self.frame_stack, ">= 1")
@@ -168,146 +178,3 @@ def _parse_value(raw: str) -> Any:
         return json.loads(raw)
     except json.JSONDecodeError:
         return raw
-
-
-def _check(ok: bool, name: str, value: object, expected: str) -> None:
-    if not ok:
-        raise D2BCError(f"{name} = {value!r} is invalid: expected {expected}")
-
-
-# --------------------------------------------------------------------------- presets
-def _carla(
-    resolution: int, epochs: int, every: int, alpha: AlphaSchedule, route: bool
-) -> RunConfig:
-    del route  # the route channel lives in the observation images, not the architecture
-    return RunConfig(
-        policy=PolicyConfig(
-            obs_shape=(4, resolution, resolution),
-            # At reduced resolution keep a 6 x 6 feature map (the paper's 192 -> 6).
-            encoder_pool=max(1, resolution // 24),
-            # The authors' CARLA sampler: DDPM plus 16 Diffusion-X steps (SPEC; M = 0 is
-            # `--set policy.diffusion.extra_steps=0`).
-            diffusion=DiffusionConfig(num_steps=20, extra_steps=16),
-        ),
-        data=DataConfig(frame_stack=4, grayscale=True),
-        train=TrainConfig(
-            epochs=epochs,
-            batch_size=32,
-            lr=1e-4,
-            alpha=alpha,
-            checkpoint_every=every,
-            eval_every=every,
-        ),
-    )
-
-
-QUICK_FREE_EPOCHS = 8
-
-
-def _carla_quick(epochs: int, every: int, alpha: AlphaSchedule) -> RunConfig:
-    """CPU-sized driving, documented deviations: 64x64 BEV (same 38.4 m view), half-width
-    encoder and 4 attention heads, lr 3e-4 (fewer epochs), bf16 where the CPU has it.
-    """
-    config = _carla(64, epochs, every, alpha, route=False)
-    config.policy.encoder_channels = (32, 64)
-    config.policy.num_heads = 4
-    config.train.lr = 3e-4
-    config.train.precision = "auto"
-    return config
-
-
-def _claw(epochs: int, precision: str) -> RunConfig:
-    return RunConfig(
-        policy=PolicyConfig(
-            obs_shape=(3, 32, 32),
-            action_low=(0.0, 0.0),
-            action_high=(1.0, 1.0),
-            action_names=("x", "y"),
-            # An 8x8 average pool would erase where the objects are on the 8x8 map; keep 4x4.
-            encoder_pool=2,
-            mse_hidden=(512, 512),
-            aux_hidden=(512, 512),
-            diffusion=DiffusionConfig(num_steps=50),
-        ),
-        data=DataConfig(frame_stack=1, grayscale=False),
-        train=TrainConfig(
-            epochs=epochs,
-            batch_size=32,
-            lr=1e-4,
-            lr_schedule="cosine",
-            alpha=AlphaSchedule("exponential"),
-            checkpoint_every=max(1, epochs // 5),
-            precision=precision,
-        ),
-    )
-
-
-def _claw_quick() -> RunConfig:
-    """CPU-sized Claw (about 17 minutes for all 8 runs on 2 cores), documented deviations:
-    half-width encoder and 4 attention heads (cheaper steps), batch 128 at lr 1e-3 (fewer,
-    larger steps), 4 noise draws per image (ours: more denoiser signal per encoder pass) and
-    16 Diffusion-X steps at sampling (the authors' CARLA sampler).
-    """
-    config = _claw(12, "auto")
-    config.policy.encoder_channels = (32, 64)
-    config.policy.num_heads = 4
-    config.policy.diffusion.noise_draws = 4
-    config.policy.diffusion.extra_steps = 16
-    config.train.batch_size = 128
-    config.train.lr = 1e-3
-    return config
-
-
-def _carracing(epochs: int, precision: str) -> RunConfig:
-    return RunConfig(
-        policy=PolicyConfig(
-            obs_shape=(4, 96, 96),
-            action_dim=3,
-            action_low=(-1.0, 0.0, 0.0),
-            action_high=(1.0, 1.0, 1.0),
-            action_names=("steer", "gas", "brake"),
-            mse_hidden=(512, 512),
-            aux_hidden=(512, 512),
-            diffusion=DiffusionConfig(num_steps=50),
-        ),
-        data=DataConfig(frame_stack=4, grayscale=True, stack_start="first"),
-        train=TrainConfig(
-            epochs=epochs,
-            batch_size=64,
-            lr=1e-4,
-            alpha=AlphaSchedule("exponential"),
-            checkpoint_every=max(1, epochs // 4),
-            precision=precision,
-        ),
-    )
-
-
-def _carracing_quick() -> RunConfig:
-    """CPU-sized CarRacing, documented deviations: 10 epochs, half-width encoder and 4 attention
-    heads, lr 3e-4, bf16 where the CPU has it."""
-    config = _carracing(10, "auto")
-    config.policy.encoder_channels = (32, 64)
-    config.policy.num_heads = 4
-    config.train.lr = 3e-4
-    return config
-
-
-PRESETS: dict[str, Callable[[], RunConfig]] = {
-    "carla-route/paper": lambda: _carla(192, 300, 50, AlphaSchedule("fixed", 0.3), route=True),
-    "carla-route/quick": lambda: _carla_quick(30, 10, AlphaSchedule("fixed", 0.3)),
-    "carla-free/paper": lambda: _carla(192, 700, 10, AlphaSchedule("exponential"), route=False),
-    "carla-free/quick": lambda: _carla_quick(QUICK_FREE_EPOCHS, 2, AlphaSchedule("exponential")),
-    "carla-route/medium": lambda: _carla_quick(80, 20, AlphaSchedule("fixed", 0.3)),
-    "carla-free/medium": lambda: _carla_quick(20, 4, AlphaSchedule("exponential")),
-    "claw/paper": lambda: _claw(150, "fp32"),
-    "claw/quick": _claw_quick,
-    "carracing/paper": lambda: _carracing(80, "fp32"),
-    "carracing/quick": _carracing_quick,
-}
-
-
-def preset(name: str) -> RunConfig:
-    """A fresh copy of a named preset (EXPERIMENT/paper or EXPERIMENT/quick)."""
-    if name not in PRESETS:
-        raise D2BCError(f"preset {name!r} is unknown: expected one of {sorted(PRESETS)}")
-    return PRESETS[name]()

@@ -1,19 +1,27 @@
 """Experiments of the paper: presets plus the wiring of collect -> train -> evaluate -> report.
 
-Each experiment is one module whose `EXPERIMENT` is a `protocol.Experiment` (presets plus the
-collect, train, evaluate and report stages); the command line finds them through
-`EXPERIMENTS`.
+Each experiment is one module that owns all of its presets:
+
+    EXPERIMENT   a `protocol.Experiment`: its experiment presets (`--preset` of `reproduce`,
+                 `collect`, `evaluate`...) and the collect, train, evaluate and report stages
+    RUNS         its run configurations, "EXPERIMENT/NAME" -> a fresh `RunConfig` (what each
+                 experiment preset trains, by name; `d2bc train --preset`)
+
+The command line finds them through `EXPERIMENTS`, importing a module only when it is used.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import sys
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from d2bc.errors import D2BCError
 
 if TYPE_CHECKING:
+    from d2bc.config import RunConfig
     from d2bc.experiments.protocol import Experiment
 
 EXPERIMENTS: dict[str, str] = {
@@ -30,6 +38,38 @@ def load_experiment(name: str) -> Experiment:
             f"experiment {name!r} is unknown: expected one of {sorted(EXPERIMENTS) or '(none yet)'}"
         )
     return importlib.import_module(EXPERIMENTS[name]).EXPERIMENT
+
+
+def run_presets() -> dict[str, Callable[[], RunConfig]]:
+    """Every experiment's run configurations by name ("claw/quick", "carla-free/paper", ...)."""
+    return {name: make for module in EXPERIMENTS.values()
+            for name, make in importlib.import_module(module).RUNS.items()}  # fmt: skip
+
+
+def run_preset(name: str) -> RunConfig:
+    """A fresh copy of the run configuration `name` (EXPERIMENT/NAME), from its experiment."""
+    module = EXPERIMENTS.get(name.partition("/")[0])
+    runs = importlib.import_module(module).RUNS if module else {}
+    if name not in runs:
+        raise D2BCError(f"run preset {name!r} is unknown: expected one of {sorted(run_presets())}")
+    return runs[name]()
+
+
+def _listing(names: list[str]) -> str:
+    return ", ".join(names)
+
+
+def preset_help(what: str) -> str:
+    """The presets, listed when help is asked for (listing them imports every experiment, about
+    2 s: too slow for every command's start)."""
+    if not {"-h", "--help"} & set(sys.argv[1:]):
+        return what
+    if what == "runs":
+        return "run configuration, EXPERIMENT/NAME: one of " + _listing(sorted(run_presets()))
+    each = [
+        f"{name}: {_listing(list(load_experiment(name).presets))}" for name in sorted(EXPERIMENTS)
+    ]
+    return f"{what} ({'; '.join(each)})"
 
 
 def _run(stage: str):
@@ -51,7 +91,8 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         p = sub.add_parser(stage, help=text, description=text)
         p.add_argument("experiment", help=f"one of: {', '.join(names) or '(none yet)'}")
         p.add_argument("--out", required=True, help="output folder")
-        p.add_argument("--preset", default="quick", help="quick (CPU-sized) or paper")
+        p.add_argument("--preset", default="quick",
+                       help=preset_help("the experiment's preset (default: quick)"))  # fmt: skip
         p.add_argument("--seed", type=int, default=0)
         p.add_argument(
             "--data-dir", help="folder with the CARLA maps and routes (default: $D2BC_DATA_DIR)"
@@ -91,8 +132,8 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=64, help="steering samples per frame")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="quick",
-                   help="the preset the runs were trained with: a run that differs from its "
-                   "configuration is named by what it changes (default: quick)")  # fmt: skip
+                   help=preset_help("the preset the runs were trained with: a run that differs "
+                   "from its configuration is named by what it changes (default: quick)"))  # fmt: skip
     p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
     p.add_argument(
         "--inference-precision",

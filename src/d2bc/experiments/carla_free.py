@@ -6,9 +6,16 @@ Beside it, each method's best Town01 checkpoint is driven from 10 seeded starts 
 d2bc reproduce carla-free --preset quick|paper --out DIR
 """
 
-from d2bc.config import QUICK_FREE_EPOCHS
-from d2bc.experiments.driving import DrivingExperiment, DrivingPreset
+from d2bc.experiments.driving import DrivingExperiment, DrivingPreset, carla_quick_run, carla_run
 from d2bc.policies.alpha import AlphaSchedule, matched_epochs
+
+ALPHA = AlphaSchedule("exponential")  # the paper's route-free alpha (Sec. 5.5)
+QUICK_FREE_EPOCHS = 8
+RUNS = {
+    "carla-free/paper": lambda: carla_run(192, 700, 10, ALPHA),
+    "carla-free/medium": lambda: carla_quick_run(20, 4, ALPHA),
+    "carla-free/quick": lambda: carla_quick_run(QUICK_FREE_EPOCHS, 2, ALPHA),
+}
 
 # Beside the paper's fixed start: 10 seeded starts x 3 rollouts for each method's best Town01
 # checkpoint, in both towns (this project's protocol; one vector of 30 vehicles per checkpoint).

@@ -5,7 +5,15 @@ drawn; each model is evaluated on 10 seeded random Town01 routes, ending at an i
 the horizon. d2bc reproduce carla-route --preset quick|paper --out DIR
 """
 
-from d2bc.experiments.driving import DrivingExperiment, DrivingPreset
+from d2bc.experiments.driving import DrivingExperiment, DrivingPreset, carla_quick_run, carla_run
+from d2bc.policies.alpha import AlphaSchedule
+
+ALPHA = AlphaSchedule("fixed", 0.3)  # the paper's route-conditioned alpha (Sec. 5.4)
+RUNS = {
+    "carla-route/paper": lambda: carla_run(192, 300, 50, ALPHA),
+    "carla-route/medium": lambda: carla_quick_run(80, 20, ALPHA),
+    "carla-route/quick": lambda: carla_quick_run(30, 10, ALPHA),
+}
 
 PRESETS = {
     "paper": DrivingPreset("carla-route/paper", trainings=3, horizon=3000, rollouts=10),

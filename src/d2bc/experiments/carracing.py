@@ -17,17 +17,18 @@ from pathlib import Path
 
 import numpy as np
 
-from d2bc.config import RunConfig, preset
+from d2bc.config import DataConfig, RunConfig, TrainConfig
 from d2bc.envs.carracing.env import ENV_ID, MAX_STEPS, SUCCESS_SCORE, make_carracing
 from d2bc.envs.carracing.expert import CarRacingExpert
 from d2bc.envs.carracing.record import collect_expert
 from d2bc.envs.vector import GymVectorEnv
 from d2bc.errors import D2BCError
 from d2bc.evaluate.runner import policy_decider, run_episodes
+from d2bc.experiments import run_preset
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_path, atomic_write_bytes, sha256_json
 from d2bc.hardware import precision_name, resolve_device
-from d2bc.policies import Policy, load_policy
+from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
 from d2bc.policies.io import (
     check_policy_fits,
     read_observation_spec,
@@ -51,6 +52,49 @@ PAPER = {
 EVAL_SEED_BASE = 1_000_000  # evaluation tracks: never among the collection seeds below it
 
 
+def carracing_run(epochs: int, precision: str) -> RunConfig:
+    """The paper's CarRacing run (Note S1): 4 grayscale 96 x 96 frames, the first frame
+    repeated at an episode's start (gymnasium's FrameStackObservation)."""
+    data = DataConfig(frame_stack=4, grayscale=True, stack_start="first")
+    return RunConfig(
+        policy=PolicyConfig(
+            obs_shape=data.input_shape(96, 96),
+            action_dim=3,
+            action_low=(-1.0, 0.0, 0.0),
+            action_high=(1.0, 1.0, 1.0),
+            action_names=("steer", "gas", "brake"),
+            mse_hidden=(512, 512),
+            aux_hidden=(512, 512),
+            diffusion=DiffusionConfig(num_steps=50),
+        ),
+        data=data,
+        train=TrainConfig(
+            epochs=epochs,
+            batch_size=64,
+            lr=1e-4,
+            alpha=AlphaSchedule("exponential"),
+            checkpoint_every=max(1, epochs // 4),
+            precision=precision,
+        ),
+    )
+
+
+def carracing_quick_run() -> RunConfig:
+    """CPU-sized CarRacing, documented deviations: 10 epochs, half-width encoder and 4 attention
+    heads, lr 3e-4, bf16 where the CPU has it."""
+    config = carracing_run(10, "auto")
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.train.lr = 3e-4
+    return config
+
+
+RUNS = {
+    "carracing/paper": lambda: carracing_run(80, "fp32"),
+    "carracing/quick": carracing_quick_run,
+}
+
+
 @dataclass(frozen=True)
 class CarRacingPreset:
     run_preset: str
@@ -61,7 +105,7 @@ class CarRacingPreset:
     overrides: tuple[str, ...] = field(default_factory=tuple)
 
     def run_config(self) -> RunConfig:
-        return preset(self.run_preset).with_overrides(list(self.overrides))
+        return run_preset(self.run_preset).with_overrides(list(self.overrides))
 
 
 PRESETS = {

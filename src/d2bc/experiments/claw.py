@@ -24,15 +24,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from d2bc.config import RunConfig, preset
+from d2bc.config import DataConfig, RunConfig, TrainConfig
 from d2bc.envs.claw import ClawScores
-from d2bc.envs.claw.dataset import ENV_ID, collect_claw, eval_scenes, load_scenes, save_scenes
+from d2bc.envs.claw.dataset import (
+    ENV_ID,
+    collect_claw,
+    eval_scenes,
+    load_scenes,
+    save_scenes,
+)
+from d2bc.envs.claw.generator import OBS_SIZE
 from d2bc.errors import D2BCError
+from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, train_all
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_path, atomic_write_bytes
 from d2bc.hardware import precision_name, resolve_device
-from d2bc.policies import AlphaSchedule, Policy, load_policy
+from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
 from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, inference_precision, read_policy_config
 from d2bc.policies.registry import method_slug, policy_class, policy_kinds
@@ -78,6 +86,53 @@ PAPER = {
 }
 
 
+def claw_run(epochs: int, precision: str) -> RunConfig:
+    """The paper's Claw run (Table S3): one 32 x 32 colour image in."""
+    data = DataConfig(frame_stack=1, grayscale=False)
+    return RunConfig(
+        policy=PolicyConfig(
+            obs_shape=data.input_shape(OBS_SIZE, OBS_SIZE),
+            action_low=(0.0, 0.0),
+            action_high=(1.0, 1.0),
+            action_names=("x", "y"),
+            # An 8x8 average pool would erase where the objects are on the 8x8 map; keep 4x4.
+            encoder_pool=2,
+            mse_hidden=(512, 512),
+            aux_hidden=(512, 512),
+            diffusion=DiffusionConfig(num_steps=50),
+        ),
+        data=data,
+        train=TrainConfig(
+            epochs=epochs,
+            batch_size=32,
+            lr=1e-4,
+            lr_schedule="cosine",
+            alpha=AlphaSchedule("exponential"),
+            checkpoint_every=max(1, epochs // 5),
+            precision=precision,
+        ),
+    )
+
+
+def claw_quick_run() -> RunConfig:
+    """CPU-sized Claw (about 17 minutes for all 8 runs on 2 cores), documented deviations:
+    half-width encoder and 4 attention heads (cheaper steps), batch 128 at lr 1e-3 (fewer,
+    larger steps), 4 noise draws per image (ours: more denoiser signal per encoder pass) and
+    16 Diffusion-X steps at sampling (the authors' CARLA sampler).
+    """
+    config = claw_run(12, "auto")
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.policy.diffusion.noise_draws = 4
+    config.policy.diffusion.extra_steps = 16
+    config.train.batch_size = 128
+    config.train.lr = 1e-3
+    return config
+
+
+RUNS = {"claw/paper": lambda: claw_run(150, "fp32"), "claw/quick": claw_quick_run}
+
+
 @dataclass
 class ClawPreset:
     """Experiment-level settings; model and optimiser settings live in the run preset."""
@@ -88,6 +143,9 @@ class ClawPreset:
     samples_per_scene: int = 300
     objects_per_scene: tuple[int, int] = (1, 3)  # min and max toys in a training scene
     overrides: tuple[str, ...] = field(default_factory=tuple)
+
+    def run_config(self) -> RunConfig:
+        return run_preset(self.run_preset).with_overrides(list(self.overrides))
 
 
 PRESETS = {
@@ -109,7 +167,7 @@ def method_of(config: RunConfig) -> str:
 def run_config(
     exp: ClawPreset, method: Method, fraction: float, store: Path, seed: int
 ) -> RunConfig:
-    config = preset(exp.run_preset).with_overrides(list(exp.overrides))
+    config = exp.run_config()
     config.policy.kind = method.kind
     if method.alpha is not None:
         config.train.alpha = method.alpha

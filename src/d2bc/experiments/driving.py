@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from d2bc.config import RunConfig, preset
+from d2bc.config import DataConfig, RunConfig, TrainConfig
 from d2bc.envs.driving.bev import PALETTES, BEVConfig
 from d2bc.envs.driving.demonstrations import (
     DESIGN,
@@ -64,11 +64,12 @@ from d2bc.evaluate.probe import (
 )
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
+from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, method_trainings, train_all
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_write_bytes, atomic_write_json, one_writer, sha256_json
 from d2bc.hardware import describe, precision_name, resolve_device
-from d2bc.policies import Policy, load_policy
+from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
 from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
 from d2bc.policies.registry import method_name, policy_class
@@ -78,6 +79,44 @@ from d2bc.report import probe as report_probe
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import write_csv
 from d2bc.runs import RunDir
+
+
+# --------------------------------------------------------------------------- run configurations
+def carla_run(resolution: int, epochs: int, every: int, alpha: AlphaSchedule) -> RunConfig:
+    """The paper's CARLA run (Table S3; the route channel lives in the images, not the
+    architecture): 4 grayscale frames of `resolution` pixels."""
+    data = DataConfig(frame_stack=4, grayscale=True)
+    return RunConfig(
+        policy=PolicyConfig(
+            obs_shape=data.input_shape(resolution, resolution),
+            # At reduced resolution keep a 6 x 6 feature map (the paper's 192 -> 6).
+            encoder_pool=max(1, resolution // 24),
+            # The authors' CARLA sampler: DDPM plus 16 Diffusion-X steps (SPEC; M = 0 is
+            # `--set policy.diffusion.extra_steps=0`).
+            diffusion=DiffusionConfig(num_steps=20, extra_steps=16),
+        ),
+        data=data,
+        train=TrainConfig(
+            epochs=epochs,
+            batch_size=32,
+            lr=1e-4,
+            alpha=alpha,
+            checkpoint_every=every,
+            eval_every=every,
+        ),
+    )
+
+
+def carla_quick_run(epochs: int, every: int, alpha: AlphaSchedule) -> RunConfig:
+    """CPU-sized driving, documented deviations: 64x64 BEV (same 38.4 m view), half-width
+    encoder and 4 attention heads, lr 3e-4 (fewer epochs), bf16 where the CPU has it.
+    """
+    config = carla_run(64, epochs, every, alpha)
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.train.lr = 3e-4
+    config.train.precision = "auto"
+    return config
 
 
 @dataclass(frozen=True)
@@ -145,7 +184,7 @@ class DrivingPreset:
                     raise D2BCError(f"samplers: {name} cannot run on this preset ({exc})") from exc
 
     def run_config(self) -> RunConfig:
-        return preset(self.run_preset).with_overrides(list(self.overrides))
+        return run_preset(self.run_preset).with_overrides(list(self.overrides))
 
     def plan(self, store: Path, seed: int) -> list[Training]:
         """The runs `reproduce` trains: every registered method, or the preset's variants."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from d2bc.errors import D2BCError
+from d2bc.typed import check
 
 ALPHA_SCHEDULES = ("fixed", "exponential", "cosine", "linear")
 
@@ -28,20 +28,16 @@ class AlphaSchedule:
     decay_epochs: int | None = field(default=None, metadata={"absent": None})
 
     def validate(self) -> None:
-        if self.name not in ALPHA_SCHEDULES:
-            raise D2BCError(
-                f"alpha.name = {self.name!r} is invalid: expected one of {ALPHA_SCHEDULES}"
-            )
+        check(self.name in ALPHA_SCHEDULES, "train.alpha.name", self.name,
+              f"one of {ALPHA_SCHEDULES}")  # fmt: skip
         for name in ("value", "start", "end"):
             v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise D2BCError(f"alpha.{name} = {v!r} is invalid: expected a weight in [0, 1]")
-        if self.name == "exponential" and not (self.start > 0 and self.end > 0):
-            raise D2BCError("alpha: the exponential schedule needs start > 0 and end > 0")
-        if self.decay_epochs is not None and self.decay_epochs < 1:
-            raise D2BCError(
-                f"alpha.decay_epochs = {self.decay_epochs!r} is invalid: expected >= 1 or null"
-            )
+            check(0.0 <= v <= 1.0, f"train.alpha.{name}", v, "a weight in [0, 1]")
+        check(self.name != "exponential" or (self.start > 0 and self.end > 0),
+              "train.alpha.start/end", (self.start, self.end),
+              "both > 0 for the exponential schedule")  # fmt: skip
+        check(self.decay_epochs is None or self.decay_epochs >= 1, "train.alpha.decay_epochs",
+              self.decay_epochs, ">= 1 or null")  # fmt: skip
 
     def __call__(self, epoch: int, total_epochs: int) -> float:
         if self.name == "fixed":

@@ -57,16 +57,12 @@ RESUME_SETTABLE = (
 
 
 def resolve_config(config: RunConfig, store: EpisodeStore) -> RunConfig:
-    """Fill the action spec from the store and check the observation shape against it."""
+    """Fill what the store decides: the policy's input shape (its frames, stacked as the data
+    section says) and its action space."""
     spec = store.spec
-    channels = 1 if len(spec.obs_shape) == 2 or config.data.grayscale else spec.obs_shape[2]
-    expected = (config.data.frame_stack * channels, spec.obs_shape[0], spec.obs_shape[1])
-    if tuple(config.policy.obs_shape) != expected:
-        raise D2BCError(
-            f"policy.obs_shape = {tuple(config.policy.obs_shape)} does not match the store "
-            f"{store.path}: frames {tuple(spec.obs_shape)} with data.frame_stack="
-            f"{config.data.frame_stack} and data.grayscale={config.data.grayscale} give {expected}"
-        )
+    colours = 1 if len(spec.obs_shape) == 2 else spec.obs_shape[2]
+    expected = config.data.input_shape(spec.obs_shape[0], spec.obs_shape[1], colours)
+    config.policy.obs_shape = expected
     config.policy.action_dim = spec.action_dim
     config.policy.action_names = tuple(spec.action_names)
     config.policy.action_low = tuple(float(v) for v in spec.action_low)
@@ -497,6 +493,7 @@ class Trainer:
 
 # Filled from the store by `resolve_config`, so not part of what a user configured.
 STORE_DERIVED = (
+    "policy.obs_shape",
     "policy.action_dim",
     "policy.action_names",
     "policy.action_low",
