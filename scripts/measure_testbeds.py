@@ -27,7 +27,6 @@ from d2bc.evaluate.sweep import (
     top_checkpoints,
 )
 from d2bc.experiments.carla_free import EXPERIMENT
-from d2bc.experiments.common import method_of
 from d2bc.experiments.driving import SAMPLERS, _Evaluator
 
 
@@ -45,7 +44,7 @@ def main() -> None:
     checkpoints = [
         c
         for run in sorted(args.runs.iterdir())
-        for c in run_checkpoints(run, method_of)
+        for c in run_checkpoints(run)
         if c.epoch in args.epochs
     ]
     log = RolloutLog(args.out)
@@ -91,7 +90,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     groups: dict[tuple, list[dict]] = {}
     for r in log.rows:
-        groups.setdefault((r["stage"], r["town"], r["method"], r["epoch"]), []).append(r)
+        groups.setdefault((r["group"], r["town"], r["method"], r["epoch"]), []).append(r)
     for (stage, _, method, epoch), rows in sorted(groups.items()):
         d = np.array([r["distance_m"] for r in rows])
         endings: dict[str, int] = {}

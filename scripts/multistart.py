@@ -35,8 +35,8 @@ def main() -> None:
     ctx = Context(Path(args.out), args.preset, args.seed, args.data_dir, True,
                   inference_precision=args.inference_precision)  # fmt: skip
     exp = EXPERIMENT.check(ctx)
-    method_of = EXPERIMENT.method_of(exp)
-    chosen = [c for run in args.runs for c in run_checkpoints(Path(run), method_of)
+    table_name = EXPERIMENT.table_names(exp)
+    chosen = [c for run in args.runs for c in run_checkpoints(Path(run), table_name)
               if c.epoch in set(args.epochs)]  # fmt: skip
     evaluator = _Evaluator(EXPERIMENT, exp, ctx.seed, ctx.data_dir, True,
                            precision=ctx.inference_precision, termination=exp.terminations[0],

@@ -16,6 +16,7 @@ from d2bc.envs.claw import ClawGenerator, ClawScene, mode_coverage, nearest_vali
 from d2bc.envs.claw.dataset import collect_claw, eval_scenes
 from d2bc.envs.claw.generator import COLOURS, MASK_SIZE, fixed_background
 from d2bc.hardware import precision_name
+from d2bc.report import paper_values
 
 
 def test_generator_is_deterministic_for_a_seed():
@@ -140,12 +141,11 @@ def run_tiny(out, monkeypatch, seed=0):
 
 
 def test_tiny_end_to_end_run_writes_results(tmp_path, monkeypatch):
-    from d2bc.experiments import claw
 
     rows = run_tiny(tmp_path / "claw", monkeypatch)
     assert len(rows) == 8
     assert {"method", "data_fraction", "mean_distance", "mode_coverage"} <= rows[0].keys()
-    assert {r["method"] for r in rows} == set(claw.PAPER)
+    assert {r["method"] for r in rows} == set(paper_values.CLAW)
     assert {float(r["data_fraction"]) for r in rows} == {1.0, 0.9}
     assert all(float(r["mean_distance"]) >= 0 for r in rows)
     assert (tmp_path / "claw" / "figures" / "samples_mse-bc-100.png").is_file()

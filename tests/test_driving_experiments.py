@@ -251,7 +251,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     store = EpisodeStore.open(out / "data" / "train.zarr")
     assert store.num_episodes == 2 and store.spec.obs_shape == (48, 48, 3)
     rows = read_csv(out / "rollouts.csv")
-    stages = Counter((r["stage"], r["town"]) for r in rows)
+    stages = Counter((r["group"], r["town"]) for r in rows)
     # 3 methods x 2 checkpoints x 2 rollouts in Town01; the top 1 per method in Town02; the
     # overlay rollouts at each method's Town01 peak and Town02 best; each method's best under
     # the authors' termination in both towns; each diffusion method's best with 3 samplers.
@@ -260,22 +260,22 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
                       ("variant-authors", "Town01"): 6, ("variant-authors", "Town02"): 6,
                       ("sampler-ddpm", "Town01"): 4, ("sampler-ddim-10", "Town01"): 4,
                       ("multistart", "Town01"): 6, ("multistart", "Town02"): 6}  # fmt: skip
-    assert {r["route"] for r in rows if r["stage"] == "multistart"} == {"start-0", "start-1"}
-    assert {r["termination"] for r in rows if r["stage"] == "sweep"} == {"paper"}
-    assert {r["termination"] for r in rows if r["stage"] == "variant-authors"} == {"authors"}
-    assert {r["sampler"] for r in rows if r["stage"] == "sampler-ddim-10"} == {"ddim-10"}
-    assert {r["sampler"] for r in rows if r["stage"] == "sweep" and r["method"] != "MSE-BC"} == {
+    assert {r["route"] for r in rows if r["group"] == "multistart"} == {"start-0", "start-1"}
+    assert {r["termination"] for r in rows if r["group"] == "sweep"} == {"paper"}
+    assert {r["termination"] for r in rows if r["group"] == "variant-authors"} == {"authors"}
+    assert {r["sampler"] for r in rows if r["group"] == "sampler-ddim-10"} == {"ddim-10"}
+    assert {r["sampler"] for r in rows if r["group"] == "sweep" and r["method"] != "MSE-BC"} == {
         "ddpm+x16"
     }
     selection = json.loads((out / "selection.json").read_text())
     transferred = {
-        (r["method"], r["run"], int(r["epoch"])) for r in rows if r["stage"] == "transfer"
+        (r["method"], r["run"], int(r["epoch"])) for r in rows if r["group"] == "transfer"
     }
     assert transferred == {(m, run, e) for m, keys in selection.items() for run, e in keys}
     for method, [(_, epoch)] in selection.items():  # the Town01 peak was selected
         means = {}
         for r in rows:
-            if r["stage"] == "sweep" and r["method"] == method:
+            if r["group"] == "sweep" and r["method"] == method:
                 means.setdefault(int(r["epoch"]), []).append(float(r["distance_m"]))
         assert max(means, key=lambda e: (np.mean(means[e]), -e)) == epoch
     for r in rows:
@@ -385,7 +385,7 @@ def test_route_conditioned_end_to_end(tmp_path, monkeypatch):
     assert frames.shape == (40, 48, 48, 3)
     assert np.any(np.all(frames == (255, 255, 0), axis=-1))  # the route is drawn
     rows = read_csv(out / "rollouts.csv")
-    assert len(rows) == 3 * 2 and {r["stage"] for r in rows} == {"sweep"}
+    assert len(rows) == 3 * 2 and {r["group"] for r in rows} == {"sweep"}
     assert {r["route"] for r in rows} == {"eval-0", "eval-1"}
     assert "Table 5" in (out / "report.md").read_text()
     # The same runs at another inference precision: refused in this folder (its results are
@@ -418,7 +418,7 @@ def test_route_conditioned_seeds_give_table_5_per_seed(tmp_path, monkeypatch):
     for method in ("MSE-BC", "Diffusion-BC", "Diffusion-2BC"):
         distances = []
         for folder in folders:
-            sweep = [r for r in read_csv(folder / "rollouts.csv") if r["stage"] == "sweep"]
+            sweep = [r for r in read_csv(folder / "rollouts.csv") if r["group"] == "sweep"]
             best, by_epoch = route_best(sweep)[method]
             distances.append(np.mean([float(r["distance_m"]) for r in by_epoch[best]]))
         row = table_row(page, method, "Table 5 distance (m)")

@@ -1,7 +1,7 @@
 """The package's import structure mirrors the data flow: no module imports a layer above it.
 
-cli -> experiments -> report -> evaluate -> train -> runs, config -> envs -> policies -> data
-                                                 (errors, files, progress, hardware: anywhere)
+cli -> experiments -> report -> evaluate -> train -> compat -> runs, config -> envs -> policies
+-> data              (errors, files, progress, hardware, typed: anywhere)
 """
 
 from __future__ import annotations
@@ -14,11 +14,12 @@ import d2bc
 PACKAGE = Path(d2bc.__file__).parent
 # Each top-level part and the parts it must never import (everything above it in the flow).
 FORBIDDEN = {
-    "data": {"policies", "envs", "config", "runs", "train", "evaluate", "report", "experiments", "cli"},
-    "policies": {"envs", "config", "runs", "train", "evaluate", "report", "experiments", "cli"},
-    "envs": {"policies", "runs", "train", "evaluate", "report", "experiments", "cli"},
-    "config": {"runs", "train", "evaluate", "report", "experiments", "cli"},
-    "runs": {"train", "evaluate", "report", "experiments", "cli"},
+    "data": {"policies", "envs", "config", "runs", "compat", "train", "evaluate", "report", "experiments", "cli"},
+    "policies": {"envs", "config", "runs", "compat", "train", "evaluate", "report", "experiments", "cli"},
+    "envs": {"policies", "runs", "compat", "train", "evaluate", "report", "experiments", "cli"},
+    "config": {"runs", "compat", "train", "evaluate", "report", "experiments", "cli"},
+    "runs": {"compat", "train", "evaluate", "report", "experiments", "cli"},
+    "compat": {"train", "evaluate", "report", "experiments", "cli"},
     "train": {"evaluate", "report", "experiments", "cli"},
     "evaluate": {"train", "report", "experiments", "cli"},
     "report": {"experiments", "cli"},

@@ -94,7 +94,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         value = getattr(args, flag)
         if value is not None:
             overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
-    from d2bc.train.trainer import STORE_DERIVED  # an override of these would be replaced
+    from d2bc.runs import STORE_DERIVED  # an override of these would be replaced
 
     from_store = [o.partition("=")[0].strip() for o in overrides
                   if o.partition("=")[0].strip() in STORE_DERIVED]  # fmt: skip

@@ -1,4 +1,5 @@
-"""A training run's folder: the one place that knows its layout.
+"""A training run's folder: the one place that knows its layout, and what a run may do with
+its folder (start in it, start over in it, resume it with which changes).
 
 RUN/
   config.json            resolved configuration, versions, hardware, data summary, resumes
@@ -15,7 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from d2bc.config import RunConfig
-from d2bc.files import read_jsonl
+from d2bc.data.store import EpisodeStore
+from d2bc.errors import D2BCError
+from d2bc.files import read_json, read_jsonl
+from d2bc.policies.registry import policy_class
 
 WEIGHTS = "model.safetensors"
 
@@ -78,3 +82,115 @@ class RunDir:
     def metrics(self) -> list[dict[str, Any]]:
         """The per-epoch rows (a line torn by a kill left out)."""
         return read_jsonl(self.metrics_file)[0]
+
+
+# What `--resume` may change: how the run is watched and saved, never what it computes.
+RESUME_SETTABLE = (
+    "train.epochs", "train.device", "train.tensorboard", "train.compile",
+    "train.checkpoint_every", "train.state_every", "train.eval_every",
+)  # fmt: skip
+
+
+# Filled from the store by `resolve_config`, so not part of what a user configured.
+STORE_DERIVED = (
+    "policy.obs_shape",
+    "policy.action_dim",
+    "policy.action_names",
+    "policy.action_low",
+    "policy.action_high",
+)
+
+
+# Chosen when a run starts and kept by it: they change no weights, and every checkpoint of a
+# run must be evaluated alike (runs saved before `inference_precision` existed stay fp32).
+RUN_KEPT = ("policy.inference_precision",)
+
+
+def config_differences(saved: RunConfig, wanted: RunConfig) -> dict[str, tuple[Any, Any]]:
+    """field -> (saved, wanted) for every field that differs, store-derived and run-kept
+    fields aside."""
+    a, b = _flatten(saved.to_dict()), _flatten(wanted.to_dict())
+    keys = sorted((a.keys() | b.keys()) - set(STORE_DERIVED) - set(RUN_KEPT))
+    differ = {k: (a.get(k), b.get(k)) for k in keys if a.get(k) != b.get(k)}
+    if (
+        "data.store" in differ
+        and Path(a["data.store"]).resolve() == Path(b["data.store"]).resolve()
+    ):
+        del differ["data.store"]  # the same store, spelled another way
+    return differ
+
+
+def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return flat
+
+
+def resume_changes(run: RunDir, config: RunConfig, store: EpisodeStore) -> dict[str, tuple]:
+    """The fields a resume of `run` with `config` changes against its config.json; refuses any
+    change that the restored state could not honour (another store, a schedule's length)."""
+    if not run.resumable:
+        raise D2BCError(f"{run.state_file}: nothing to resume from (no trainer state in this run)")
+    changes = config_differences(run.config(), config)
+    refused = [k for k in changes if k not in RESUME_SETTABLE]
+    manifest = read_json(run.config_file)
+    resumes = manifest.get("resumes", [])
+    if not (isinstance(resumes, list) and all(isinstance(r, dict) for r in resumes)):
+        raise D2BCError(
+            f"{run.config_file}: resumes = {resumes!r} is invalid: expected a list "
+            "of {epoch, changes} objects (d2bc writes it)"
+        )
+    data = manifest.get("data")
+    saved = data.get("fingerprint") if isinstance(data, dict) else None
+    if saved is not None and saved != store.fingerprint():  # runs before it: unchecked
+        raise D2BCError(
+            f"{run.path}: --resume cannot change the data: {store.path} is not the "
+            "store this run started on (its episodes, spec or collection differ); train a "
+            "new run on it instead"
+        )
+    cfg = config.train
+    if "train.epochs" in changes and (
+        cfg.lr_schedule != "fixed"
+        or (
+            policy_class(config.policy.kind).uses_alpha
+            and cfg.alpha.name != "fixed"
+            and cfg.alpha.decay_epochs is None
+        )
+    ):
+        refused.append("train.epochs (the lr or alpha schedule is planned over the epochs)")
+    if refused:
+        raise D2BCError(
+            f"{run.path}: --resume cannot change {', '.join(refused)}: the restored "
+            "model, optimiser and schedules were built with the saved values; start a new "
+            f"run instead (changeable on resume: {', '.join(RESUME_SETTABLE)})"
+        )
+    return changes
+
+
+def check_new_folder(run: RunDir, config: RunConfig) -> dict:
+    """A new run needs a new folder, except one killed before its first trainer state with
+    exactly this configuration (nothing to resume, nothing to lose: it starts over)."""
+    present = run.present()
+    if present and _restartable(run, config, present):
+        print(f"{run.path}: no epoch was saved; starting the same run over", flush=True)
+    elif present:
+        how = (
+            "resume it (--resume) or choose a new folder"
+            if run.resumable
+            else "it cannot be resumed (no trainer_state.pt): remove it or choose a new folder"
+        )
+        raise D2BCError(f"{run.path}: already holds a training run ({', '.join(present)}); {how}")
+    return {}
+
+
+def _restartable(run: RunDir, config: RunConfig, present: list[str]) -> bool:
+    if run.resumable or "config.json" not in present:
+        return False
+    try:
+        return not config_differences(run.config(), config)
+    except D2BCError:
+        return False

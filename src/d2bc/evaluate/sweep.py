@@ -1,7 +1,7 @@
 """Checkpoint sweeps: every checkpoint of every run, all its rollouts together, resumable.
 
-Each finished (stage, run, epoch, town) appends one JSON line per rollout to `rollouts.jsonl`
-and saves the trajectories to `trajectories/<run>/<stage>-<town>-epoch_NNNN.npz`; a restarted
+Each finished (group, run, epoch, town) appends one JSON line per rollout to `rollouts.jsonl`
+and saves the trajectories to `trajectories/<run>/<group>-<town>-epoch_NNNN.npz`; a restarted
 sweep skips what the log already holds for the same weights and settings (a group cut short by
 a kill is dropped and redone).
 """
@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from d2bc.compat import upgrade_rollout_row
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import Executor, LocalExecutor
@@ -30,6 +31,7 @@ from d2bc.files import (
 )
 from d2bc.hardware import resolve_device
 from d2bc.policies.io import results_identity
+from d2bc.policies.registry import method_name
 from d2bc.progress import tqdm
 from d2bc.runs import RunDir
 
@@ -42,8 +44,11 @@ class Checkpoint:
     path: Path
 
 
-def run_checkpoints(run_dir: Path, method_of: Callable[[RunConfig], str]) -> list[Checkpoint]:
-    """Every saved checkpoint of a training run folder, or an error saying what `run_dir` is."""
+def run_checkpoints(
+    run_dir: Path, table_name: Callable[[RunConfig], str] | None = None
+) -> list[Checkpoint]:
+    """Every saved checkpoint of a training run folder, or an error saying what `run_dir` is;
+    `table_name` names the run's method in tables (default: the registry's method name)."""
     if not run_dir.is_dir():
         raise D2BCError(f"{run_dir}: no such run folder (expected the --out of `d2bc train`)")
     if (run_dir / "model.safetensors").is_file():
@@ -52,7 +57,8 @@ def run_checkpoints(run_dir: Path, method_of: Callable[[RunConfig], str]) -> lis
             "holds config.json and checkpoints/"
         )
     run = RunDir(run_dir)
-    method = method_of(run.config())
+    config = run.config()
+    method = table_name(config) if table_name else method_name(config.policy.kind)
     found = [Checkpoint(method, run.name, e, p) for e, p in run.checkpoints()]
     if not found:
         raise D2BCError(f"{run_dir / 'checkpoints'}: no saved checkpoints in this run yet")
@@ -61,14 +67,14 @@ def run_checkpoints(run_dir: Path, method_of: Callable[[RunConfig], str]) -> lis
 
 # What every rollout row holds (d2bc 0.1's rows included): checked when a log is opened, so a
 # damaged or foreign rollouts.jsonl is one error naming the line, not a KeyError in a report.
-ROW_SCHEMA = {"stage": str, "method": str, "run": str, "epoch": int, "town": str,
+ROW_SCHEMA = {"group": str, "method": str, "run": str, "epoch": int, "town": str,
               "rollout": int, "distance_m": float, "completion": float, "ending": str}  # fmt: skip
 
 
 class RolloutLog:
     """The append-only record of a sweep, one JSON object per rollout.
 
-    The rollouts of one (stage, run, epoch, town) are written together; each row carries the
+    The rollouts of one group (sweep, transfer, multistart...), run, epoch and town are written together; each row carries the
     group's size (`of`) and a `fingerprint` of what produced it: the checkpoint's weights
     (sha256) and the evaluation settings (protocol, termination, sampler, horizon, seed, routes).
     A group cut short by a kill is dropped on open and evaluated again; a result with another
@@ -79,6 +85,7 @@ class RolloutLog:
         self.out = out
         self.path = out / "rollouts.jsonl"
         rows, torn = read_jsonl(self.path)
+        rows = [upgrade_rollout_row(row) for row in rows]
         for line, row in enumerate(rows, 1):
             self._check_row(row, line)
         groups: dict[tuple, list[dict]] = defaultdict(list)
@@ -105,11 +112,11 @@ class RolloutLog:
                 )
 
     @staticmethod
-    def key(stage: str, run: str, epoch: int, town: str) -> tuple[str, str, int, str]:
-        return stage, run, int(epoch), town
+    def key(group: str, run: str, epoch: int, town: str) -> tuple[str, str, int, str]:
+        return group, run, int(epoch), town
 
     def row_key(self, row: dict) -> tuple[str, str, int, str]:
-        return self.key(row["stage"], row["run"], row["epoch"], row["town"])
+        return self.key(row["group"], row["run"], row["epoch"], row["town"])
 
     def done(self) -> dict[tuple[str, str, int, str], str]:
         """key -> the fingerprint of its recorded result ("" for rows of d2bc 0.1)."""
@@ -117,7 +124,7 @@ class RolloutLog:
 
     def add(
         self,
-        stage: str,
+        group: str,
         ckpt: Checkpoint,
         town: str,
         rollouts: list[Rollout],
@@ -126,12 +133,12 @@ class RolloutLog:
     ) -> list[dict]:
         trajectories = self.out / "trajectories" / ckpt.run
         trajectories.mkdir(parents=True, exist_ok=True)
-        name = f"{stage}-{town}-epoch_{ckpt.epoch:04d}.npz"
+        name = f"{group}-{town}-epoch_{ckpt.epoch:04d}.npz"
         with atomic_path(trajectories / name) as tmp, open(tmp, "wb") as f:
             np.savez_compressed(f, *[r.trajectory for r in rollouts])
         rows = [
             {
-                "stage": stage,
+                "group": group,
                 "method": ckpt.method,
                 "run": ckpt.run,
                 "epoch": ckpt.epoch,
@@ -164,8 +171,8 @@ class RolloutLog:
         self.rows += rows
         return rows
 
-    def select(self, stage: str, town: str | None = None) -> list[dict]:
-        return [r for r in self.rows if r["stage"] == stage and town in (None, r["town"])]
+    def select(self, group: str, town: str | None = None) -> list[dict]:
+        return [r for r in self.rows if r["group"] == group and town in (None, r["town"])]
 
 
 def load_trajectory(out: Path, reference: str) -> np.ndarray:
@@ -184,19 +191,20 @@ class Evaluator(Protocol):
     def settings(self, town: str) -> dict[str, Any]: ...
 
 
-def fingerprint(stage: str, ckpt: Checkpoint, town: str, settings: dict[str, Any]) -> str:
-    """What decides a (stage, checkpoint, town) result. An evaluator that replaces the saved
+def fingerprint(group: str, ckpt: Checkpoint, town: str, settings: dict[str, Any]) -> str:
+    """What decides a (group, checkpoint, town) result. An evaluator that replaces the saved
     inference precision says so in `settings["inference_precision"]`; it then stands in the
     policy's identity, as if saved with the policy."""
     settings = dict(settings)
     override = settings.pop("inference_precision", None)
     policy = results_identity(ckpt.path, resolve_device("auto"), override)
-    return sha256_json({"stage": stage, "town": town, **policy, "settings": settings})
+    # The key stays "stage" (the group's name before d2bc 0.2), so earlier results are reused.
+    return sha256_json({"stage": group, "town": town, **policy, "settings": settings})
 
 
 def sweep(
     log: RolloutLog,
-    stage: str,
+    group: str,
     checkpoints: Iterable[Checkpoint],
     towns: Iterable[str],
     evaluate: Evaluator,
@@ -212,23 +220,23 @@ def sweep(
     todo = []
     for ckpt in checkpoints:
         for town in towns:
-            key = log.key(stage, ckpt.run, ckpt.epoch, town)
-            wanted = fingerprint(stage, ckpt, town, evaluate.settings(town))
+            key = log.key(group, ckpt.run, ckpt.epoch, town)
+            wanted = fingerprint(group, ckpt, town, evaluate.settings(town))
             if key not in done:
                 todo.append((ckpt, town, wanted))
             elif done[key] != wanted:
                 raise D2BCError(
-                    f"{log.path}: holds {stage} results for {ckpt.run} epoch {ckpt.epoch} in "
+                    f"{log.path}: holds {group} results for {ckpt.run} epoch {ckpt.epoch} in "
                     f"{town} from other weights or evaluation settings (seed, preset, horizon, "
                     "routes, sampler, inference precision, or an earlier d2bc's noise stream); "
                     "evaluate into a new --out, or "
                     "delete that folder to redo it"
                 )
     wanted_of = {(ckpt, town): wanted for ckpt, town, wanted in todo}
-    bar = tqdm(total=len(todo), desc=f"{stage} sweep", disable=not progress, unit="ckpt")
+    bar = tqdm(total=len(todo), desc=f"{group} sweep", disable=not progress, unit="ckpt")
     items = [(ckpt, town) for ckpt, town, _ in todo]
     for (ckpt, town), (rollouts, extra) in (executor or LocalExecutor()).run(evaluate, items):
-        log.add(stage, ckpt, town, rollouts, extra, wanted_of[(ckpt, town)])
+        log.add(group, ckpt, town, rollouts, extra, wanted_of[(ckpt, town)])
         bar.set_postfix_str(f"{ckpt.run} epoch {ckpt.epoch} {town}", refresh=False)
         bar.update(1)
     bar.close()

@@ -26,7 +26,7 @@ from d2bc.errors import D2BCError
 from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.experiments import run_preset
 from d2bc.experiments.protocol import Context, Experiment
-from d2bc.files import atomic_path, atomic_write_bytes, sha256_json
+from d2bc.files import atomic_path, sha256_json
 from d2bc.hardware import precision_name, resolve_device
 from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
 from d2bc.policies.io import (
@@ -36,19 +36,14 @@ from d2bc.policies.io import (
     results_identity,
 )
 from d2bc.policies.observation import ObservationSpec
-from d2bc.policies.registry import method_name, method_order
+from d2bc.policies.registry import method_name
 from d2bc.progress import tqdm
-from d2bc.report import carracing as figures
+from d2bc.report import paper_values
+from d2bc.report.carracing import method_scores, write_report
 from d2bc.report.seeds import Headline
-from d2bc.report.tables import markdown_table, read_csv, write_csv
+from d2bc.report.tables import read_csv, write_csv
 from d2bc.runs import RunDir
 
-# Paper Table S1 (and the expert's demonstrations): mean, std, % above 900.
-PAPER = {
-    "expert": (930.34, 7.46, None),
-    "MSE-BC": (638.79, 105.20, 0.0),
-    "Diffusion-BC": (861.35, 48.07, 41.0),
-}
 EVAL_SEED_BASE = 1_000_000  # evaluation tracks: never among the collection seeds below it
 
 
@@ -265,65 +260,11 @@ def evaluate_stage(
 RESULTS = {"method": str, "run": str, "track_seed": int, "score": float}  # checked on read
 
 
-def method_scores(rows: list[dict]) -> dict[str, np.ndarray]:
-    """Every method's episode scores, the expert first, then the registered methods."""
-    order = ["expert", *method_order()]
-    return {
-        m: np.array([float(r["score"]) for r in rows if r["method"] == m])
-        for m in order
-        if any(r["method"] == m for r in rows)
-    }
-
-
 def report_stage(out: Path) -> Path:
     results = out / "results.csv"
     if not results.is_file():
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate carracing` first")
-    rows = read_csv(results, RESULTS)
-    by_method = method_scores(rows)
-    methods = list(by_method)
-    table = []
-    for method, scores in by_method.items():
-        models = len({r["run"] for r in rows if r["method"] == method})
-        paper = PAPER.get(method)
-        table.append([
-            method, models, len(scores), f"{scores.mean():.2f} ± {scores.std():.2f}",
-            f"{100 * np.mean(scores > SUCCESS_SCORE):.0f}%",
-            "" if paper is None else f"{paper[0]:.2f} ± {paper[1]:.2f}",
-            "" if paper is None or paper[2] is None else f"{paper[2]:.0f}%",
-        ])  # fmt: skip
-    header = [
-        "method",
-        "models",
-        "episodes",
-        "reward",
-        "above 900",
-        "paper reward",
-        "paper above 900",
-    ]
-    tracks = len({r["track_seed"] for r in rows})
-    figures.plot_histograms(out / "figures" / "reward_histograms.png", rows, methods, SUCCESS_SCORE)
-    figures.plot_cumulative(
-        out / "figures" / "cumulative_reward.png", out / "episodes", methods, 20
-    )
-    lines = [
-        "# CarRacing (paper Table S1)",
-        "",
-        f"Reward on {tracks} seeded random tracks not used for collection (gymnasium "
-        "CarRacing-v3, 1,000-step limit); mean ± std over all episodes of all models of a "
-        "method. The expert row is our scripted driver on the same tracks; the paper's expert "
-        "value is that of its demonstrations.",
-        "",
-        markdown_table(header, table),
-        "",
-        "![histograms](figures/reward_histograms.png)",
-        "",
-        "![cumulative](figures/cumulative_reward.png)",
-        "",
-    ]
-    page = out / "report.md"
-    atomic_write_bytes(page, "\n".join(lines).encode())
-    return page
+    return write_report(out, read_csv(results, RESULTS), SUCCESS_SCORE)
 
 
 # ---------------------------------------------------------------------- the protocol
@@ -334,7 +275,7 @@ def headline(out: Path) -> list[Headline]:
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate carracing` first")
     found = []
     for method, scores in method_scores(read_csv(results, RESULTS)).items():
-        paper = PAPER.get(method)
+        paper = paper_values.CARRACING.get(method)
         found += [
             Headline(method, "reward", float(scores.mean()),
                      "" if paper is None else f"{paper[0]:.2f} ± {paper[1]:.2f}"),

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from d2bc.config import DataConfig, RunConfig, TrainConfig
+from d2bc.compat import precision_ran_at
+from d2bc.config import RunConfig
 from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import (
     ENV_ID,
@@ -33,20 +34,20 @@ from d2bc.envs.claw.dataset import (
     load_scenes,
     save_scenes,
 )
-from d2bc.envs.claw.generator import OBS_SIZE
 from d2bc.errors import D2BCError
 from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, train_all
 from d2bc.experiments.protocol import Context, Experiment
-from d2bc.files import atomic_path, atomic_write_bytes
+from d2bc.files import atomic_path
 from d2bc.hardware import precision_name, resolve_device
-from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
+from d2bc.policies import AlphaSchedule, Policy, load_policy
 from d2bc.policies.alpha import alpha_label
-from d2bc.policies.io import check_policy_fits, inference_precision, read_policy_config
+from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.policies.registry import method_slug, policy_class, policy_kinds
-from d2bc.report.claw import plot_samples
+from d2bc.report import paper_values
+from d2bc.report.claw import write_report
 from d2bc.report.seeds import Headline
-from d2bc.report.tables import markdown_table, read_csv, write_csv
+from d2bc.report.tables import read_csv, write_csv
 from d2bc.runs import RunDir
 
 
@@ -77,62 +78,6 @@ def methods() -> tuple[Method, ...]:
     return tuple(rows)
 
 
-# Paper Table 4: mean distance, full data / 90% data.
-PAPER = {
-    "MSE-BC": (4.02, 4.25),
-    "Diffusion-BC": (0.68, 0.70),
-    "Diffusion-2BC (exponential)": (0.63, 0.69),
-    "Diffusion-2BC (fixed 0.3)": (0.61, 0.63),
-}
-
-
-def claw_run(epochs: int, precision: str) -> RunConfig:
-    """The paper's Claw run (Table S3): one 32 x 32 colour image in."""
-    data = DataConfig(frame_stack=1, grayscale=False)
-    return RunConfig(
-        policy=PolicyConfig(
-            obs_shape=data.input_shape(OBS_SIZE, OBS_SIZE),
-            action_low=(0.0, 0.0),
-            action_high=(1.0, 1.0),
-            action_names=("x", "y"),
-            # An 8x8 average pool would erase where the objects are on the 8x8 map; keep 4x4.
-            encoder_pool=2,
-            mse_hidden=(512, 512),
-            aux_hidden=(512, 512),
-            diffusion=DiffusionConfig(num_steps=50),
-        ),
-        data=data,
-        train=TrainConfig(
-            epochs=epochs,
-            batch_size=32,
-            lr=1e-4,
-            lr_schedule="cosine",
-            alpha=AlphaSchedule("exponential"),
-            checkpoint_every=max(1, epochs // 5),
-            precision=precision,
-        ),
-    )
-
-
-def claw_quick_run() -> RunConfig:
-    """CPU-sized Claw (about 17 minutes for all 8 runs on 2 cores), documented deviations:
-    half-width encoder and 4 attention heads (cheaper steps), batch 128 at lr 1e-3 (fewer,
-    larger steps), 4 noise draws per image (ours: more denoiser signal per encoder pass) and
-    16 Diffusion-X steps at sampling (the authors' CARLA sampler).
-    """
-    config = claw_run(12, "auto")
-    config.policy.encoder_channels = (32, 64)
-    config.policy.num_heads = 4
-    config.policy.diffusion.noise_draws = 4
-    config.policy.diffusion.extra_steps = 16
-    config.train.batch_size = 128
-    config.train.lr = 1e-3
-    return config
-
-
-RUNS = {"claw/paper": lambda: claw_run(150, "fp32"), "claw/quick": claw_quick_run}
-
-
 @dataclass
 class ClawPreset:
     """Experiment-level settings; model and optimiser settings live in the run preset."""
@@ -158,7 +103,7 @@ PRESETS = {
 SCENES = "data/eval_scenes.npz"  # the held-out scenes, under the experiment folder
 
 
-def method_of(config: RunConfig) -> str:
+def table_name(config: RunConfig) -> str:
     """The table name of the method a run configuration trains."""
     cls = policy_class(config.policy.kind)
     return f"{cls.name} ({alpha_label(config.train.alpha)})" if cls.uses_alpha else cls.name
@@ -253,7 +198,7 @@ def evaluate_stage(
         np.savez_compressed(out / "samples" / f"{label}.npz", actions=actions)
         per_scene = [ClawScores.of(a, s) for a, s in zip(actions, scenes, strict=True)]
         base = {
-            "method": method_of(config),
+            "method": table_name(config),
             "data_fraction": config.data.fraction,
             "run": label,
             "epoch": read_policy_config(policy_dir)["metadata"].get("epoch"),
@@ -318,43 +263,8 @@ def report_stage(out: Path, scenes_path: Path) -> Path:
     if not results.is_file():
         raise D2BCError(f"{results}: no results yet; run `d2bc evaluate claw` first")
     rows = read_csv(results, RESULTS)
-    scenes = load_scenes(scenes_path)
     per_scene = read_csv(out / "results_per_scene.csv", PER_SCENE)
-    lines = [
-        "# Claw (paper Table 4)",
-        "",
-        "Mean Euclidean distance from each sampled action to the nearest valid point, in mask "
-        "pixels (1/64 of the image width; 0 inside an object), in both readings of the paper: "
-        "to the nearest valid pixel centre and to the valid region itself, over 7 held-out scenes x "
-        f"{rows[0]['samples_per_scene']} samples. Mode coverage (ours): fraction of a scene's "
-        "objects that receive at least 5% of the samples. Paper values for reference; their "
-        "scenes, unit conversion and data differ from ours.",
-        "",
-    ]
-    table = []
-    for row in rows:
-        paper = PAPER.get(row["method"])
-        frac = float(row["data_fraction"])
-        paper_value = None if paper is None else paper[0 if frac == 1.0 else 1]
-        table.append(
-            [row["method"], f"{frac:.0%}", float(row["mean_distance"]),
-             float(row.get("exact_distance", "nan")), paper_value,
-             float(row["mode_coverage"]), float(row["inside_rate"])]
-        )  # fmt: skip
-    header = ["method", "data", "to pixel centres (px)", "to the region (px)", "paper",
-              "mode coverage", "inside rate"]  # fmt: skip
-    lines += [markdown_table(header, table), "", "## Samples", ""]
-    for row in rows:
-        actions = np.load(out / "samples" / f"{row['run']}.npz")["actions"]
-        scores = [r for r in per_scene if r["run"] == row["run"]]
-        scores = [{k: float(r[k]) for k in ("mean_distance", "mode_coverage")} for r in scores]
-        figure = out / "figures" / f"samples_{row['run']}.png"
-        title = f"{row['method']}, {float(row['data_fraction']):.0%} data"
-        plot_samples(figure, title, scenes, actions, scores)
-        lines += [f"![{title}](figures/{figure.name})", ""]
-    page = out / "results.md"
-    atomic_write_bytes(page, "\n".join(lines).encode())
-    return page
+    return write_report(out, rows, per_scene, load_scenes(scenes_path))
 
 
 # ---------------------------------------------------------------------- the protocol
@@ -371,11 +281,8 @@ def headline(out: Path) -> list[Headline]:
             continue
         frac = float(row["data_fraction"])
         label = f"{row['method']}, {frac:.0%} data"
-        paper = PAPER.get(row["method"])
-        # Rows evaluated before the column existed ran at the saved policy's precision.
-        ran_at = row.get("inference_precision") or inference_precision(
-            RunDir(out / "runs" / row["run"]).policy_dir, resolve_device("auto")
-        )
+        paper = paper_values.CLAW.get(row["method"])
+        ran_at = precision_ran_at(row, RunDir(out / "runs" / row["run"]).policy_dir)
         found += [
             Headline(label, "distance to pixel centres (px)", float(row["mean_distance"]),
                      "" if paper is None else format(paper[0 if frac == 1.0 else 1], "g"),

@@ -11,9 +11,8 @@ from typing import TypeVar
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
 from d2bc.policies.registry import method_name, method_slug, policy_kinds
-from d2bc.runs import RunDir
+from d2bc.runs import RunDir, config_differences
 from d2bc.train import train
-from d2bc.train.trainer import config_differences
 
 P = TypeVar("P")
 
@@ -24,10 +23,6 @@ def choose_preset(experiment: str, presets: Mapping[str, P], name: str) -> P:
             f"{experiment} preset {name!r} is unknown: expected one of {sorted(presets)}"
         )
     return presets[name]
-
-
-def method_of(config: RunConfig) -> str:
-    return method_name(config.policy.kind)
 
 
 @dataclass(frozen=True)

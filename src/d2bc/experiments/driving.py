@@ -4,11 +4,11 @@ report, shared by the route-conditioned (`carla_route`) and route-free (`carla_f
 DIR/data/train.zarr                  expert demonstrations (RGB BEV frames, actions, pose, speed)
 DIR/data/coverage.csv                per junction approach, how many demonstrations took each exit
 DIR/runs/<method>-<k>/               training run k of each method (all checkpoints kept)
-DIR/rollouts.jsonl, rollouts.csv     one row per rollout: stage, method, run, epoch, town, ...
+DIR/rollouts.jsonl, rollouts.csv     one row per rollout: group, method, run, epoch, town, ...
 DIR/trajectories/<run>/*.npz         the trajectory of every rollout
 DIR/checkpoints.csv                  per checkpoint and town: distance/completion stats, diversity
 DIR/selection.json                   route-free: the top-k Town01 checkpoints sent to Town02
-DIR/rollouts.jsonl stages            sweep (every checkpoint, Town01), transfer (Town02), overlay
+DIR/rollouts.jsonl groups            sweep (every checkpoint, Town01), transfer (Town02), overlay
                                      (Fig. 6), variant-<termination> (the selected checkpoints
                                      under the other termination variant), sampler-<name> (each
                                      method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10)
@@ -130,7 +130,7 @@ class DrivingPreset:
     top_k: int = 5  # route-free: Town01 checkpoints transferred to Town02, per method
     overlay_rollouts: int = 10  # route-free: rollouts drawn from one start (Fig. 6)
     # Route-free, beside the paper's one fixed start: (starts, rollouts per start) seeded over
-    # each town (`multi_starts`) for each method's best Town01 checkpoint (stage multistart);
+    # each town (`multi_starts`) for each method's best Town01 checkpoint (rollout group multistart);
     # None: off.
     multi_start: tuple[int, int] | None = None
     demo_routes: int = ROUTE_FREE_COUNT  # route-free: expert routes recorded
@@ -138,7 +138,7 @@ class DrivingPreset:
     overrides: tuple[str, ...] = field(default_factory=tuple)  # "section.field=value"
     testbed: str = "carla"  # carla (Roach's criteria, CARLA's steering) | legacy (d2bc 0.1)
     # Termination variants: the first selects checkpoints and fills the tables; each other one
-    # re-drives the selected checkpoints (stage variant-<name>).
+    # re-drives the selected checkpoints (rollout group variant-<name>).
     terminations: tuple[str, ...] = ("paper", "authors")
     selection: str = "per_model"  # route-free top-k: per trained model (the paper) | pooled
     samplers: bool = True  # each method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10
@@ -146,7 +146,7 @@ class DrivingPreset:
     bev_palette: str = "paper"
     # Trained instead of the registered methods, each `trainings` times: (run-folder slug,
     # policy kind, "section.field=value" overrides of the run preset). Tables name a variant
-    # by what it changes (`DrivingExperiment.method_of`). Empty: every registered method.
+    # by what it changes (`DrivingExperiment.table_names`). Empty: every registered method.
     variants: tuple[tuple[str, str, tuple[str, ...]], ...] = ()
     probe: bool = False  # the junction probe of every checkpoint (DIR/probe/), in evaluate
     probe_samples: int = 64  # steering samples per probe frame (the issue suggests up to 256)
@@ -283,7 +283,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         super().__init__(name, presets)
         self.route_conditioned = route_conditioned
 
-    def method_of(self, exp: DrivingPreset):
+    def table_names(self, exp: DrivingPreset):
         """The table name of a run: its method, plus what it changes against the preset
         (alpha schedule, weight averaging), so that a preset's variants stay apart."""
         base = exp.run_config().train
@@ -341,11 +341,12 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         return f"{len(log.rows)} rollouts in {ctx.out / 'rollouts.csv'}"
 
     def sweep_stage(self, ctx: Context, exp: DrivingPreset, runs: list[Path]) -> RolloutLog:
-        """Every stage of the sweep (see the module docstring), resumable, into rollouts.jsonl."""
+        """Every rollout group of the sweep (see the module docstring), resumable, into
+        rollouts.jsonl."""
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         executor = make_executor(ctx.executor, ctx.address, ctx.workers)
-        method_of = self.method_of(exp)
-        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
+        table_name = self.table_names(exp)
+        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
         if not checkpoints:
             raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
         ids = tuple(env_id(t, self.route_conditioned, exp.bev_palette) for t in TOWNS)
@@ -426,7 +427,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         for run in map(Path, runs):
             seconds = [row["epoch_seconds"] for row in RunDir(run).metrics()]
             policy_dir = RunDir(run).policy_dir
-            method = self.method_of(exp)(RunDir(run).config())
+            method = self.table_names(exp)(RunDir(run).config())
             entry = table.setdefault(method, {"epoch_seconds": [], "policy": str(policy_dir)})
             entry["epoch_seconds"] += seconds
         for entry in table.values():
@@ -471,8 +472,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 f"probe {self.name}: the probe shows no route, so it measures route-free "
                 "policies (carla-free); a route-conditioned policy sees its exit in the route"
             )
-        method_of = self.method_of(exp)
-        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), method_of)]
+        table_name = self.table_names(exp)
+        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
         if epochs is not None:
             checkpoints = [c for c in checkpoints if c.epoch in epochs]
         if not checkpoints:
@@ -633,9 +634,7 @@ class _Evaluator:
         extra = {
             "testbed": testbed_label(self.exp.testbed),
             "termination": self.termination,
-            "sampler": ""
-            if policy.deterministic
-            else (f"ddim-{d.ddim_steps}" if d.sampler == "ddim" else f"ddpm+x{d.extra_steps}"),
+            "sampler": "" if policy.deterministic else d.sampler_name,
             "horizon": self.exp.horizon,
             "inference_precision": precision_name(policy.config.inference_precision, self.device),
             "wall_s": round(time.perf_counter() - start, 2),

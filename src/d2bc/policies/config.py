@@ -36,6 +36,15 @@ class DiffusionConfig:
     double_count_beta1: bool = False
     negate_context: bool = False
 
+    @property
+    def sampler_name(self) -> str:
+        """The sampler's one spelling in tables, rollout rows and presets: ddpm, diffusion-x16
+        (DDPM then 16 Diffusion-X steps), ddim-10 (ddim-10-x16 with Diffusion-X steps)."""
+        if self.sampler == "ddim":
+            steps = f"ddim-{self.ddim_steps or self.num_steps}"
+            return f"{steps}-x{self.extra_steps}" if self.extra_steps else steps
+        return f"diffusion-x{self.extra_steps}" if self.extra_steps else "ddpm"
+
     def validate(self) -> None:
         _check(self.num_steps >= 1, "diffusion.num_steps", self.num_steps, "an integer >= 1")
         _check(

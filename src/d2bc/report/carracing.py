@@ -1,4 +1,5 @@
-"""CarRacing figures: reward histograms (paper Fig. S1) and cumulative reward (Fig. S2)."""
+"""The CarRacing page: Table S1 beside the paper, reward histograms (Fig. S1) and cumulative
+reward (Fig. S2)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,10 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from d2bc.policies.registry import method_order
+from d2bc.report import paper_values
 from d2bc.report.figures import save_figure
+from d2bc.report.tables import markdown_table, write_page
 
 
 def plot_histograms(path: Path, rows: Sequence[dict], methods: Sequence[str], line: float) -> None:
@@ -44,3 +48,58 @@ def plot_cumulative(path: Path, episodes: Path, methods: Sequence[str], count: i
         ax.set_xlabel("step")
     axes[0][0].set_ylabel("cumulative reward")
     save_figure(fig, path)
+
+
+def method_scores(rows: list[dict]) -> dict[str, np.ndarray]:
+    """Every method's episode scores, the expert first, then the registered methods."""
+    order = ["expert", *method_order()]
+    return {
+        m: np.array([float(r["score"]) for r in rows if r["method"] == m])
+        for m in order
+        if any(r["method"] == m for r in rows)
+    }
+
+
+def write_report(out: Path, rows: list[dict], success: float) -> Path:
+    """out/report.md and its figures from the results table (one row per model and track) and
+    the episodes' reward curves in out/episodes/."""
+    by_method = method_scores(rows)
+    methods = list(by_method)
+    table = []
+    for method, scores in by_method.items():
+        models = len({r["run"] for r in rows if r["method"] == method})
+        paper = paper_values.CARRACING.get(method)
+        table.append([
+            method, models, len(scores), f"{scores.mean():.2f} ± {scores.std():.2f}",
+            f"{100 * np.mean(scores > success):.0f}%",
+            "" if paper is None else f"{paper[0]:.2f} ± {paper[1]:.2f}",
+            "" if paper is None or paper[2] is None else f"{paper[2]:.0f}%",
+        ])  # fmt: skip
+    header = [
+        "method",
+        "models",
+        "episodes",
+        "reward",
+        "above 900",
+        "paper reward",
+        "paper above 900",
+    ]
+    tracks = len({r["track_seed"] for r in rows})
+    plot_histograms(out / "figures" / "reward_histograms.png", rows, methods, success)
+    plot_cumulative(out / "figures" / "cumulative_reward.png", out / "episodes", methods, 20)
+    lines = [
+        "# CarRacing (paper Table S1)",
+        "",
+        f"Reward on {tracks} seeded random tracks not used for collection (gymnasium "
+        "CarRacing-v3, 1,000-step limit); mean ± std over all episodes of all models of a "
+        "method. The expert row is our scripted driver on the same tracks; the paper's expert "
+        "value is that of its demonstrations.",
+        "",
+        markdown_table(header, table),
+        "",
+        "![histograms](figures/reward_histograms.png)",
+        "",
+        "![cumulative](figures/cumulative_reward.png)",
+        "",
+    ]
+    return write_page(out / "report.md", lines)

@@ -10,43 +10,27 @@ import json
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import replace
-from functools import cache
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 
+from d2bc.compat import precision_ran_at, rollout_value
 from d2bc.envs.driving.bev import TownRaster
-from d2bc.envs.driving.diversity import diversity
 from d2bc.envs.driving.env import load_town
 from d2bc.errors import D2BCError
+from d2bc.evaluate.checkpoints import checkpoint_table, csv_rows
 from d2bc.evaluate.stats import bootstrap_ci
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
-from d2bc.files import atomic_write_bytes
-from d2bc.hardware import resolve_device
-from d2bc.policies.io import inference_precision
 from d2bc.policies.registry import method_order
+from d2bc.report import paper_values
 from d2bc.report.figures import save_figure
 from d2bc.report.seeds import Headline
-from d2bc.report.tables import markdown_table, write_csv
-from d2bc.runs import WEIGHTS, RunDir
+from d2bc.report.tables import markdown_table, write_csv, write_page
+from d2bc.runs import RunDir
 
 METHOD_ORDER = method_order()
 COLOURS = {m: f"C{i}" for i, m in enumerate(METHOD_ORDER)}  # tab:blue, tab:orange, tab:green, ...
-# Paper Table 5: epoch, distance mean, std (m), completion mean, std.
-PAPER_ROUTE = {
-    "MSE-BC": (200, 1430.05, 580.55, 0.83, 0.26),
-    "Diffusion-BC": (300, 1339.85, 150.60, 1.00, 0.00),
-    "Diffusion-2BC": (300, 1498.09, 74.81, 1.00, 0.00),
-}
-# Paper Table 6 (simulator units, not metres): Town01 peak mean and min-max, Town02 best of 5.
-PAPER_FREE = {
-    "MSE-BC": (124.945, "identical", 70.563, "identical"),
-    "Diffusion-BC": (51.873, "0.907-121.469", 165.717, "7.489-364.232"),
-    "Diffusion-2BC": (304.697, "116.741-360.201", 383.963, "150.107-429.379"),
-}
-# Paper compute (RTX 3060): minutes per 10 epochs, seconds per 100 inference steps.
-PAPER_COMPUTE = {"MSE-BC": (1, 5), "Diffusion-BC": (10, 32), "Diffusion-2BC": (10, 32)}
 # Background, road, lane boundary, broken marking (bev's labels).
 MAP_COLOURS = np.array(
     [[255, 255, 255], [214, 214, 222], [150, 150, 160], [150, 150, 160]], np.uint8
@@ -164,96 +148,60 @@ def plot_overlay(
 
 
 # ---------------------------------------------------------------------- summaries
-def checkpoint_table(out: Path, rows: Sequence[dict], data_dir: str | None, with_diversity: bool):
-    """One row per (stage, town, run, epoch): distance and completion statistics, endings and,
-    route-free, the diversity of its rollouts' trajectories."""
-    groups: dict[tuple, list[dict]] = defaultdict(list)
-    for r in rows:
-        groups[(r["stage"], r["town"], r["method"], r["run"], int(r["epoch"]))].append(r)
-    table = []
-    for (stage, town, method, run, epoch), items in sorted(groups.items()):
-        d = np.array([float(r["distance_m"]) for r in items])
-        c = np.array([float(r["completion"]) for r in items])
-        endings = defaultdict(int)
-        for r in items:
-            endings[r["ending"]] += 1
-        entry = {
-            "stage": stage, "town": town, "method": method, "run": run, "epoch": epoch,
-            "rollouts": len(items), "distance_mean": d.mean(), "distance_std": d.std(),
-            "distance_min": d.min(), "distance_max": d.max(), "completion_mean": c.mean(),
-            "completion_std": c.std(), "endings": " ".join(f"{k}:{v}" for k, v in sorted(endings.items())),
-            "steer_jitter": float(np.mean([float(r.get("steer_jitter", np.nan)) for r in items])),
-            "termination": items[0].get("termination", "paper"),
-            "testbed": items[0].get("testbed", "legacy"), "sampler": items[0].get("sampler", ""),
-        }  # fmt: skip
-        kerb = [r.get("kerb_distance_m") for r in items]
-        if all(k not in (None, "") for k in kerb):  # rows written before the kerb line lack it
-            entry["kerb_distance_mean"] = float(np.mean([float(k) for k in kerb]))
-        ends = Counter(str(r.get("end_junction", "")) for r in items if r["ending"] != "horizon")
-        entry["end_junctions"] = " ".join(f"j{k}:{v}" for k, v in sorted(ends.items()) if k)
-        if with_diversity:
-            town_obj, _ = load_town(town, data_dir)
-            trajectories = [load_trajectory(out, r["trajectory"]) for r in items]
-            entry.update(diversity(town_obj, trajectories))
-        table.append(entry)
-    return table
-
-
-def stage_table(table: Sequence[dict], prefix: str, label: str) -> str:
-    """The rows of every `prefix`-* stage (other termination variants, other samplers): one line
-    per stage, town and method, with distance, jitter and endings."""
+def group_table(table: Sequence[dict], prefix: str, label: str) -> str:
+    """The rows of every `prefix`-* group (other termination variants, other samplers): one line
+    per group, town and method, with distance, jitter and endings."""
     rows = sorted(
-        (r for r in table if str(r["stage"]).startswith(prefix)),
-        key=lambda r: (r["stage"], r["town"], r["method"]),
+        (r for r in table if str(r["group"]).startswith(prefix)),
+        key=lambda r: (r["group"], r["town"], r["method"]),
     )
     if not rows:
         return ""
-    lines = [
-        f"| {label} | town | method | checkpoint | mean distance (m) | min-max | steer jitter | endings |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {str(r['stage'])[len(prefix) :]} | {r['town']} | {r['method']} | {r['run']} epoch "
-            f"{r['epoch']} | {r['distance_mean']:.1f} ± {r['distance_std']:.1f} | "
-            f"{r['distance_min']:.1f}-{r['distance_max']:.1f} | {r['steer_jitter']:.3f} | "
-            f"{r['endings']} |"
-        )
-    return "\n".join(lines)
+    header = [label, "town", "method", "checkpoint", "mean distance (m)", "min-max",
+              "steer jitter", "endings"]  # fmt: skip
+    cells = [[str(r["group"])[len(prefix):], r["town"], r["method"],
+              f"{r['run']} epoch {r['epoch']}",
+              f"{r['distance_mean']:.1f} ± {r['distance_std']:.1f}",
+              f"{r['distance_min']:.1f}-{r['distance_max']:.1f}", f"{r['steer_jitter']:.3f}",
+              " ".join(f"{k}:{v}" for k, v in sorted(r["endings"].items()))]
+             for r in rows]  # fmt: skip
+    return markdown_table(header, cells)
 
 
-def endings_table(table: Sequence[dict], stage: str = "sweep") -> str:
+def endings_table(table: Sequence[dict], group: str = "sweep") -> str:
     """Per method over its whole sweep: how rollouts ended, and the mean steering jitter."""
     by_method: dict[str, dict] = {}
     for r in table:
-        if r["stage"] != stage:
+        if r["group"] != group:
             continue
-        entry = by_method.setdefault(r["method"], {"endings": defaultdict(int), "jitter": []})
-        for item in str(r["endings"]).split():
-            name, _, count = item.rpartition(":")
-            entry["endings"][name] += int(count)
+        entry = by_method.setdefault(r["method"], {"endings": Counter(), "jitter": []})
+        entry["endings"] += r["endings"]
         entry["jitter"].append(float(r["steer_jitter"]))
-    lines = ["| method | endings over the sweep | mean steer jitter |", "|---|---|---|"]
-    for method in _ordered(by_method):
-        e = by_method[method]
-        endings = ", ".join(f"{k} {v}" for k, v in sorted(e["endings"].items()))
-        lines.append(f"| {method} | {endings} | {np.nanmean(e['jitter']):.3f} |")
-    return "\n".join(lines)
+    rows = [[method, _counts(by_method[method]["endings"]),
+             f"{np.nanmean(by_method[method]['jitter']):.3f}"]
+            for method in _ordered(by_method)]  # fmt: skip
+    return markdown_table(["method", "endings over the sweep", "mean steer jitter"], rows)
+
+
+def _counts(counts: Counter, most: int | None = None) -> str:
+    """ "collision 3, horizon 2": by name, or the `most` common first."""
+    items = counts.most_common(most) if most else sorted(counts.items())
+    return ", ".join(f"{k} {v}" for k, v in items)
 
 
 def multistart_table(rows: Sequence[dict]) -> str:
-    """The multi-start protocol (stage multistart): per method and town, the mean distance with
+    """The multi-start protocol (group multistart): per method and town, the mean distance with
     a 95% bootstrap interval over starts, each start's mean, how the rollouts ended and near
     which junctions."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in rows:
-        if r["stage"] == "multistart":
+        if r["group"] == "multistart":
             groups[(r["method"], r["town"], r["run"], int(r["epoch"]))].append(r)
     if not groups:
         return ""
-    lines = ["| method | town | checkpoint | starts x rollouts | mean distance (m), 95% CI | "
-             "kerb line | per start (m) | endings | early endings near |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    header = ["method", "town", "checkpoint", "starts x rollouts", "mean distance (m), 95% CI",
+              "kerb line", "per start (m)", "endings", "early endings near"]  # fmt: skip
+    cells = []
     order = {m: i for i, m in enumerate(_ordered(k[0] for k in groups))}
     for (method, town, run, epoch), items in sorted(
         groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1:])
@@ -264,48 +212,38 @@ def multistart_table(rows: Sequence[dict]) -> str:
         starts = sorted(by_start, key=lambda s: int(s.rpartition("-")[2] or 0))
         means = np.array([np.mean(by_start[s]) for s in starts])
         lo, hi = bootstrap_ci(means)
-        kerb = [r.get("kerb_distance_m") for r in items]
-        kerb_mean = (f"{np.mean([float(k) for k in kerb]):.1f}"
-                     if all(k not in (None, "") for k in kerb) else "")  # fmt: skip
+        kerb = [rollout_value(r, "kerb_distance_m") for r in items]
+        kerb_mean = f"{np.mean([float(k) for k in kerb]):.1f}" if "" not in kerb else ""
         endings = Counter(r["ending"] for r in items)
         near = Counter(f"j{r['end_junction']}" for r in items
                        if r["ending"] != "horizon" and str(r.get("end_junction", "-1")) != "-1")  # fmt: skip
-        lines.append(
-            f"| {method} | {town} | {run} epoch {epoch} | {len(starts)} x "
-            f"{len(items) // max(len(starts), 1)} | {means.mean():.1f} ({lo:.1f}-{hi:.1f}) | "
-            f"{kerb_mean} | {' / '.join(f'{m:.0f}' for m in means)} | "
-            f"{', '.join(f'{k} {v}' for k, v in sorted(endings.items()))} | "
-            f"{', '.join(f'{k} {v}' for k, v in near.most_common(3)) or 'none'} |"
-        )
-    return "\n".join(lines)
+        cells.append([method, town, f"{run} epoch {epoch}",
+                      f"{len(starts)} x {len(items) // max(len(starts), 1)}",
+                      f"{means.mean():.1f} ({lo:.1f}-{hi:.1f})", kerb_mean,
+                      " / ".join(f"{m:.0f}" for m in means), _counts(endings),
+                      _counts(near, 3) or "none"])  # fmt: skip
+    return markdown_table(header, cells)
 
 
-def collision_lines_table(table: Sequence[dict], stage: str = "sweep") -> str:
+def collision_lines_table(table: Sequence[dict], group: str = "sweep") -> str:
     """Per method and town: the peak mean distance over its checkpoints with the collision
     line at the roadside (the run's) and at the kerb (each rollout's `kerb_distance_m`), and
     the junctions near which the sweep's early endings lay."""
-    lines = ["| method | town | peak mean distance (m), roadside line | peak, kerb line | "
-             "early endings near junctions |", "|---|---|---|---|---|"]  # fmt: skip
-    found = False
+    header = ["method", "town", "peak mean distance (m), roadside line", "peak, kerb line",
+              "early endings near junctions"]  # fmt: skip
+    cells = []
     for method in _ordered(r["method"] for r in table):
         for town in ("Town01", "Town02"):
-            rows = [r for r in table if r["stage"] == stage and r["method"] == method
+            rows = [r for r in table if r["group"] == group and r["method"] == method
                     and r["town"] == town and "kerb_distance_mean" in r]  # fmt: skip
             if not rows:
                 continue
-            found = True
             road = max(rows, key=lambda r: (r["distance_mean"], -r["epoch"]))
             kerb = max(rows, key=lambda r: (r["kerb_distance_mean"], -r["epoch"]))
-            ends: Counter = Counter()
-            for r in rows:
-                for item in str(r.get("end_junctions", "")).split():
-                    name, _, count = item.rpartition(":")
-                    ends[name] += int(count)
-            near = ", ".join(f"{k} {v}" for k, v in ends.most_common(4)) or "none"
-            lines.append(f"| {method} | {town} | {road['distance_mean']:.1f} (epoch "
-                         f"{road['epoch']}) | {kerb['kerb_distance_mean']:.1f} (epoch "
-                         f"{kerb['epoch']}) | {near} |")  # fmt: skip
-    return "\n".join(lines) if found else ""
+            near = _counts(sum((r["end_junctions"] for r in rows), Counter()), 4) or "none"
+            cells.append([method, town, f"{road['distance_mean']:.1f} (epoch {road['epoch']})",
+                          f"{kerb['kerb_distance_mean']:.1f} (epoch {kerb['epoch']})", near])  # fmt: skip
+    return markdown_table(header, cells) if cells else ""
 
 
 def _pm(values: np.ndarray) -> str:
@@ -340,7 +278,7 @@ def route_table(rows: Sequence[dict]) -> tuple[str, list[dict]]:
         full = [
             e for e in sorted(by_epoch) if all(float(r["completion"]) == 1.0 for r in by_epoch[e])
         ]
-        paper = PAPER_ROUTE.get(method)
+        paper = paper_values.ROUTE.get(method)
         lines.append(
             [method, best, _pm(d), _pm(c), len(d), full[0] if full else "never",
              paper and paper[0], paper and f"{paper[1]:.2f} ± {paper[2]:.2f}",
@@ -352,12 +290,12 @@ def route_table(rows: Sequence[dict]) -> tuple[str, list[dict]]:
     return markdown_table(header, lines), picked
 
 
-def _best(table: Sequence[dict], stage: str, town: str, method: str) -> dict | None:
-    rows = [r for r in table if (r["stage"], r["town"], r["method"]) == (stage, town, method)]
+def _best(table: Sequence[dict], group: str, town: str, method: str) -> dict | None:
+    rows = [r for r in table if (r["group"], r["town"], r["method"]) == (group, town, method)]
     return max(rows, key=lambda r: (r["distance_mean"], -r["epoch"])) if rows else None
 
 
-FREE_ROWS = (  # (label, cell formatter, index into PAPER_FREE's tuple for that town or None)
+FREE_ROWS = (  # (label, cell formatter, index into paper_values.FREE's tuple for that town or None)
     ("mean distance (m)", lambda b: f"{b['distance_mean']:.1f}", 0),
     ("min-max at it (m)", lambda b: f"{b['distance_min']:.1f}-{b['distance_max']:.1f}", 1),
     ("checkpoint", lambda b: f"{b['run']} ep {b['epoch']}", None),
@@ -376,12 +314,12 @@ def free_table(table: Sequence[dict]) -> str:
     methods = _ordered(r["method"] for r in table)
     header = ["town", "metric"] + [x for m in methods for x in (m, "paper")]
     lines = []
-    for town, stage, offset in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
-        best = {m: _best(table, stage, town, m) for m in methods}
+    for town, group, offset in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
+        best = {m: _best(table, group, town, m) for m in methods}
         for label, fmt, paper_index in FREE_ROWS:
             cells = []
             for m in methods:
-                paper = PAPER_FREE.get(m)
+                paper = paper_values.FREE.get(m)
                 cells.append(fmt(best[m]) if best[m] and label_ok(best[m], label) else "")
                 cells.append(
                     "" if paper is None or paper_index is None else paper[offset + paper_index]
@@ -399,17 +337,8 @@ def label_ok(row: dict, label: str) -> bool:
     )
 
 
-@cache
-def _saved(checkpoint: Path) -> str:
-    return inference_precision(checkpoint, resolve_device("auto"))
-
-
-def saved_precision(out: Path, row: dict) -> str:
-    """What a rollout row written before the `inference_precision` column existed ran at: its
-    checkpoint's saved precision (no override existed then), where the checkpoint is still in
-    OUT/runs; "" (unknown) where it is not."""
-    checkpoint = RunDir(out / "runs" / str(row["run"])).checkpoint(int(row["epoch"]))
-    return _saved(checkpoint) if (checkpoint / WEIGHTS).is_file() else ""
+def _checkpoint(out: Path, row: dict) -> Path:
+    return RunDir(out / "runs" / str(row["run"])).checkpoint(int(row["epoch"]))
 
 
 def headline(out: Path, route_conditioned: bool) -> list[Headline]:
@@ -423,13 +352,12 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
     found: list[Headline] = []
     sweep = log.select("sweep", "Town01")
     best_route = route_best(sweep) if route_conditioned else {}
-    ran_at = "/".join(sorted({r.get("inference_precision") or saved_precision(out, r)
-                              for r in sweep} - {""}))  # fmt: skip
+    ran_at = "/".join(sorted({precision_ran_at(r, _checkpoint(out, r)) for r in sweep} - {""}))
     for method in _methods(sweep):
         if route_conditioned:
             best, by_epoch = best_route[method]
             items = by_epoch[best]
-            p = PAPER_ROUTE.get(method)
+            p = paper_values.ROUTE.get(method)
             found += [
                 Headline(method, "Table 5 distance (m)",
                          float(np.mean([float(r["distance_m"]) for r in items])),
@@ -439,23 +367,23 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
                          f"{p[3]:.2f} ± {p[4]:.2f}" if p else ""),
             ]  # fmt: skip
         else:
-            p = PAPER_FREE.get(method)
-            for town, stage, index in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
-                best = _best(table, stage, town, method)
+            p = paper_values.FREE.get(method)
+            for town, group, index in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
+                best = _best(table, group, town, method)
                 if best is not None:
-                    label = f"{town} {'peak' if stage == 'sweep' else 'best'} distance (m)"
+                    label = f"{town} {'peak' if group == 'sweep' else 'best'} distance (m)"
                     found.append(Headline(method, label, float(best["distance_mean"]),
                                           format(p[index], "g") if p else ""))  # fmt: skip
         for r in table:  # the best Town01 checkpoint re-driven under the other variants
-            if str(r["stage"]).startswith("variant-") and (r["town"], r["method"]) == (
+            if str(r["group"]).startswith("variant-") and (r["town"], r["method"]) == (
                 "Town01",
                 method,
             ):
-                variant = str(r["stage"])[len("variant-") :]
+                variant = str(r["group"])[len("variant-") :]
                 found.append(Headline(method, f"Town01, {variant} variant (m)",
                                       float(r["distance_mean"])))  # fmt: skip
         jitter = [r["steer_jitter"] for r in table
-                  if (r["stage"], r["town"], r["method"]) == ("sweep", "Town01", method)]  # fmt: skip
+                  if (r["group"], r["town"], r["method"]) == ("sweep", "Town01", method)]  # fmt: skip
         found.append(Headline(method, "steer jitter (sweep)", float(np.nanmean(jitter))))
     return [replace(h, precision=ran_at) for h in found]
 
@@ -468,7 +396,7 @@ def compute_table(out: Path) -> str:
     lines = []
     for method in _ordered(data["methods"]):
         entry = data["methods"].get(method)
-        paper = PAPER_COMPUTE.get(method.split(" (")[0])
+        paper = paper_values.COMPUTE.get(method.split(" (")[0])
         if entry and paper:
             lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s",
                           f"{entry['inference_s_per_100_steps']:.2f} s",
@@ -486,19 +414,36 @@ def compute_table(out: Path) -> str:
 
 
 def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | None) -> Path:
+    """out/report.md, rollouts.csv, checkpoints.csv and the figures, from the rollout log."""
     log = RolloutLog(out)
     if not log.rows:
         raise D2BCError(f"{out / 'rollouts.jsonl'}: no rollouts yet; run `d2bc evaluate {name}`")
     write_csv(out / "rollouts.csv", log.rows)
     table = checkpoint_table(out, log.rows, data_dir, with_diversity=not route_conditioned)
-    write_csv(out / "checkpoints.csv", table)
+    write_csv(out / "checkpoints.csv", csv_rows(table))
     sweep_rows = log.select("sweep", "Town01")
-    figures = out / "figures"
-    lines = [f"# {name}", ""]
+    lines = [
+        f"# {name}",
+        "",
+        *main_table_section(sweep_rows, table, route_conditioned),
+        *analysis_sections(log.rows, table, sweep_rows),
+        "## Compute",
+        "",
+        compute_table(out),
+        "",
+        "## Figures",
+        "",
+        *figures_section(out, log, sweep_rows, route_conditioned, data_dir),
+    ]
+    return write_page(out / "report.md", lines)
+
+
+def main_table_section(sweep_rows: list[dict], table: list[dict], route_conditioned: bool):
+    """Table 5 or Table 6 with what it measures."""
     horizon = sweep_rows[0].get("horizon", "?")
     if route_conditioned:
         text, _ = route_table(sweep_rows)
-        lines += [
+        return [
             "## Table 5: route-conditioned evaluation",
             "",
             f"Per method, the epoch with the highest mean completion (fraction of the {horizon}-step "
@@ -508,22 +453,31 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
             text,
             "",
         ]
-    else:
-        lines += [
-            "## Table 6: route-free, Town01 -> Town02",
-            "",
-            f"Rollouts from one fixed start per town ({horizon}-step horizon). Town01: the checkpoint "
-            "with the highest mean distance; Town02: the highest mean among the top Town01 "
-            "checkpoints, evaluated unchanged. Our distances are metres; the paper's are a "
-            "simulator coordinate sum. Decision sequences: the junction manoeuvres of each rollout.",
-            "",
-            free_table(table),
-            "",
-        ]
-    variant = sweep_rows[0].get("termination", "paper")
-    testbed = sweep_rows[0].get("testbed", "legacy")
-    tag = f"\n[{testbed} testbed, {variant} termination]"
-    lines += [
+    return [
+        "## Table 6: route-free, Town01 -> Town02",
+        "",
+        f"Rollouts from one fixed start per town ({horizon}-step horizon). Town01: the checkpoint "
+        "with the highest mean distance; Town02: the highest mean among the top Town01 "
+        "checkpoints, evaluated unchanged. Our distances are metres; the paper's are a "
+        "simulator coordinate sum. Decision sequences: the junction manoeuvres of each rollout.",
+        "",
+        free_table(table),
+        "",
+    ]
+
+
+def _tag(sweep_rows: list[dict]) -> str:
+    """The figures' subtitle: which testbed and termination variant they show."""
+    testbed = rollout_value(sweep_rows[0], "testbed")
+    return f"\n[{testbed} testbed, {rollout_value(sweep_rows[0], 'termination')} termination]"
+
+
+def analysis_sections(rows: list[dict], table: list[dict], sweep_rows: list[dict]) -> list[str]:
+    """Beyond the paper's tables: endings, several starts, collision lines, the other
+    termination variant and the samplers (each section only where its rollout group ran)."""
+    variant = rollout_value(sweep_rows[0], "termination")
+    testbed = rollout_value(sweep_rows[0], "testbed")
+    lines = [
         f"Termination variant of the tables above: **{variant}**; testbed: **{testbed}** "
         "(`d2bc.envs.driving.infractions`, `d2bc.envs.driving.vehicle`).",
         "",
@@ -535,7 +489,7 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
         endings_table(table),
         "",
     ]
-    several = multistart_table(log.rows)
+    several = multistart_table(rows)
     if several:
         lines += ["## Several starts", "",
                   "Beside the paper's one fixed start: each method's best Town01 checkpoint "
@@ -551,26 +505,34 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
                   "ended them; `d2bc.envs.driving.infractions`). Early endings: the junction "
                   "within 8 m of where a rollout ended before the horizon.", "",
                   lines_table, ""]  # fmt: skip
-    variants = stage_table(table, "variant-", "termination")
+    variants = group_table(table, "variant-", "termination")
     if variants:
         lines += ["## The other termination variant", "",
                   "Each method's best Town01 checkpoint, driven again under the other variant.", "",
                   variants, ""]  # fmt: skip
     sampled = {
-        (r["method"], r["run"], r["epoch"]) for r in table if str(r["stage"]).startswith("sampler-")
+        (r["method"], r["run"], r["epoch"]) for r in table if str(r["group"]).startswith("sampler-")
     }
     native = [
-        {**r, "stage": f"sampler-{r['sampler']} (the sweep)"}
+        {**r, "group": f"sampler-{r['sampler']} (the sweep)"}
         for r in table
-        if r["stage"] == "sweep" and (r["method"], r["run"], r["epoch"]) in sampled
+        if r["group"] == "sweep" and (r["method"], r["run"], r["epoch"]) in sampled
     ]
-    samplers = stage_table([*table, *native], "sampler-", "sampler")
+    samplers = group_table([*table, *native], "sampler-", "sampler")
     if samplers:
         lines += ["## Samplers", "",
                   "Each diffusion method's best Town01 checkpoint with DDPM (M = 0), Diffusion-X "
                   "M = 16 (the authors' CARLA sampler) and DDIM with 10 steps.", "",
                   samplers, ""]  # fmt: skip
-    lines += ["## Compute", "", compute_table(out), "", "## Figures", ""]
+    return lines
+
+
+def figures_section(out: Path, log: RolloutLog, sweep_rows: list[dict], route_conditioned: bool,
+                    data_dir: str | None) -> list[str]:  # fmt: skip
+    """Draws the figures (learning curves; route-free: the selected checkpoints and the
+    overlays of Fig. 6) and returns their Markdown."""
+    figures, tag = out / "figures", _tag(sweep_rows)
+    lines: list[str] = []
     plot_curves(figures / "distance_vs_epoch.png", sweep_rows, "distance_m", "distance (m)",
                 f"Town01: distance before termination (mean, ±1 std, min-max){tag}")  # fmt: skip
     plot_curves(figures / "completion_vs_epoch.png", sweep_rows, "completion",
@@ -616,6 +578,4 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
                 f"{town}: {len(panels[0][1])} rollouts from one start (Fig. 6){tag}",
             )
             lines += [f"![overlay {town}](figures/{figure.name})", ""]
-    page = out / "report.md"
-    atomic_write_bytes(page, "\n".join(lines).encode())
-    return page
+    return lines

@@ -21,9 +21,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from d2bc.errors import D2BCError
-from d2bc.files import atomic_write_bytes, read_json
+from d2bc.files import read_json
 from d2bc.report.figures import save_figure
-from d2bc.report.tables import markdown_table, write_csv
+from d2bc.report.tables import markdown_table, write_csv, write_page
 
 
 @dataclass(frozen=True)
@@ -202,6 +202,4 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
         f"![seeds](figures/{figure.name})",
         "",
     ]
-    page = out / "seeds.md"
-    atomic_write_bytes(page, "\n".join(lines).encode())
-    return page
+    return write_page(out / "seeds.md", lines)

@@ -68,3 +68,9 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def write_page(path: Path, lines: Sequence[str]) -> Path:
+    """A Markdown page from its lines, written atomically; returns its path."""
+    atomic_write_bytes(path, "\n".join(lines).encode())
+    return path

@@ -43,17 +43,12 @@ from d2bc.policies.io import load_state_checked
 from d2bc.policies.observation import ObservationSpec
 from d2bc.policies.registry import policy_class
 from d2bc.progress import tqdm
-from d2bc.runs import RunDir
+from d2bc.runs import RunDir, check_new_folder, resume_changes
 from d2bc.train import distributed
 from d2bc.train.ema import WeightAverage
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
-# What `--resume` may change: how the run is watched and saved, never what it computes.
-RESUME_SETTABLE = (
-    "train.epochs", "train.device", "train.tensorboard", "train.compile",
-    "train.checkpoint_every", "train.state_every", "train.eval_every",
-)  # fmt: skip
 
 
 def resolve_config(config: RunConfig, store: EpisodeStore) -> RunConfig:
@@ -94,7 +89,10 @@ class Trainer:
         self.resume = resume
         self.policy_class = policy_class(self.config.policy.kind)
         # Decided before any data is loaded: what this run may do with its folder.
-        self._changes = self._resume_changes() if resume else self._check_new_folder()
+        self._changes = (
+            resume_changes(self.run, self.config, self.store) if resume
+            else check_new_folder(self.run, self.config)
+        )  # fmt: skip
         if resume:  # RUN_KEPT fields stay as the run started, for all of its checkpoints
             self.config.policy.inference_precision = self.run.config().policy.inference_precision
         cfg = self.config
@@ -216,75 +214,6 @@ class Trainer:
         kept = [r for r in self.run.metrics() if int(r.get("epoch", 0)) <= self.epoch]
         rewrite_jsonl(self.run.metrics_file, kept)
 
-    def _resume_changes(self) -> dict[str, tuple[Any, Any]]:
-        """The fields this resume changes against the run's config.json; refuses any change
-        that the restored state could not honour."""
-        if not self.run.resumable:
-            raise D2BCError(
-                f"{self.run.state_file}: nothing to resume from (no trainer state in this run)"
-            )
-        changes = config_differences(self.run.config(), self.config)
-        refused = [k for k in changes if k not in RESUME_SETTABLE]
-        manifest = read_json(self.run.config_file)
-        resumes = manifest.get("resumes", [])
-        if not (isinstance(resumes, list) and all(isinstance(r, dict) for r in resumes)):
-            raise D2BCError(
-                f"{self.run.config_file}: resumes = {resumes!r} is invalid: expected a list "
-                "of {epoch, changes} objects (d2bc writes it)"
-            )
-        data = manifest.get("data")
-        saved = data.get("fingerprint") if isinstance(data, dict) else None
-        if saved is not None and saved != self.store.fingerprint():  # runs before it: unchecked
-            raise D2BCError(
-                f"{self.run_dir}: --resume cannot change the data: {self.store.path} is not the "
-                "store this run started on (its episodes, spec or collection differ); train a "
-                "new run on it instead"
-            )
-        cfg = self.config.train
-        if "train.epochs" in changes and (
-            cfg.lr_schedule != "fixed"
-            or (
-                self.policy_class.uses_alpha
-                and cfg.alpha.name != "fixed"
-                and cfg.alpha.decay_epochs is None
-            )
-        ):
-            refused.append("train.epochs (the lr or alpha schedule is planned over the epochs)")
-        if refused:
-            raise D2BCError(
-                f"{self.run_dir}: --resume cannot change {', '.join(refused)}: the restored "
-                "model, optimiser and schedules were built with the saved values; start a new "
-                f"run instead (changeable on resume: {', '.join(RESUME_SETTABLE)})"
-            )
-        return changes
-
-    def _check_new_folder(self) -> dict:
-        """A new run needs a new folder, except one killed before its first trainer state
-        with exactly this configuration (nothing to resume, nothing to lose: start over)."""
-        present = self.run.present()
-        if present and self._restartable(present):
-            print(f"{self.run_dir}: no epoch was saved; starting the same run over", flush=True)
-        elif present:
-            how = (
-                "resume it (--resume) or choose a new folder"
-                if self.run.resumable
-                else "it cannot be resumed (no trainer_state.pt): remove it or choose a new folder"
-            )
-            raise D2BCError(
-                f"{self.run_dir}: already holds a training run ({', '.join(present)}); {how}"
-            )
-        return {}
-
-    def _restartable(self, present: list[str]) -> bool:
-        """A run killed before its first trainer state, with exactly this configuration: there
-        is nothing to resume and nothing to lose, so it may start over."""
-        if self.run.resumable or "config.json" not in present:
-            return False
-        try:
-            return not config_differences(self.run.config(), self.config)
-        except D2BCError:
-            return False
-
     def _log(self, row: dict[str, Any]) -> None:
         append_jsonl(self.run.metrics_file, [row])
         if self._tensorboard is not None:
@@ -320,7 +249,7 @@ class Trainer:
                 {"epoch": self.epoch, "changes": {k: list(v) for k, v in changes.items()}}
             )
         elif self.run.metrics_file.exists() and main:
-            rewrite_jsonl(self.run.metrics_file, [])  # a restart: see _check_new_folder
+            rewrite_jsonl(self.run.metrics_file, [])  # a restart: see runs.check_new_folder
         if main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self._write_manifest(resumes)
@@ -489,45 +418,6 @@ class Trainer:
         if self.autocast_dtype is None:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=self.autocast_dtype)
-
-
-# Filled from the store by `resolve_config`, so not part of what a user configured.
-STORE_DERIVED = (
-    "policy.obs_shape",
-    "policy.action_dim",
-    "policy.action_names",
-    "policy.action_low",
-    "policy.action_high",
-)
-
-
-# Chosen when a run starts and kept by it: they change no weights, and every checkpoint of a
-# run must be evaluated alike (runs saved before `inference_precision` existed stay fp32).
-RUN_KEPT = ("policy.inference_precision",)
-
-
-def config_differences(saved: RunConfig, wanted: RunConfig) -> dict[str, tuple[Any, Any]]:
-    """field -> (saved, wanted) for every field that differs, store-derived and run-kept
-    fields aside."""
-    a, b = _flatten(saved.to_dict()), _flatten(wanted.to_dict())
-    keys = sorted((a.keys() | b.keys()) - set(STORE_DERIVED) - set(RUN_KEPT))
-    differ = {k: (a.get(k), b.get(k)) for k in keys if a.get(k) != b.get(k)}
-    if (
-        "data.store" in differ
-        and Path(a["data.store"]).resolve() == Path(b["data.store"]).resolve()
-    ):
-        del differ["data.store"]  # the same store, spelled another way
-    return differ
-
-
-def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    flat: dict[str, Any] = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            flat.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
-    return flat
 
 
 def _to_device(batches, device: torch.device):

@@ -1,0 +1,65 @@
+"""What the outputs of earlier d2bc versions mean, in one place: every reader of an older file
+asks here instead of guessing.
+
+- Rollout rows (`evaluate.sweep.RolloutLog`) name their group "group", once "stage"
+  (`upgrade_rollout_row`, applied when a log is opened); they gained columns over time; `rollout_value` gives
+  what a row written before a column existed meant (d2bc 0.1: the `legacy` testbed, the paper's
+  termination, the run's own sampler, no kerb line).
+- Results rows written before the `inference_precision` column ran at the policy's saved
+  precision (no override existed then): `precision_ran_at`.
+- Saved configurations: a field added later names what its absence meant in its dataclass
+  metadata ("absent"), read by `d2bc.typed.from_dict`; policies saved before `stack_start`
+  stacked with the current frame (`policies.observation`); stores written before the commit
+  record are read from their episode ends (`data.store`).
+- What cannot be read is refused with the step that reads it (`CHANGELOG.md`, "what an older
+  output folder needs"), never silently reinterpreted.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from d2bc.hardware import resolve_device
+from d2bc.policies.io import inference_precision
+from d2bc.runs import WEIGHTS
+
+# Rollout-row columns added after d2bc 0.1 -> the value a row without the column meant.
+ROLLOUT_DEFAULTS = {
+    "termination": "paper",
+    "testbed": "legacy",
+    "sampler": "",
+    "kerb_distance_m": "",
+}
+
+
+def upgrade_rollout_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A rollout row as this version writes it: the rollout group was called "stage" before
+    d2bc 0.2 (a word the protocol's collect/train/evaluate/report stages also used)."""
+    if "group" not in row and "stage" in row:
+        row = {"group": row["stage"], **{k: v for k, v in row.items() if k != "stage"}}
+    return row
+
+
+def rollout_value(row: dict[str, Any], column: str) -> Any:
+    value = row.get(column)
+    if value is None:
+        return ROLLOUT_DEFAULTS[column]
+    if column == "sampler" and str(value).startswith("ddpm+x"):  # the spelling before d2bc 0.2
+        extra = int(str(value)[len("ddpm+x") :])
+        return f"diffusion-x{extra}" if extra else "ddpm"
+    return value
+
+
+@cache
+def _saved_precision(checkpoint: Path) -> str:
+    return inference_precision(checkpoint, resolve_device("auto"))
+
+
+def precision_ran_at(row: dict[str, Any], checkpoint: Path) -> str:
+    """The precision a results row ran at: its own column, else (rows written before it existed)
+    its checkpoint's saved precision where the weights are still there, else "" (unknown)."""
+    if row.get("inference_precision"):
+        return str(row["inference_precision"])
+    return _saved_precision(checkpoint) if (checkpoint / WEIGHTS).is_file() else ""
