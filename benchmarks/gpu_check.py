@@ -150,7 +150,7 @@ def end_to_end(args, device: torch.device, out: Path) -> dict:
     from d2bc.evaluate.sweep import RolloutLog, run_checkpoints, sweep
     from d2bc.experiments import driving
     from d2bc.experiments.carla_route import EXPERIMENT as ROUTE
-    from d2bc.experiments.common import method_of, method_trainings, train_all
+    from d2bc.experiments.common import method_trainings, train_all
     from d2bc.experiments.protocol import Context
 
     data_dir = args.data_dir  # None: $D2BC_DATA_DIR, then the user cache
@@ -178,7 +178,7 @@ def end_to_end(args, device: torch.device, out: Path) -> dict:
     log = RolloutLog(out)
     start = time.perf_counter()
     evaluator = driving._Evaluator(ROUTE, exp, 0, data_dir, False)
-    sweep(log, "sweep", run_checkpoints(run, method_of), ["Town01"], evaluator, progress=False)
+    sweep(log, "sweep", run_checkpoints(run), ["Town01"], evaluator, progress=False)
     timings["sweep_one_checkpoint_s"] = time.perf_counter() - start
     rows = log.select("sweep")
     return {

@@ -265,7 +265,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert {r["termination"] for r in rows if r["group"] == "variant-authors"} == {"authors"}
     assert {r["sampler"] for r in rows if r["group"] == "sampler-ddim-10"} == {"ddim-10"}
     assert {r["sampler"] for r in rows if r["group"] == "sweep" and r["method"] != "MSE-BC"} == {
-        "ddpm+x16"
+        "diffusion-x16"
     }
     selection = json.loads((out / "selection.json").read_text())
     transferred = {
@@ -287,7 +287,7 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     assert "Termination variant of the tables above: **paper**" in page
     assert "## The other termination variant" in page and "## Samplers" in page
     assert "## Several starts" in page and "## Collision at the roadside or at the kerb" in page
-    assert "ddpm+x16 (the sweep)" in page  # the preset's own sampler, from the sweep rows
+    assert "diffusion-x16 (the sweep)" in page  # the preset's own sampler, from the sweep rows
     for figure in ("dataset_routes", "distance_vs_epoch", "completion_vs_epoch", "top_town01",
                    "top_town02", "overlay_town01", "overlay_town02"):  # fmt: skip
         assert (out / "figures" / f"{figure}.png").is_file(), figure

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from d2bc.compat import precision_ran_at
-from d2bc.config import RunConfig
+from d2bc.config import DataConfig, RunConfig, TrainConfig
 from d2bc.envs.claw import ClawScores
 from d2bc.envs.claw.dataset import (
     ENV_ID,
@@ -34,13 +34,14 @@ from d2bc.envs.claw.dataset import (
     load_scenes,
     save_scenes,
 )
+from d2bc.envs.claw.generator import OBS_SIZE
 from d2bc.errors import D2BCError
 from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, train_all
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_path
 from d2bc.hardware import precision_name, resolve_device
-from d2bc.policies import AlphaSchedule, Policy, load_policy
+from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
 from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, read_policy_config
 from d2bc.policies.registry import method_slug, policy_class, policy_kinds
@@ -76,6 +77,53 @@ def methods() -> tuple[Method, ...]:
                 Method(f"{cls.name} ({alpha_label(alpha)})", f"{slug}-{suffix}", kind, alpha)
             )
     return tuple(rows)
+
+
+def claw_run(epochs: int, precision: str) -> RunConfig:
+    """The paper's Claw run (Table S3): one 32 x 32 colour image in."""
+    data = DataConfig(frame_stack=1, grayscale=False)
+    return RunConfig(
+        policy=PolicyConfig(
+            obs_shape=data.input_shape(OBS_SIZE, OBS_SIZE),
+            action_low=(0.0, 0.0),
+            action_high=(1.0, 1.0),
+            action_names=("x", "y"),
+            # An 8x8 average pool would erase where the objects are on the 8x8 map; keep 4x4.
+            encoder_pool=2,
+            mse_hidden=(512, 512),
+            aux_hidden=(512, 512),
+            diffusion=DiffusionConfig(num_steps=50),
+        ),
+        data=data,
+        train=TrainConfig(
+            epochs=epochs,
+            batch_size=32,
+            lr=1e-4,
+            lr_schedule="cosine",
+            alpha=AlphaSchedule("exponential"),
+            checkpoint_every=max(1, epochs // 5),
+            precision=precision,
+        ),
+    )
+
+
+def claw_quick_run() -> RunConfig:
+    """CPU-sized Claw (about 17 minutes for all 8 runs on 2 cores), documented deviations:
+    half-width encoder and 4 attention heads (cheaper steps), batch 128 at lr 1e-3 (fewer,
+    larger steps), 4 noise draws per image (ours: more denoiser signal per encoder pass) and
+    16 Diffusion-X steps at sampling (the authors' CARLA sampler).
+    """
+    config = claw_run(12, "auto")
+    config.policy.encoder_channels = (32, 64)
+    config.policy.num_heads = 4
+    config.policy.diffusion.noise_draws = 4
+    config.policy.diffusion.extra_steps = 16
+    config.train.batch_size = 128
+    config.train.lr = 1e-3
+    return config
+
+
+RUNS = {"claw/paper": lambda: claw_run(150, "fp32"), "claw/quick": claw_quick_run}
 
 
 @dataclass
