@@ -63,7 +63,7 @@ def preset_help(what: str) -> str:
     """The presets, listed when help is asked for (listing them imports every experiment, about
     2 s: too slow for every command's start)."""
     if not {"-h", "--help"} & set(sys.argv[1:]):
-        return what
+        return "run configuration, EXPERIMENT/NAME, e.g. claw/quick" if what == "runs" else what
     if what == "runs":
         return "run configuration, EXPERIMENT/NAME: one of " + _listing(sorted(run_presets()))
     each = [
