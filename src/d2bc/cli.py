@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from d2bc.errors import D2BCError
-from d2bc.experiments import preset_help
+from d2bc.experiments import run_preset_help
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -33,7 +33,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--policy", help="policy kind: mse_bc, diffusion_bc, diffusion_2bc or one you registered"
     )
-    p.add_argument("--preset", help=preset_help("runs") + " (required unless --resume)")
+    p.add_argument("--preset", help=run_preset_help() + " (required unless --resume)")
     p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
     p.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")
     p.add_argument("--device", help="shortcut for --set train.device=DEV (auto, cpu, cuda)")

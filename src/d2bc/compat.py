@@ -2,8 +2,8 @@
 asks here instead of guessing.
 
 - Rollout rows (`evaluate.sweep.RolloutLog`) name their group "group", once "stage"
-  (`upgrade_rollout_row`, applied when a log is opened); they gained columns over time; `rollout_value` gives
-  what a row written before a column existed meant (d2bc 0.1: the `legacy` testbed, the paper's
+  (`upgrade_rollout_row`, applied when a log is opened). They gained columns over time:
+  `rollout_value` gives what a row written before a column existed meant (d2bc 0.1: the `legacy` testbed, the paper's
   termination, the run's own sampler, no kerb line).
 - Results rows written before the `inference_precision` column ran at the policy's saved
   precision (no override existed then): `precision_ran_at`.

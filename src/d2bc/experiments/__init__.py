@@ -55,21 +55,25 @@ def run_preset(name: str) -> RunConfig:
     return runs[name]()
 
 
-def _listing(names: list[str]) -> str:
-    return ", ".join(names)
+def _asking_for_help() -> bool:
+    """Whether this command prints help: only then are the presets listed (listing them
+    imports every experiment, about 2 s, too slow for every command's start)."""
+    return bool({"-h", "--help"} & set(sys.argv[1:]))
 
 
-def preset_help(what: str) -> str:
-    """The presets, listed when help is asked for (listing them imports every experiment, about
-    2 s: too slow for every command's start)."""
-    if not {"-h", "--help"} & set(sys.argv[1:]):
-        return "run configuration, EXPERIMENT/NAME, e.g. claw/quick" if what == "runs" else what
-    if what == "runs":
-        return "run configuration, EXPERIMENT/NAME: one of " + _listing(sorted(run_presets()))
-    each = [
-        f"{name}: {_listing(list(load_experiment(name).presets))}" for name in sorted(EXPERIMENTS)
-    ]
-    return f"{what} ({'; '.join(each)})"
+def experiment_preset_help(text: str) -> str:
+    """`text`, followed when help is printed by every experiment's presets."""
+    if not _asking_for_help():
+        return text
+    each = [f"{n}: {', '.join(load_experiment(n).presets)}" for n in sorted(EXPERIMENTS)]
+    return f"{text} ({'; '.join(each)})"
+
+
+def run_preset_help() -> str:
+    """What `d2bc train --preset` takes; when help is printed, every run configuration."""
+    text = "run configuration, EXPERIMENT/NAME"
+    return f"{text}: one of {', '.join(sorted(run_presets()))}" if _asking_for_help() else (
+        f"{text}, e.g. claw/quick")  # fmt: skip
 
 
 def _run(stage: str):
@@ -92,7 +96,7 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         p.add_argument("experiment", help=f"one of: {', '.join(names) or '(none yet)'}")
         p.add_argument("--out", required=True, help="output folder")
         p.add_argument("--preset", default="quick",
-                       help=preset_help("the experiment's preset (default: quick)"))  # fmt: skip
+                       help=experiment_preset_help("the experiment's preset (default: quick)"))  # fmt: skip
         p.add_argument("--seed", type=int, default=0)
         p.add_argument(
             "--data-dir", help="folder with the CARLA maps and routes (default: $D2BC_DATA_DIR)"
@@ -132,7 +136,7 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=64, help="steering samples per frame")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default="quick",
-                   help=preset_help("the preset the runs were trained with: a run that differs "
+                   help=experiment_preset_help("the preset the runs were trained with: a run that differs "
                    "from its configuration is named by what it changes (default: quick)"))  # fmt: skip
     p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
     p.add_argument(
