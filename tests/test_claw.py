@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 
 import numpy as np
@@ -202,3 +203,62 @@ def test_exact_distance_to_the_valid_region_has_no_half_pixel_floor():
     )
     centres = nearest_valid_distance(points, scene.mask)
     assert centres[0] == pytest.approx(6.0) and centres[1] == pytest.approx(math.hypot(0.75, 0.5))
+
+
+def test_sample_sweep_scores_each_policy_under_each_sampler_it_takes(tmp_path, monkeypatch, capsys):
+    """`d2bc sample-sweep claw`: a row per policy and sampler of its family (the deterministic
+    policy once), the quality columns and both latencies, a page and its figure; a sampler
+    the schedule cannot run is refused before any work."""
+    from d2bc.cli import main
+    from d2bc.experiments import claw
+
+    kinds = ("mse_bc", "diffusion_bc", "flow_2bc")
+    monkeypatch.setitem(claw.PRESETS, "tiny", claw.ClawPreset(**{**TINY, "fractions": (1.0,),
+                                                                 "kinds": kinds}))  # fmt: skip
+    args = argparse.Namespace(out=str(tmp_path / "c"), preset="tiny", seed=0, no_progress=True)
+    assert claw.EXPERIMENT.reproduce(args) == 0
+    runs = [str(tmp_path / "c" / "runs" / f"{slug}-100") for slug in
+            ("mse-bc", "diffusion-bc", "flow-2bc-exp")]  # fmt: skip
+    out = tmp_path / "sweep"
+    samplers = ["ddpm", "ddim-2", "euler-2", "midpoint-1"]
+    command = ["sample-sweep", "claw", *runs, "--out", str(out), "--repeats", "2",
+               "--samples", "8", "--no-progress", "--samplers"]  # fmt: skip
+    assert main([*command, *samplers]) == 0
+    with open(out / "sample_sweep.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["method"], r["sampler"]) for r in rows] == [
+        ("MSE-BC", "(deterministic)"), ("Diffusion-BC", "ddpm"), ("Diffusion-BC", "ddim-2"),
+        ("Flow-2BC", "euler-2"), ("Flow-2BC", "midpoint-1"),
+    ]  # fmt: skip
+    assert [r["network_passes"] for r in rows] == ["1", "5", "2", "2", "2"]  # ddpm: T = 5
+    assert [r["chain"] for r in rows[1:]] == ["compiled chain"] * 3 + ["compiled step"]
+    for row in rows:
+        assert 0 <= float(row["mode_coverage"]) <= 1 and float(row["mean_distance"]) >= 0
+        assert float(row["ms_per_action_batch1"]) > 0 and float(row["ms_per_action_batch32"]) > 0
+    assert (out / "figures" / "sample_sweep.png").is_file()
+    assert "| Flow-2BC | flow-2bc-exp-100 | midpoint-1 |" in (out / "sample_sweep.md").read_text()
+    before = (out / "sample_sweep.csv").read_bytes()
+    capsys.readouterr()
+    assert main([*command, "ddim-9"]) == 2
+    assert "diffusion.ddim_steps = 9 is invalid" in capsys.readouterr().err
+    assert main([*command, "ddim9"]) == 2
+    assert "sampler 'ddim9' is invalid" in capsys.readouterr().err
+    assert (out / "sample_sweep.csv").read_bytes() == before  # nothing written
+
+
+def test_claw_alpha_trains_every_schedule_beside_diffusion_bc(tmp_path, monkeypatch):
+    from d2bc.experiments import claw, claw_alpha
+
+    tiny = {**TINY, "fractions": (1.0,), "kinds": claw_alpha.KINDS, "alphas": claw_alpha.SCHEDULES}
+    monkeypatch.setitem(claw_alpha.PRESETS, "tiny", claw.ClawPreset(**tiny))
+    args = argparse.Namespace(out=str(tmp_path / "a"), preset="tiny", seed=0, no_progress=True)
+    assert claw_alpha.EXPERIMENT.reproduce(args) == 0
+    with open(tmp_path / "a" / "results.csv") as f:
+        methods = sorted(r["method"] for r in csv.DictReader(f))
+    assert methods == sorted(
+        ["Diffusion-BC", "Diffusion-2BC (exponential)", "Diffusion-2BC (cosine)",
+         "Diffusion-2BC (linear)", *(f"Diffusion-2BC (fixed {v})" for v in (0.1, 0.3, 0.5, 0.7))]
+    )  # fmt: skip
+    config = json.loads((tmp_path / "a" / "runs" / "diffusion-2bc-cosine-100" / "config.json")
+                        .read_text())  # fmt: skip
+    assert config["run"]["train"]["alpha"]["name"] == "cosine"

@@ -23,7 +23,7 @@ def test_every_command_has_help(command, capsys):
 
 def test_unknown_experiment(tmp_path, capsys):
     assert main(["reproduce", "carla-moon", "--out", str(tmp_path)]) == 2
-    expected = "['carla-free', 'carla-route', 'carracing', 'claw']"
+    expected = "['carla-free', 'carla-route', 'carracing', 'claw', 'claw-alpha']"
     assert (
         f"experiment 'carla-moon' is unknown: expected one of {expected}" in capsys.readouterr().err
     )
@@ -34,7 +34,7 @@ def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys)
     out = tmp_path / "out"
     assert main(["reproduce", experiment, "--preset", "huge", "--out", str(out)]) == 2
     presets = {
-        "claw": "['paper', 'quick', 'quick-90']",
+        "claw": "['paper', 'quick', 'quick-90', 'quick-flow']",
         "carracing": "['paper', 'quick']",
         "carla-free": "['medium', 'paper', 'quick', 'quick-ablation']",
     }.get(experiment, "['medium', 'paper', 'quick']")

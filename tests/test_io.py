@@ -29,7 +29,7 @@ def trained_like(kind: str):
     return policy.eval()
 
 
-@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc", "diffusion_2bc"])
+@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc", "diffusion_2bc", "flow_bc", "flow_2bc"])
 def test_round_trip_gives_identical_actions(tmp_path, kind):
     policy = trained_like(kind)
     save_policy(policy, tmp_path / "p", {"epoch": 3})
@@ -44,8 +44,9 @@ def test_round_trip_gives_identical_actions(tmp_path, kind):
     assert config["metadata"] == {"epoch": 3}
 
 
-def test_inference_artefact_excludes_the_aux_head(tmp_path):
-    save_policy(trained_like("diffusion_2bc"), tmp_path / "p")
+@pytest.mark.parametrize("kind", ["diffusion_2bc", "flow_2bc"])
+def test_inference_artefact_excludes_the_aux_head(tmp_path, kind):
+    save_policy(trained_like(kind), tmp_path / "p")
     keys = load_file(str(tmp_path / "p" / "model.safetensors")).keys()
     assert keys and not any(k.startswith("aux_head") for k in keys)
     assert load_policy(tmp_path / "p").aux_head is None
@@ -188,3 +189,23 @@ def test_an_evaluation_can_replace_the_saved_sampler(tmp_path):
     assert (tmp_path / "p" / "config.json").read_text() == saved
     with pytest.raises(D2BCError, match=r"diffusion\.ddim_steps = 500 is invalid"):
         load_policy(tmp_path / "p", sampler={"sampler": "ddim", "ddim_steps": 500})
+
+
+def test_an_evaluation_can_name_the_sampler_by_its_spelling(tmp_path):
+    """`load_policy(sampler="euler-2")` replaces a flow policy's sampler; a diffusion sampler
+    for a flow policy (or the reverse) and a misspelt one are refused by name."""
+    save_policy(trained_like("flow_bc"), tmp_path / "flow")
+    save_policy(trained_like("diffusion_bc"), tmp_path / "ddpm")
+    save_policy(trained_like("mse_bc"), tmp_path / "mse")
+    flow = load_policy(tmp_path / "flow", sampler="midpoint-2")
+    assert (flow.config.flow.solver, flow.config.flow.steps) == ("midpoint", 2)
+    assert flow.config.sampler_name == "midpoint-2"
+    assert load_policy(tmp_path / "ddpm", sampler="ddim-5").config.sampler_name == "ddim-5"
+    with pytest.raises(D2BCError, match=r"'ddim-5' is a diffusion sampler; a Flow-BC policy"):
+        load_policy(tmp_path / "flow", sampler="ddim-5")
+    with pytest.raises(D2BCError, match=r"'euler-4' is a flow sampler; a Diffusion-BC policy"):
+        load_policy(tmp_path / "ddpm", sampler="euler-4")
+    with pytest.raises(D2BCError, match=r"a MSE-BC policy samples nothing"):
+        load_policy(tmp_path / "mse", sampler="euler-4")
+    with pytest.raises(D2BCError, match=r"sampler 'euler4' is invalid: expected one of ddpm"):
+        load_policy(tmp_path / "flow", sampler="euler4")

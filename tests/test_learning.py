@@ -1,12 +1,15 @@
-"""A conditional bimodal toy task: MSE-BC regresses to the mean, diffusion keeps both modes."""
+"""A conditional bimodal toy task: MSE-BC regresses to the mean, diffusion and flow matching
+keep both modes."""
 
 from __future__ import annotations
+
+import functools
 
 import pytest
 import torch
 
 from conftest import tiny_policy_config
-from d2bc.policies import build_policy
+from d2bc.policies import FlowConfig, build_policy
 
 MODES = {0: 0.8, 1: 0.4}  # image class -> the two valid actions are +m and -m
 
@@ -21,6 +24,7 @@ def toy_batch(n: int, g: torch.Generator) -> tuple[dict[str, torch.Tensor], torc
     return {"obs": obs, "action": (sign * magnitude)[:, None]}, cls
 
 
+@functools.cache
 def train_toy(kind: str, steps: int = 700, alpha: float = 0.3):
     torch.manual_seed(0)
     policy = build_policy(tiny_policy_config(kind, num_steps=20))
@@ -47,14 +51,32 @@ def test_mse_bc_predicts_near_the_mean(eval_obs):
     assert actions.abs().max() < 0.25
 
 
-@pytest.mark.parametrize("kind", ["diffusion_bc", "diffusion_2bc"])
-def test_diffusion_covers_both_modes(kind, eval_obs):
+@pytest.mark.parametrize(
+    ("kind", "sampler"),
+    [
+        ("diffusion_bc", None),
+        ("diffusion_2bc", None),
+        ("flow_bc", None),  # 10 Euler steps
+        ("flow_bc", ("midpoint", 5)),  # as many network passes as 10 Euler steps
+        ("flow_2bc", None),
+    ],
+)
+def test_generative_policies_cover_both_modes(kind, sampler, eval_obs):
     obs, cls = eval_obs
     policy = train_toy(kind)
-    actions = policy.act(obs, 200, torch.Generator().manual_seed(0))[..., 0]
+    own = policy.config.flow
+    if sampler:  # the cached policy, sampled another way (restored after)
+        policy.config.flow = FlowConfig(steps=sampler[1], solver=sampler[0])
+    try:
+        actions = policy.act(obs, 200, torch.Generator().manual_seed(0))[..., 0]
+    finally:
+        policy.config.flow = own
     for i in range(len(obs)):
         m = MODES[int(cls[i])]
         near_plus = ((actions[i] - m).abs() < 0.2).float().mean()
         near_minus = ((actions[i] + m).abs() < 0.2).float().mean()
-        assert near_plus >= 0.35, (i, near_plus.item())
-        assert near_minus >= 0.35, (i, near_minus.item())
+        # Both modes kept (a one-mode policy leaves one near 0), and little mass between
+        # them (an averaging one puts it near 0); the balance is the model's learnt weight.
+        assert near_plus >= 0.3, (i, near_plus.item())
+        assert near_minus >= 0.3, (i, near_minus.item())
+        assert near_plus + near_minus >= 0.8, (i, (near_plus + near_minus).item())

@@ -94,10 +94,18 @@ def _batch(config, n=16, seed=0):
     return {"obs": obs, "action": action}
 
 
-def test_alpha_zero_is_exactly_the_diffusion_bc_loss():
+# Each generative policy and its 2BC variant, with the name of the generative loss term.
+TWO_BC = pytest.mark.parametrize(
+    ("base", "two_bc", "term"),
+    [("diffusion_bc", "diffusion_2bc", "dbc"), ("flow_bc", "flow_2bc", "fm")],
+)
+
+
+@TWO_BC
+def test_alpha_zero_is_exactly_the_generative_loss(base, two_bc, term):
     torch.manual_seed(0)
-    d2 = build_policy(tiny_policy_config("diffusion_2bc"))
-    d1 = build_policy(tiny_policy_config("diffusion_bc"))
+    d2 = build_policy(tiny_policy_config(two_bc))
+    d1 = build_policy(tiny_policy_config(base))
     d1.load_state_dict(d2.inference_state_dict())
     batch = _batch(d1.config)
     torch.manual_seed(1)
@@ -105,12 +113,13 @@ def test_alpha_zero_is_exactly_the_diffusion_bc_loss():
     torch.manual_seed(1)
     terms = d2.loss(batch, alpha=0.0)
     assert torch.equal(terms["loss"], l1)
-    assert torch.equal(terms["dbc"], l1)
+    assert torch.equal(terms[term], l1)
 
 
-def test_alpha_one_trains_only_the_regression_path():
+@TWO_BC
+def test_alpha_one_trains_only_the_regression_path(base, two_bc, term):
     torch.manual_seed(0)
-    policy = build_policy(tiny_policy_config("diffusion_2bc"))
+    policy = build_policy(tiny_policy_config(two_bc))
     terms = policy.loss(_batch(policy.config), alpha=1.0)
     terms["loss"].backward()
     assert torch.equal(terms["loss"], terms["mse"])
@@ -119,15 +128,38 @@ def test_alpha_one_trains_only_the_regression_path():
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters())
 
 
-def test_alpha_mixes_terms():
+@TWO_BC
+def test_the_encoder_gradient_splits_exactly_by_alpha(base, two_bc, term):
+    """The 2BC gradient split: at alpha = 0.3 the encoder's gradient is 0.3 times the
+    regression term's plus 0.7 times the generative term's, each taken on its own."""
     torch.manual_seed(0)
-    policy = build_policy(tiny_policy_config("diffusion_2bc"))
+    policy = build_policy(tiny_policy_config(two_bc))
+    batch = _batch(policy.config)
+
+    def encoder_grad(weigh):
+        policy.zero_grad()
+        torch.manual_seed(1)  # the same timesteps and noise in every pass
+        weigh(policy.loss(batch, alpha=0.3)).backward()
+        return torch.cat([p.grad.flatten() for p in policy.encoder.parameters()])
+
+    total = encoder_grad(lambda t: t["loss"])
+    mse = encoder_grad(lambda t: t["mse"])
+    generative = encoder_grad(lambda t: t[term])
+    scale = float(total.abs().max())  # float rounding, relative to the gradient's size
+    torch.testing.assert_close(total, 0.3 * mse + 0.7 * generative, atol=1e-5 * scale, rtol=1e-5)
+    assert mse.abs().sum() > 0 and generative.abs().sum() > 0
+
+
+@TWO_BC
+def test_alpha_mixes_terms(base, two_bc, term):
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config(two_bc))
     terms = policy.loss(_batch(policy.config), alpha=0.3)
-    expected = 0.3 * terms["mse"] + 0.7 * terms["dbc"]
+    expected = 0.3 * terms["mse"] + 0.7 * terms[term]
     torch.testing.assert_close(terms["loss"], expected)
 
 
-@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc", "diffusion_2bc"])
+@pytest.mark.parametrize("kind", ["mse_bc", "diffusion_bc", "diffusion_2bc", "flow_bc", "flow_2bc"])
 def test_same_seed_same_actions_and_bounds(kind):
     torch.manual_seed(0)
     policy = build_policy(tiny_policy_config(kind))
@@ -367,3 +399,54 @@ def test_observation_shape_mismatch_is_a_clear_error():
     policy = build_policy(tiny_policy_config("mse_bc"))
     with pytest.raises(D2BCError, match="does not match"):
         policy.act(torch.zeros(1, 3, 16, 16, dtype=torch.uint8))
+
+
+@pytest.mark.parametrize(
+    ("solver", "steps", "batch", "samples"), [("euler", 4, 2, 3), ("midpoint", 2, 1, 2)]
+)
+def test_compiled_flow_sampling_matches_the_pytorch_loop(solver, steps, batch, samples):
+    """Flow sampling on the compiled CPU step gives the PyTorch path's samples from the same
+    generator (Euler: the whole chain in one compiled call; midpoint: a step per pass)."""
+    from d2bc.policies.denoiser_cpu import torch_steps_only
+
+    torch.manual_seed(0)
+    config = PolicyConfig(kind="flow_bc")
+    config.flow.solver, config.flow.steps = solver, steps
+    policy = build_policy(config).eval()
+    features = torch.randn(batch, policy.config.feature_dim)
+    with torch.no_grad():
+        compiled = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
+        with torch_steps_only():
+            loop = policy.sample_from_features(features, samples, torch.Generator().manual_seed(3))
+    assert compiled.shape == (batch, samples, 2)
+    torch.testing.assert_close(compiled, loop, atol=2e-5, rtol=1e-5)
+
+
+def test_euler_flow_sampling_matches_diffusers_flow_match_euler():
+    """Oracle: diffusers' FlowMatchEulerDiscreteScheduler, given the same times (sigmas) and
+    the same velocity network, takes the same Euler steps from the same initial noise."""
+    from diffusers import FlowMatchEulerDiscreteScheduler
+
+    torch.manual_seed(0)
+    policy = build_policy(tiny_policy_config("flow_bc")).eval()
+    policy.config.flow.steps = 5
+    features = torch.randn(3, policy.config.feature_dim)
+    denoiser = policy.denoiser
+    with torch.no_grad():
+        ours = policy.sample_from_features(features, 2, torch.Generator().manual_seed(7))
+        x = torch.randn((6, 1), generator=torch.Generator().manual_seed(7))
+        obs_token = denoiser.observation_token(features).repeat_interleave(2, 0)
+        scheduler = FlowMatchEulerDiscreteScheduler()
+        scheduler.set_timesteps(sigmas=[1.0, 0.8, 0.6, 0.4, 0.2])
+        for sigma, timestep in zip(scheduler.sigmas[:-1], scheduler.timesteps, strict=True):
+            time_input = sigma.reshape(1, 1).float()
+            v = denoiser.predict_noise(x, denoiser.time_token(time_input), obs_token)
+            x = scheduler.step(v, timestep, x).prev_sample
+    torch.testing.assert_close(ours.reshape(6, 1), x, atol=1e-5, rtol=1e-5)
+
+
+def test_flow_policies_refuse_classifier_free_guidance():
+    from d2bc.errors import D2BCError
+
+    with pytest.raises(D2BCError, match=r"flow policies take no classifier-free guidance"):
+        build_policy(tiny_policy_config("flow_bc", context_dropout=0.1))

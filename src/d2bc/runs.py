@@ -194,3 +194,18 @@ def _restartable(run: RunDir, config: RunConfig, present: list[str]) -> bool:
         return not config_differences(run.config(), config)
     except D2BCError:
         return False
+
+
+def resolve_policy_dir(path: Path) -> tuple[RunDir, Path]:
+    """(run, policy folder) for a finished run folder or one of its checkpoints."""
+    if (path / "model.safetensors").is_file():
+        run = RunDir(path.parent if path.name == "policy" else path.parent.parent)
+        return run, path
+    if RunDir(path).finished:
+        return RunDir(path), RunDir(path).policy_dir
+    raise D2BCError(f"{path}: neither a saved policy nor a finished training run")
+
+
+def policy_label(run: RunDir, policy_dir: Path) -> str:
+    """A saved policy's name in tables: its run's, and for a checkpoint also the epoch's."""
+    return run.name if policy_dir.name == "policy" else f"{run.name}-{policy_dir.name}"

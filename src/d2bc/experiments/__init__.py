@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 
 EXPERIMENTS: dict[str, str] = {
     "claw": "d2bc.experiments.claw",
+    "claw-alpha": "d2bc.experiments.claw_alpha",
     "carla-route": "d2bc.experiments.carla_route",
     "carla-free": "d2bc.experiments.carla_free",
     "carracing": "d2bc.experiments.carracing",
@@ -146,6 +147,34 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run("probe"))
+    text = ("the quality-versus-latency curve: each trained policy under each sampler it "
+            "takes (DDPM, Diffusion-X, DDIM, flow Euler steps), its task's quality beside "
+            "milliseconds per action on this machine")  # fmt: skip
+    p = sub.add_parser("sample-sweep", help=text, description=text)
+    p.add_argument("experiment", help="claw or carla-free")
+    p.add_argument("runs", nargs="+", help="training run folders or saved policies")
+    p.add_argument("--out", required=True,
+                   help="folder for sample_sweep.md, sample_sweep.csv and the figure")  # fmt: skip
+    p.add_argument("--samplers", nargs="+",
+                   help="sampler spellings: ddpm, diffusion-xM, ddim-K, ddim-K-xM (diffusion), "
+                   "euler-K, midpoint-K (flow); each policy takes those of its family "
+                   "(default: ddpm diffusion-x16 ddim-1 ddim-2 ddim-5 ddim-10 euler-1 euler-2 "
+                   "euler-4 euler-8)")  # fmt: skip
+    p.add_argument("--repeats", type=int, default=20,
+                   help="timed act calls per latency (their median; default 20)")  # fmt: skip
+    p.add_argument("--samples", type=int, default=None,
+                   help="samples per scene (claw; default 300) or per frame (carla-free: "
+                   "default 64)")  # fmt: skip
+    p.add_argument("--towns", nargs="+", default=["Town01"], choices=["Town01", "Town02"],
+                   help="carla-free: the towns whose junctions are probed (default Town01)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="quick", help="carla-free: the preset the runs were "
+                   "trained with (names a run by what it changes; default: quick)")  # fmt: skip
+    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
+    p.add_argument("--inference-precision", choices=("auto", "fp32", "bf16"),
+                   help="run every policy at this precision instead of its saved one")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run("sample_sweep"))
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "
             "by side: each seed's headline numbers, their mean and spread, beside the paper's")  # fmt: skip
     p = sub.add_parser("seeds", help=text, description=text)

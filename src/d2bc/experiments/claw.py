@@ -1,9 +1,10 @@
 """Claw (paper Sec. 5.2, Table 4): four methods x two data fractions, scored on 7 held-out scenes.
 
-d2bc reproduce claw --preset quick|quick-90|paper --out DIR
+d2bc reproduce claw --preset quick|quick-90|quick-flow|paper --out DIR
 
 `quick` trains the four methods on all the data (about 10 minutes on 2 cores, a newcomer's
-first run); `quick-90` adds Table 4's 90% column (twice as long); `paper` is the paper's setup.
+first run); `quick-90` adds Table 4's 90% column (twice as long); `quick-flow` adds Flow-BC
+and Flow-2BC (beyond the paper) to `quick`; `paper` is the paper's setup.
 
 DIR/data/train.zarr          the (image, valid point) pairs
 DIR/data/eval_scenes.npz     the 7 held-out scenes with their masks
@@ -36,20 +37,22 @@ from d2bc.envs.claw.dataset import (
 )
 from d2bc.envs.claw.generator import OBS_SIZE
 from d2bc.errors import D2BCError
+from d2bc.evaluate.samplers import DEFAULT_SAMPLERS, plan, sweep_rows
 from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, train_all
 from d2bc.experiments.protocol import Context, Experiment
-from d2bc.files import atomic_path
-from d2bc.hardware import precision_name, resolve_device
+from d2bc.files import atomic_path, one_writer
+from d2bc.hardware import describe, precision_name, resolve_device
 from d2bc.policies import AlphaSchedule, DiffusionConfig, Policy, PolicyConfig, load_policy
 from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, read_policy_config
-from d2bc.policies.registry import method_slug, policy_class, policy_kinds
+from d2bc.policies.registry import compared_kinds, method_slug, policy_class
 from d2bc.report import paper_values
 from d2bc.report.claw import write_report
+from d2bc.report.samplers import write_sweep_page
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import read_csv, write_csv
-from d2bc.runs import RunDir
+from d2bc.runs import RunDir, policy_label, resolve_policy_dir
 
 
 @dataclass(frozen=True)
@@ -60,19 +63,22 @@ class Method:
     alpha: AlphaSchedule | None = None
 
 
-# Table 4's two alpha schedules, for every policy trained with one (Diffusion-2BC).
-ALPHAS = (("exp", AlphaSchedule("exponential")), ("fixed", AlphaSchedule("fixed", 0.3)))
+# (run-name suffix, schedule) of each alpha schedule a policy trained with one is run under.
+Alphas = tuple[tuple[str, AlphaSchedule], ...]
+# Table 4's two, for every policy trained with one (Diffusion-2BC).
+ALPHAS: Alphas = (("exp", AlphaSchedule("exponential")), ("fixed", AlphaSchedule("fixed", 0.3)))
 
 
-def methods() -> tuple[Method, ...]:
-    """Table 4's rows: every registered policy, once per alpha schedule if it takes one."""
+def methods(kinds: tuple[str, ...] = (), alphas: Alphas = ALPHAS) -> tuple[Method, ...]:
+    """Table 4's rows: each of `kinds` (default: every compared policy, `compared_kinds`),
+    once per alpha schedule of `alphas` if it takes one."""
     rows = []
-    for kind in policy_kinds():
+    for kind in kinds or compared_kinds():
         cls, slug = policy_class(kind), method_slug(kind)
         if not cls.uses_alpha:
             rows.append(Method(cls.name, slug, kind))
             continue
-        for suffix, alpha in ALPHAS:
+        for suffix, alpha in alphas:
             rows.append(
                 Method(f"{cls.name} ({alpha_label(alpha)})", f"{slug}-{suffix}", kind, alpha)
             )
@@ -136,6 +142,9 @@ class ClawPreset:
     samples_per_scene: int = 300
     objects_per_scene: tuple[int, int] = (1, 3)  # min and max toys in a training scene
     overrides: tuple[str, ...] = field(default_factory=tuple)
+    # The policy kinds it trains; empty: every compared one (the paper's, and plugins').
+    kinds: tuple[str, ...] = ()
+    alphas: Alphas = ALPHAS  # the schedules of each policy that takes one
 
     def run_config(self) -> RunConfig:
         return run_preset(self.run_preset).with_overrides(list(self.overrides))
@@ -145,6 +154,13 @@ PRESETS = {
     "paper": ClawPreset(num_pairs=20_000, run_preset="claw/paper"),
     "quick": ClawPreset(num_pairs=8_000, run_preset="claw/quick", fractions=(1.0,)),
     "quick-90": ClawPreset(num_pairs=8_000, run_preset="claw/quick"),
+    # Beyond the paper: the quick runs and the flow-matching policies beside them.
+    "quick-flow": ClawPreset(
+        num_pairs=8_000,
+        run_preset="claw/quick",
+        fractions=(1.0,),
+        kinds=("mse_bc", "diffusion_bc", "diffusion_2bc", "flow_bc", "flow_2bc"),
+    ),
 }
 
 
@@ -199,7 +215,7 @@ def trainings(exp: ClawPreset, store: Path, seed: int) -> list[Training]:
             run_config(exp, method, fraction, store, seed),
         )
         for fraction in exp.fractions
-        for method in methods()
+        for method in methods(exp.kinds, exp.alphas)
     ]
 
 
@@ -208,16 +224,6 @@ def sample_actions(policy: Policy, scenes, samples: int, seed: int) -> np.ndarra
     obs = torch.from_numpy(np.stack([s.image for s in scenes])).permute(0, 3, 1, 2).contiguous()
     generator = torch.Generator(device=policy.device).manual_seed(seed)
     return policy.act(obs, samples, generator).cpu().numpy()
-
-
-def resolve_policy_dir(path: Path) -> tuple[RunDir, Path]:
-    """(run, policy folder) for a finished run folder or one of its checkpoints."""
-    if (path / "model.safetensors").is_file():
-        run = RunDir(path.parent if path.name == "policy" else path.parent.parent)
-        return run, path
-    if RunDir(path).finished:
-        return RunDir(path), RunDir(path).policy_dir
-    raise D2BCError(f"{path}: neither a saved policy nor a finished training run")
 
 
 def evaluate_stage(
@@ -241,8 +247,7 @@ def evaluate_stage(
         device = resolve_device("auto")
         policy = load_policy(policy_dir, device, precision)
         actions = sample_actions(policy, scenes, samples, seed)
-        # A run's final policy is named after the run; a checkpoint also after its epoch.
-        label = run_dir.name if policy_dir.name == "policy" else f"{run_dir.name}-{policy_dir.name}"
+        label = policy_label(run_dir, policy_dir)
         np.savez_compressed(out / "samples" / f"{label}.npz", actions=actions)
         per_scene = [ClawScores.of(a, s) for a, s in zip(actions, scenes, strict=True)]
         base = {
@@ -277,6 +282,47 @@ def evaluate_stage(
     write_csv(out / "results.csv", results)
     write_csv(out / "results_per_scene.csv", per_scene_rows)
     return rows
+
+
+def sample_sweep(args) -> Path:
+    """`d2bc sample-sweep claw RUN...`: mean distance (both conventions) and mode coverage on
+    the held-out scenes of the runs' experiment folder, under each sampler, beside the
+    milliseconds per action (`d2bc.evaluate.samplers`)."""
+    out, samples = Path(args.out), args.samples or PRESETS["quick"].samples_per_scene
+    policies = [resolve_policy_dir(Path(run)) for run in args.runs]
+    scenes_path = policies[0][0].path.parent.parent / SCENES
+    if not scenes_path.is_file():
+        raise D2BCError(f"{scenes_path}: missing; the runs must lie in a `reproduce claw` folder")
+    for _, policy_dir in policies:
+        check_policy_fits(policy_dir, (ENV_ID,), "sample-sweep claw")
+    labelled = [(d, policy_label(r, d)) for r, d in policies]
+    todo = plan(labelled, args.samplers or DEFAULT_SAMPLERS)
+    scenes, device = load_scenes(scenes_path), resolve_device("auto")
+
+    def quality(policy: Policy) -> dict[str, float]:
+        actions = sample_actions(policy, scenes, samples, args.seed)
+        scores = [ClawScores.of(a, s) for a, s in zip(actions, scenes, strict=True)]
+        return {k: float(np.mean([getattr(s, k) for s in scores]))
+                for k in ("mean_distance", "exact_distance", "mode_coverage")}  # fmt: skip
+
+    with one_writer(out):
+        rows = sweep_rows(todo, quality, device, args.inference_precision, args.repeats,
+                          lambda what: None if args.no_progress else print(what, flush=True))  # fmt: skip
+        write_csv(out / "sample_sweep.csv", rows)
+        settings = {
+            "scenes": f"{len(scenes)} held-out scenes of {scenes_path}",
+            "samples per scene": str(samples),
+            "seed": str(args.seed),
+            "machine": describe(device),
+            "inference precision": args.inference_precision or "saved",
+            "distance": "mask pixels: to the nearest valid pixel centre (the paper's), and to "
+            "the valid region (0 inside)",
+        }
+        quality_columns = {"mean_distance": "mean distance (px)",
+                           "exact_distance": "distance to the region (px)",
+                           "mode_coverage": "mode coverage"}  # fmt: skip
+        return write_sweep_page(out, rows, quality_columns, settings, "Claw: samplers, quality "
+                                "against latency")  # fmt: skip
 
 
 # What a results file must hold to be read (d2bc 0.1's files included); checked on every read.
@@ -373,6 +419,10 @@ class ClawExperiment(Experiment[ClawPreset]):
 
     def report_stage(self, ctx: Context) -> Path:
         return report_stage(ctx.out, ctx.out / SCENES)
+
+    def sample_sweep(self, args) -> int:
+        print(f"sample-sweep: {sample_sweep(args)}")
+        return 0
 
     def results_files(self, out: Path) -> list[Path]:
         return [out / "results.csv", out / "results_per_scene.csv"]

@@ -10,7 +10,7 @@ from typing import TypeVar
 
 from d2bc.config import RunConfig
 from d2bc.errors import D2BCError
-from d2bc.policies.registry import method_name, method_slug, policy_kinds
+from d2bc.policies.registry import compared_kinds, method_name, method_slug
 from d2bc.runs import RunDir, config_differences
 from d2bc.train import train
 
@@ -47,10 +47,10 @@ def train_all(name: str, out: Path, trainings: Iterable[Training], progress: boo
 def method_trainings(
     make_config: Callable[[], RunConfig], store: Path, trainings: int, seed: int
 ) -> list[Training]:
-    """Every registered method `trainings` times (seeds seed, seed + 1, ...) as <slug>-<k>."""
+    """Every compared method (`compared_kinds`) `trainings` times (seeds seed, seed + 1, ...) as <slug>-<k>."""
     plan = []
     for k in range(trainings):
-        for kind in policy_kinds():
+        for kind in compared_kinds():
             config = make_config()
             config.policy.kind = kind
             config.data.store = str(store)

@@ -63,6 +63,7 @@ from d2bc.evaluate.probe import (
     record_frames,
 )
 from d2bc.evaluate.rollouts import Rollout, rollout
+from d2bc.evaluate.samplers import DEFAULT_SAMPLERS, plan, sweep_rows
 from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
 from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, method_trainings, train_all
@@ -76,9 +77,10 @@ from d2bc.policies.registry import method_name, policy_class
 from d2bc.progress import tqdm
 from d2bc.report import driving as report_driving
 from d2bc.report import probe as report_probe
+from d2bc.report.samplers import write_sweep_page
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import write_csv
-from d2bc.runs import RunDir
+from d2bc.runs import RunDir, policy_label, resolve_policy_dir
 
 
 # --------------------------------------------------------------------------- run configurations
@@ -409,7 +411,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 if replace(own, **fields) == own:
                     continue  # the preset's own sampler: the sweep rows already hold it
                 sampled = evaluator_with(termination=main, sampler=fields)
-                diffusion = [c for c in best if not _deterministic(c)]
+                diffusion = [c for c in best if _sampler_family(c) == "diffusion"]
                 sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress, executor)
         write_csv(out / "rollouts.csv", log.rows)
         self.compute_stage(out, runs, exp)
@@ -517,6 +519,57 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         atomic_write_bytes(page, report_probe.probe_page(pooled_rows, settings).encode())
         return page
 
+    def sample_sweep(self, args) -> int:
+        """`d2bc sample-sweep carla-free RUN...`: the junction probe's commitment (T-stems on
+        their ambiguous frames, and every approach on its decisive frames) under each sampler,
+        beside the milliseconds per action (`d2bc.evaluate.samplers`)."""
+        ctx = Context.of(args)
+        self.check(ctx)  # the preset and the data folder
+        if self.route_conditioned:
+            raise D2BCError(f"sample-sweep {self.name}: the probe measures route-free policies "
+                            "(carla-free)")  # fmt: skip
+        config = ProbeConfig(samples=args.samples or ProbeConfig.samples, seed=ctx.seed)
+        found = [resolve_policy_dir(Path(run)) for run in args.runs]
+        ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
+        for _, policy_dir in found:
+            check_policy_fits(policy_dir, ids, f"sample-sweep {self.name}")
+        todo = plan([(d, policy_label(r, d)) for r, d in found], args.samplers or DEFAULT_SAMPLERS)
+        specs = {read_observation_spec(d) for _, d in found}
+        if len(specs) > 1:
+            raise D2BCError(f"sample-sweep {self.name}: the policies see different inputs "
+                            f"({len(specs)} observation specs); sweep them one kind at a time")  # fmt: skip
+        (spec,) = specs
+        frames = {t: record_frames(t, spec, config, ctx.data_dir) for t in args.towns}
+        scopes = {"t_stems_ambiguous": (True, "ambiguous"), "all_decisive": (False, "decisive")}
+
+        def quality(policy: Policy) -> dict[str, float]:
+            scores = {}
+            for town, town_frames in frames.items():
+                result = probe(town_frames, policy_steerer(policy, config), config)
+                rows = result.approach_rows(config)
+                for scope, (stems, frame_set) in scopes.items():
+                    scores[f"{town}_{scope}"] = pooled(rows, config, stems, frame_set)["commitment"]
+            return scores
+
+        out = ctx.out
+        with one_writer(out):
+            rows = sweep_rows(todo, quality, resolve_device("auto"), ctx.inference_precision,
+                              args.repeats,
+                              lambda what: print(what, flush=True) if ctx.progress else None)  # fmt: skip
+            write_csv(out / "sample_sweep.csv", rows)
+            columns = {f"{t}_{scope}": f"{t} commitment, {label}" for t in frames
+                       for scope, label in (("t_stems_ambiguous", "T-stems (ambiguous frames)"),
+                                            ("all_decisive", "all (decisive frames)"))}  # fmt: skip
+            settings = {"towns": ", ".join(frames), "samples per frame": str(config.samples),
+                        "seed": str(ctx.seed), "machine": describe(resolve_device("auto")),
+                        "inference precision": ctx.inference_precision or "saved",
+                        "commitment": "the junction probe's share of samples in some exit's "
+                        "mode (`d2bc probe`)"}  # fmt: skip
+            page = write_sweep_page(out, rows, columns, settings,
+                                    f"{self.name}: samplers, commitment against latency")  # fmt: skip
+        print(f"sample-sweep: {page}")
+        return 0
+
     def report_stage(self, ctx: Context) -> Path:
         return report_driving.write_report(ctx.out, self.name, self.route_conditioned, ctx.data_dir)
 
@@ -527,9 +580,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         return report_driving.headline(out, self.route_conditioned)
 
 
-def _deterministic(ckpt: Checkpoint) -> bool:
-    """A policy without sampling noise: no sampler to compare."""
-    return policy_class(read_policy_config(ckpt.path)["kind"]).deterministic
+def _sampler_family(ckpt: Checkpoint) -> str:
+    """Which samplers a saved policy takes ("diffusion", "flow"; "" for a deterministic one)."""
+    return policy_class(read_policy_config(ckpt.path)["kind"]).sampler_family
 
 
 class _Evaluator:
@@ -630,11 +683,10 @@ class _Evaluator:
             f"{ckpt.run} epoch {ckpt.epoch} {town}",
         )  # fmt: skip
         steps = max(r.steps for r in results)
-        d = policy.config.diffusion
         extra = {
             "testbed": testbed_label(self.exp.testbed),
             "termination": self.termination,
-            "sampler": "" if policy.deterministic else d.sampler_name,
+            "sampler": policy.config.sampler_name,
             "horizon": self.exp.horizon,
             "inference_precision": precision_name(policy.config.inference_precision, self.device),
             "wall_s": round(time.perf_counter() - start, 2),

@@ -157,6 +157,12 @@ class Experiment(ABC, Generic[P]):
             f"probe {self.name}: the junction probe measures driving policies (carla-free)"
         )
 
+    def sample_sweep(self, args: argparse.Namespace) -> int:
+        raise D2BCError(
+            f"sample-sweep {self.name}: offered for claw and carla-free, whose quality "
+            "measures (mode coverage, the junction probe) score a policy's samples"
+        )
+
     def reproduce(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)

@@ -1,11 +1,13 @@
-"""The method: one shared visual encoder and three policies (MSE-BC, Diffusion-BC, Diffusion-2BC)."""
+"""The method: one shared visual encoder and three policies (MSE-BC, Diffusion-BC, Diffusion-2BC),
+and two beyond the paper (Flow-BC, Flow-2BC)."""
 
 from __future__ import annotations
 
 from d2bc.policies.alpha import ALPHA_SCHEDULES, AlphaSchedule
 from d2bc.policies.base import Policy
-from d2bc.policies.config import DiffusionConfig, PolicyConfig
+from d2bc.policies.config import DiffusionConfig, FlowConfig, PolicyConfig, parse_sampler
 from d2bc.policies.diffusion_bc import Diffusion2BCPolicy, DiffusionBCPolicy
+from d2bc.policies.flow_bc import Flow2BCPolicy, FlowBCPolicy
 from d2bc.policies.io import load_policy, save_policy
 from d2bc.policies.mse_bc import MSEBCPolicy
 from d2bc.policies.normalizer import ActionNormalizer
@@ -38,6 +40,9 @@ __all__ = [
     "Diffusion2BCPolicy",
     "DiffusionBCPolicy",
     "DiffusionConfig",
+    "Flow2BCPolicy",
+    "FlowBCPolicy",
+    "FlowConfig",
     "MSEBCPolicy",
     "Policy",
     "PolicyConfig",
@@ -46,6 +51,7 @@ __all__ = [
     "method_name",
     "method_order",
     "method_slug",
+    "parse_sampler",
     "policy_class",
     "policy_kinds",
     "register_policy",

@@ -34,6 +34,12 @@ class Policy(nn.Module):
     # It is part of every result's fingerprint: change it with the stream, and rollouts of the
     # earlier one are evaluated again, never mixed in. Deterministic policies leave it empty.
     sampling: str = ""
+    # The config section (policy.diffusion, policy.flow) that holds the sampler `act` runs,
+    # which an evaluation's sampler spelling (`parse_sampler`) may replace; "" for none.
+    sampler_family: str = ""
+    # Opt-in policies are trained only by experiments that name them (their `methods`): the
+    # paper's experiments compare the paper's methods; d2bc's own beyond them are opt-in.
+    opt_in: bool = False
 
     @classmethod
     def build(

@@ -6,12 +6,14 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from d2bc.errors import D2BCError
 from d2bc.hardware import PRECISIONS
-from d2bc.policies.registry import policy_kinds
+from d2bc.policies.registry import policy_class, policy_kinds
 from d2bc.typed import check as _check
 from d2bc.typed import from_dict
 
 SAMPLERS = ("ddpm", "ddim")
+FLOW_SOLVERS = ("euler", "midpoint")
 
 
 @dataclass
@@ -75,6 +77,58 @@ class DiffusionConfig:
 
 
 @dataclass
+class FlowConfig:
+    """The flow-matching policies' sampler (`flow_bc`, `flow_2bc`; beyond the paper).
+
+    Training needs no setting here: s ~ U(0, 1) and the straight path x_s = (1 - s) a + s eps
+    (rectified flow: Liu et al. 2022; Lipman et al. 2023), with `diffusion.noise_draws` shared
+    with the diffusion policies. Sampling integrates dx/ds from s = 1 (noise) to 0 in `steps`
+    equal steps. The default, 10 Euler steps (step 0.1), is pi0's (Black et al. 2024)."""
+
+    steps: int = 10
+    solver: str = "euler"
+
+    @property
+    def sampler_name(self) -> str:
+        """euler-10, midpoint-2, ...: the spelling `parse_sampler` reads."""
+        return f"{self.solver}-{self.steps}"
+
+    def validate(self) -> None:
+        _check(self.steps >= 1, "flow.steps", self.steps, "an integer >= 1")
+        _check(self.solver in FLOW_SOLVERS, "flow.solver", self.solver, f"one of {FLOW_SOLVERS}")
+
+
+SAMPLER_SPELLINGS = "ddpm, diffusion-xM, ddim-K, ddim-K-xM (diffusion); euler-K, midpoint-K (flow)"
+
+
+def parse_sampler(name: str) -> tuple[str, dict[str, Any]]:
+    """A sampler's spelling (`DiffusionConfig.sampler_name`, `FlowConfig.sampler_name`) as
+    (the config section it sets, "diffusion" or "flow"; the fields it sets there)."""
+    parts = name.split("-")
+
+    def count(text: str) -> int | None:
+        return int(text) if text.isdigit() and int(text) >= 1 else None
+
+    def extra(text: str) -> int | None:
+        return int(text[1:]) if text[:1] == "x" and text[1:].isdigit() else None
+
+    fields: dict[str, Any] | None = None
+    if name == "ddpm":
+        fields = {"sampler": "ddpm", "extra_steps": 0}
+    elif len(parts) == 2 and parts[0] == "diffusion" and extra(parts[1]) is not None:
+        fields = {"sampler": "ddpm", "extra_steps": extra(parts[1])}
+    elif parts[0] == "ddim" and len(parts) in (2, 3) and count(parts[1]):
+        m = extra(parts[2]) if len(parts) == 3 else 0
+        if m is not None:
+            fields = {"sampler": "ddim", "ddim_steps": count(parts[1]), "extra_steps": m}
+    elif len(parts) == 2 and parts[0] in FLOW_SOLVERS and count(parts[1]):
+        return "flow", {"solver": parts[0], "steps": count(parts[1])}
+    if fields is None:
+        raise D2BCError(f"sampler {name!r} is invalid: expected one of {SAMPLER_SPELLINGS}")
+    return "diffusion", fields
+
+
+@dataclass
 class PolicyConfig:
     """Architecture of one policy. Environments change shapes and widths here, never in code."""
 
@@ -95,10 +149,19 @@ class PolicyConfig:
     aux_hidden: tuple[int, ...] = (2048, 512, 128, 32)
     aux_dropout: float = 0.3
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    flow: FlowConfig = field(
+        default_factory=FlowConfig, metadata={"absent": {"steps": 10, "solver": "euler"}}
+    )
     # The encoder's precision in `act` (the denoiser stays fp32: in bf16 its tiny steps run
     # slower on CPUs, and rounding would compound over the steps). Configs saved before this
     # field existed ran fp32, and load so.
     inference_precision: str = field(default="auto", metadata={"absent": "fp32"})
+
+    @property
+    def sampler_name(self) -> str:
+        """The spelling of the sampler `act` runs ("" for a deterministic policy)."""
+        family = policy_class(self.kind).sampler_family
+        return getattr(self, family).sampler_name if family else ""
 
     @property
     def feature_dim(self) -> int:
@@ -149,6 +212,7 @@ class PolicyConfig:
             f"one of {PRECISIONS}",
         )
         self.diffusion.validate()
+        self.flow.validate()
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from d2bc.policies.auxiliary import AuxiliaryRegression
 from d2bc.policies.base import LossTerms, Policy
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.denoiser import TransformerDenoiser
-from d2bc.policies.encoder import mlp
 from d2bc.policies.mse_bc import regression_loss
 from d2bc.policies.normalizer import ActionNormalizer
 from d2bc.policies.registry import register_policy
@@ -19,6 +19,8 @@ class DiffusionBCPolicy(Policy):
     kind, name = "diffusion_bc", "Diffusion-BC"
     # d2bc 0.1 drew each step's noise on its own and ran a NumPy step on CPUs.
     sampling = "noise in one draw per call; compiled chain on CPUs"
+    sampler_family = "diffusion"
+    generative_term = "dbc"
 
     def __init__(self, config: PolicyConfig, normalizer: ActionNormalizer | None = None) -> None:
         super().__init__(config, normalizer)
@@ -41,6 +43,8 @@ class DiffusionBCPolicy(Policy):
         drop = torch.rand(batch, device=target.device) < p_drop if p_drop > 0 else None
         predicted = self.denoiser(features, noisy, self.schedule.time_input(index), drop)
         return regression_loss(predicted, noise)
+
+    generative_loss = diffusion_loss  # what the 2BC head's `AuxiliaryRegression` weighs
 
     def loss_from_features(
         self, features: torch.Tensor, target: torch.Tensor, alpha: float
@@ -87,48 +91,8 @@ class DiffusionBCPolicy(Policy):
 
 
 @register_policy
-class Diffusion2BCPolicy(DiffusionBCPolicy):
-    """Diffusion-BC plus an auxiliary regression head trained with weight alpha.
-
-    L = alpha L_MSE + (1 - alpha) L_DBC. The head shapes the shared encoder during training
-    only: it is never executed by `act` and is left out of the saved inference artefact.
-    """
+class Diffusion2BCPolicy(AuxiliaryRegression, DiffusionBCPolicy):
+    """Diffusion-BC plus an auxiliary regression head trained with weight alpha (the paper's
+    method): L = alpha L_MSE + (1 - alpha) L_DBC, the head used in training only."""
 
     kind, name = "diffusion_2bc", "Diffusion-2BC"
-    uses_alpha = True
-
-    @classmethod
-    def build(
-        cls, config: PolicyConfig, normalizer: ActionNormalizer | None, for_inference: bool
-    ) -> Diffusion2BCPolicy:
-        return cls(config, normalizer, with_aux_head=not for_inference)
-
-    def __init__(
-        self,
-        config: PolicyConfig,
-        normalizer: ActionNormalizer | None = None,
-        with_aux_head: bool = True,
-    ) -> None:
-        super().__init__(config, normalizer)
-        self.aux_head = (
-            mlp(
-                [config.feature_dim, *config.aux_hidden, config.action_dim],
-                batch_norm=True,
-                dropout=config.aux_dropout,
-            )
-            if with_aux_head
-            else None
-        )
-
-    def loss_from_features(
-        self, features: torch.Tensor, target: torch.Tensor, alpha: float
-    ) -> LossTerms:
-        if self.aux_head is None:
-            raise RuntimeError("this Diffusion-2BC policy was loaded for inference (no aux head)")
-        dbc = self.diffusion_loss(features, target)
-        mse = regression_loss(self.aux_head(features), target)
-        loss = alpha * mse + (1.0 - alpha) * dbc
-        return {"loss": loss, "mse": mse, "dbc": dbc}
-
-    def inference_state_dict(self) -> dict[str, torch.Tensor]:
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("aux_head.")}

@@ -23,7 +23,7 @@ import d2bc
 from d2bc.errors import D2BCError
 from d2bc.files import atomic_path, atomic_write_json, read_json, sha256_file
 from d2bc.hardware import PRECISIONS, precision_name
-from d2bc.policies.config import PolicyConfig
+from d2bc.policies.config import PolicyConfig, parse_sampler
 from d2bc.policies.normalizer import ActionNormalizer
 from d2bc.policies.observation import ObservationSpec
 
@@ -142,14 +142,15 @@ def load_policy(
     device: str | torch.device = "cpu",
     inference_precision: str | None = None,
     weights: str = "ema",
-    sampler: Mapping[str, Any] | None = None,
+    sampler: str | Mapping[str, Any] | None = None,
 ):
     """Load a saved policy, ready for `act`, in eval mode; `inference_precision` replaces the
-    saved one (an evaluation's `--inference-precision`); `sampler` replaces fields of its
-    `policy.diffusion` (an evaluation's sampler, e.g. {"sampler": "ddim", "ddim_steps": 10});
-    `weights="raw"` loads the raw weights of a policy that also holds their moving average
-    (which `"ema"` prefers)."""
+    saved one (an evaluation's `--inference-precision`); `sampler` replaces the sampler, by
+    its spelling ("ddim-10", "euler-4": `parse_sampler`) or as fields of `policy.diffusion`
+    (e.g. {"sampler": "ddim", "ddim_steps": 10}); `weights="raw"` loads the raw weights of a
+    policy that also holds their moving average (which `"ema"` prefers)."""
     from d2bc.policies import build_policy  # the registry imports this module
+    from d2bc.policies.registry import policy_class
 
     check_precision_override(inference_precision)
     path = Path(path)
@@ -159,7 +160,20 @@ def load_policy(
     if inference_precision is not None:
         config.inference_precision = inference_precision
     if sampler:
-        config.diffusion = dataclasses.replace(config.diffusion, **sampler)
+        family, fields = (
+            parse_sampler(sampler) if isinstance(sampler, str) else ("diffusion", sampler)
+        )
+        own = policy_class(config.kind)
+        if own.sampler_family != family:
+            raise D2BCError(
+                f"{directory}: sampler {sampler!r} is a {family} sampler; a {own.name} policy "
+                + (
+                    f"takes {own.sampler_family} samplers"
+                    if own.sampler_family
+                    else "samples nothing"
+                )
+            )
+        setattr(config, family, dataclasses.replace(getattr(config, family), **fields))
         config.validate()
     normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
     policy = build_policy(config, normalizer, for_inference=True)

@@ -1,6 +1,6 @@
 """The one list of policies. A policy class declares what the rest of d2bc needs to know (kind,
 display name, whether it samples and the name of its noise stream, whether it takes
-Diffusion-2BC's alpha) and registers itself; policy kinds, method names and order in tables,
+Diffusion-2BC's alpha, whether experiments train it unasked) and registers itself; policy kinds, method names and order in tables,
 run-folder names, result fingerprints and the trainer's alpha handling all come from here.
 
     @register_policy
@@ -36,6 +36,11 @@ def register_policy(cls: Any) -> Any:
 
 def policy_kinds() -> tuple[str, ...]:
     return tuple(_REGISTRY)
+
+
+def compared_kinds() -> tuple[str, ...]:
+    """The kinds an experiment trains when it names none: every registered one not opt-in."""
+    return tuple(kind for kind, cls in _REGISTRY.items() if not cls.opt_in)
 
 
 def policy_class(kind: str) -> Any:

@@ -1,0 +1,152 @@
+"""The quality-versus-latency curve: one trained policy under each sampler it takes
+(`d2bc sample-sweep`). Beyond the paper, which samples with DDPM only.
+
+For each policy and sampler the task measures its quality (Claw: mean distance and mode
+coverage; route-free driving: the junction probe's commitment), and this module measures
+milliseconds per action on this machine, two ways:
+
+    batch 1   one observation, one sample: a controller acting in one environment
+    batched   `BATCH` observations, one sample each, in one call: the per-action share of a
+              vectorised evaluation (`VectorEnv`'s case)
+
+Each time is the median of `repeats` calls after warm-up calls (the first call builds the
+compiled CPU step; a sampler's time tokens are cached on its first call). The observations are
+random frames of the policy's input shape: the time does not depend on what they show.
+
+Every sampler offered here runs on the compiled CPU chain where the chain applies (float32 on
+a CPU, outside autocast): DDPM, Diffusion-X and DDIM as `NoiseSchedule.reverse_steps` rows,
+Euler flow steps as rows (1, h, 0, 0). The midpoint rule (`midpoint-K`, not in the default
+list) runs the compiled step once per network pass from a Python loop. `chain` says which.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from d2bc.errors import D2BCError
+from d2bc.policies import load_policy, parse_sampler
+from d2bc.policies.io import read_policy_config
+from d2bc.policies.registry import method_name, policy_class
+
+# The issue's list: DDPM over all T steps, the authors' Diffusion-X (M = 16), DDIM with
+# 1, 2, 5 and 10 steps, flow matching with 1, 2, 4 and 8 Euler steps.
+DEFAULT_SAMPLERS = ("ddpm", "diffusion-x16", "ddim-1", "ddim-2", "ddim-5", "ddim-10",
+                    "euler-1", "euler-2", "euler-4", "euler-8")  # fmt: skip
+BATCH = 32  # observations in one batched call
+DETERMINISTIC = "(deterministic)"  # the sampler column of a policy that samples nothing
+
+
+@dataclass(frozen=True)
+class SweepPolicy:
+    """One saved policy of the sweep and the samplers it takes from the asked-for list."""
+
+    path: Path
+    label: str  # its name in tables: the run (and epoch where a checkpoint)
+    kind: str
+    samplers: tuple[str, ...]
+
+
+def plan(policies: Sequence[tuple[Path, str]], samplers: Sequence[str]) -> list[SweepPolicy]:
+    """Each (policy folder, label) with the samplers of `samplers` it takes (a deterministic
+    policy: its one action). Every spelling is parsed, and every sampler built on its policy's
+    schedule, before any work: a misspelt or impossible one is refused by name."""
+    families = {name: parse_sampler(name)[0] for name in samplers}
+    found = []
+    for path, label in policies:
+        kind = read_policy_config(path)["kind"]
+        family = policy_class(kind).sampler_family
+        own = tuple(n for n in samplers if families[n] == family) if family else (DETERMINISTIC,)
+        for name in own:
+            if name != DETERMINISTIC:
+                load_policy(path, "cpu", sampler=name)  # refuses e.g. ddim-50 on a 20-step schedule
+        found.append(SweepPolicy(path, label, kind, own))
+    if not any(p.samplers for p in found):
+        raise D2BCError(f"none of the samplers {list(samplers)} applies to any of the policies")
+    return found
+
+
+def chain(name: str) -> str:
+    """How the sampler runs on a CPU: "compiled chain" (one call for every step) or
+    "compiled step" (one call per network pass)."""
+    if name == DETERMINISTIC:
+        return ""
+    family, fields = parse_sampler(name)
+    return "compiled step" if family == "flow" and fields["solver"] != "euler" else "compiled chain"
+
+
+def network_passes(policy) -> int:
+    """Network passes per action: the denoiser's (diffusion, flow) or 1 (a deterministic head)."""
+    family = type(policy).sampler_family
+    if family == "flow":
+        cfg = policy.config.flow
+        return cfg.steps * (2 if cfg.solver == "midpoint" else 1)
+    if family == "diffusion":
+        indices, _ = policy.schedule.reverse_steps(policy.config.diffusion)
+        return len(indices)
+    return 1
+
+
+def latency_ms(policy, repeats: int, seed: int = 0, warmup: int = 3) -> tuple[float, float]:
+    """(ms per action at batch 1, ms per action in a batch of `BATCH`), medians of `repeats`."""
+    g = torch.Generator().manual_seed(seed)
+    shape = tuple(policy.config.obs_shape)
+    one = torch.randint(0, 256, (1, *shape), generator=g, dtype=torch.uint8)
+    many = torch.randint(0, 256, (BATCH, *shape), generator=g, dtype=torch.uint8)
+    times = []
+    for obs in (one, many):
+        generator = torch.Generator(device=policy.device).manual_seed(seed)
+        for _ in range(warmup):
+            policy.act(obs.to(policy.device), 1, generator)
+        seconds = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            policy.act(obs.to(policy.device), 1, generator)
+            seconds.append(time.perf_counter() - start)
+        times.append(1000 * float(np.median(seconds)) / obs.shape[0])
+    return times[0], times[1]
+
+
+# policy -> the task's quality columns for it (e.g. mean_distance, mode_coverage)
+Quality = Callable[[Any], dict[str, float]]
+
+
+def sweep_rows(
+    policies: Sequence[SweepPolicy],
+    quality: Quality,
+    device: torch.device,
+    precision: str | None,
+    repeats: int,
+    progress: Callable[[str], None] = lambda _: None,
+) -> list[dict[str, Any]]:
+    """One row per policy and sampler: its quality, latencies and how it ran."""
+    rows = []
+    for entry in policies:
+        for name in entry.samplers:
+            sampler = None if name == DETERMINISTIC else name
+            progress(f"{entry.label} {name}")
+            policy = load_policy(entry.path, device, precision, sampler=sampler)
+            start = time.perf_counter()
+            scores = quality(policy)
+            quality_s = time.perf_counter() - start
+            batch1, batched = latency_ms(policy, repeats)
+            rows.append(
+                {
+                    "method": method_name(entry.kind),
+                    "run": entry.label,
+                    "sampler": name,
+                    "network_passes": network_passes(policy),
+                    **{k: round(float(v), 4) for k, v in scores.items()},
+                    "ms_per_action_batch1": round(batch1, 3),
+                    f"ms_per_action_batch{BATCH}": round(batched, 3),
+                    "chain": chain(name),
+                    "quality_s": round(quality_s, 1),
+                }
+            )
+    return rows
