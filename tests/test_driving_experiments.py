@@ -432,3 +432,63 @@ def test_route_conditioned_seeds_give_table_5_per_seed(tmp_path, monkeypatch):
     assert len(ran_at) == 1 and ran_at <= {"fp32", "bf16"}
     log.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert {h.precision for h in ROUTE.headline(folders[0])} == ran_at
+
+
+@pytest.fixture(scope="module")
+def tiny_free_runs(tmp_path_factory):
+    """An MSE-BC and a Diffusion-BC run of one tiny epoch on two route-free demonstrations."""
+    from d2bc.experiments.protocol import Context
+
+    tiny = driving.DrivingPreset(
+        "carla-free/quick", trainings=1, demo_routes=2, episode_steps=20,
+        overrides=(*TINY, "train.epochs=1"), terminations=("paper",), samplers=False,
+        variants=(("mse-bc", "mse_bc", ()), ("diffusion-bc", "diffusion_bc", ())),
+    )  # fmt: skip
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(FREE.presets, "tiny-guide", tiny)
+        ctx = Context.of(tiny_args(tmp_path_factory.mktemp("free"), "tiny-guide"))
+        return [str(r) for r in FREE.train_stage(ctx, tiny, FREE.collect_stage(ctx, tiny))]
+
+
+def test_guide_drives_route_free_checkpoints_on_the_route_protocols_routes(
+    tiny_free_runs, tmp_path, monkeypatch, capsys
+):
+    """`d2bc guide`: each checkpoint on the carla-route preset's routes (not drawn), unguided
+    and guided; MSE-BC, one action per observation, drives the same either way."""
+    monkeypatch.setitem(ROUTE.presets, "tiny", tiny_route_preset(horizon=25))
+    out = tmp_path / "guided"
+    command = ["guide", "carla-free", *tiny_free_runs, "--route-preset", "tiny", "--samples",
+               "4", "--data-dir", DATA, "--no-progress"]  # fmt: skip
+    assert main([*command, "--out", str(out)]) == 0
+    rows = read_csv(out / "rollouts.csv")
+    for r in rows:  # named by what they change from the quick preset: "MSE-BC (1 epochs)"
+        r["method"] = r["method"].split(" (")[0]
+    assert Counter((r["group"], r["method"]) for r in rows) == {
+        ("unguided", "MSE-BC"): 2, ("unguided", "Diffusion-BC"): 2,
+        ("guided", "MSE-BC"): 2, ("guided", "Diffusion-BC"): 2,
+    }  # fmt: skip
+    assert {r["route"] for r in rows} == {"eval-0", "eval-1"}
+    mse = {g: [r["distance_m"] for r in rows if r["method"] == "MSE-BC" and r["group"] == g]
+           for g in ("unguided", "guided")}  # fmt: skip
+    assert mse["unguided"] == mse["guided"]
+    assert "# Command-guided mode selection" in (out / "guided.md").read_text()
+    assert (out / "figures" / "guided.png").is_file()
+    capsys.readouterr()
+    assert main(["guide", "carla-route", *tiny_free_runs, "--out", str(tmp_path / "x"),
+                 "--data-dir", DATA]) == 2  # fmt: skip
+    assert "guide drives route-free policies (carla-free)" in capsys.readouterr().err
+
+
+def test_sample_sweep_probes_driving_commitment_under_each_sampler(tiny_free_runs, tmp_path):
+    out = tmp_path / "sweep"
+    assert main(["sample-sweep", "carla-free", *tiny_free_runs, "--out", str(out), "--samplers",
+                 "ddpm", "ddim-2", "euler-2", "--samples", "2", "--repeats", "1", "--data-dir",
+                 DATA, "--no-progress"]) == 0  # fmt: skip
+    rows = read_csv(out / "sample_sweep.csv")
+    assert [(r["method"], r["sampler"]) for r in rows] == [
+        ("MSE-BC", "(deterministic)"), ("Diffusion-BC", "ddpm"), ("Diffusion-BC", "ddim-2")
+    ]  # fmt: skip
+    for row in rows:
+        for scope in ("Town01_t_stems_ambiguous", "Town01_all_decisive"):
+            assert 0.0 <= float(row[scope]) <= 1.0
+    assert "commitment against latency" in (out / "sample_sweep.md").read_text()

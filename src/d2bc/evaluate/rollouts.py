@@ -11,6 +11,7 @@ from d2bc.envs.driving.env import DrivingConfig
 from d2bc.envs.driving.junctions import junction_id
 from d2bc.envs.driving.town import Town
 from d2bc.envs.driving.vector import DrivingVectorEnv
+from d2bc.evaluate.commands import Guidance, command_decider
 from d2bc.evaluate.runner import policy_decider, run_episodes
 from d2bc.policies import Policy
 from d2bc.policies.observation import ObservationSpec
@@ -54,15 +55,22 @@ def rollout(
     progress: bool = False,
     desc: str = "rollouts",
     batch_size: int | None = None,
+    guidance: Guidance | None = None,
 ) -> tuple[list[Rollout], float]:
     """Drive every `options` entry ({"route": ...} or {"start": ...}) to its end.
 
     `spec` says how frames become the policy's input (as in its training). Returns the
     rollouts and the seconds spent in policy calls. The policy call is padded to `batch_size`
     rows (default N); see `runner.policy_decider` for why rollouts do not depend on the batch.
+    With `guidance`, the routes' navigation commands pick among the policy's samples
+    (`commands.command_decider`).
     """
     envs = DrivingVectorEnv(len(options), config)
-    decide = policy_decider(policy, seed, max(batch_size or len(options), len(options)))
+    rows = max(batch_size or len(options), len(options))
+    if guidance is None:
+        decide = policy_decider(policy, seed, rows)
+    else:
+        decide, _ = command_decider(policy, seed, rows, envs, guidance, envs.envs[0].town)
     episodes = run_episodes(decide, envs, options, spec, config.horizon, progress, desc)
     results = []
     for i, (env, info, opts) in enumerate(zip(envs.envs, episodes.infos, options, strict=True)):

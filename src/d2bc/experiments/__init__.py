@@ -175,6 +175,27 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                    help="run every policy at this precision instead of its saved one")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run("sample_sweep"))
+    text = ("command-guided mode selection: route-free driving checkpoints on the "
+            "route-conditioned protocol's routes, unguided and with navigation commands "
+            "picking among their samples")  # fmt: skip
+    p = sub.add_parser("guide", help=text, description=text)
+    p.add_argument("experiment", help="carla-free")
+    p.add_argument("runs", nargs="+", help="training run folders")
+    p.add_argument("--out", required=True, help="folder for guided.md, the rollouts and the figure")
+    p.add_argument("--epochs", type=int, nargs="+", help="only these checkpoints' epochs")
+    p.add_argument("--towns", nargs="+", default=["Town01"], choices=["Town01", "Town02"])
+    p.add_argument("--samples", type=int, default=16,
+                   help="samples per step among which a command picks (default 16)")  # fmt: skip
+    p.add_argument("--route-preset", default="quick",
+                   help="the carla-route preset whose routes are driven (default: quick)")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="the routes' and the sampling seed")
+    p.add_argument("--preset", default="quick", help="the carla-free preset the runs were "
+                   "trained with (names a run by what it changes; default: quick)")  # fmt: skip
+    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
+    p.add_argument("--inference-precision", choices=("auto", "fp32", "bf16"),
+                   help="run every policy at this precision instead of its saved one")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run("guide"))
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "
             "by side: each seed's headline numbers, their mean and spread, beside the paper's")  # fmt: skip
     p = sub.add_parser("seeds", help=text, description=text)

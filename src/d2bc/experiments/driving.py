@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,7 @@ from d2bc.envs.driving.infractions import COLLISION_LINES, TERMINATIONS
 from d2bc.envs.driving.junctions import CLEAR_M
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
+from d2bc.evaluate.commands import Guidance
 from d2bc.evaluate.executors import make_executor
 from d2bc.evaluate.probe import (
     CATEGORIES,
@@ -75,6 +76,7 @@ from d2bc.policies.alpha import alpha_label
 from d2bc.policies.io import check_policy_fits, read_observation_spec, read_policy_config
 from d2bc.policies.registry import method_name, policy_class
 from d2bc.progress import tqdm
+from d2bc.report import commands as report_commands
 from d2bc.report import driving as report_driving
 from d2bc.report import probe as report_probe
 from d2bc.report.samplers import write_sweep_page
@@ -570,6 +572,48 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         print(f"sample-sweep: {page}")
         return 0
 
+    def guide(self, args) -> int:
+        """`d2bc guide carla-free RUN...`: route-free checkpoints on the route-conditioned
+        protocol's routes (the route not drawn), once as they are ("unguided") and once with
+        the routes' navigation commands picking among their samples ("guided",
+        `d2bc.evaluate.commands`); a page of distance and route completion per checkpoint."""
+        from d2bc.experiments import load_experiment
+
+        ctx = Context.of(args)
+        exp = self.check(ctx)
+        if self.route_conditioned:
+            raise D2BCError(f"guide {self.name}: a route-conditioned policy sees its route; "
+                            "guide drives route-free policies (carla-free) by commands")  # fmt: skip
+        routes = load_experiment("carla-route")
+        route_exp = routes.check(replace(ctx, preset=args.route_preset))
+        checkpoints = [c for run in args.runs
+                       for c in run_checkpoints(Path(run), self.table_names(exp))]  # fmt: skip
+        if args.epochs:
+            checkpoints = [c for c in checkpoints if c.epoch in set(args.epochs)]
+        if not checkpoints:
+            raise D2BCError(f"no checkpoints of epochs {sorted(args.epochs or [])} in {args.runs}")
+        ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
+        for ckpt in checkpoints:
+            check_policy_fits(ckpt.path, ids, f"guide {self.name}")
+        guidance = Guidance(samples=args.samples)
+        out = ctx.out
+        with one_writer(out):
+            log = RolloutLog(out)
+            for group, how in (("unguided", None), ("guided", guidance)):
+                evaluate = _Evaluator(routes, route_exp, ctx.seed, ctx.data_dir, ctx.progress,
+                                      precision=ctx.inference_precision, guidance=how,
+                                      hide_route=True)  # fmt: skip
+                sweep(log, group, checkpoints, args.towns, evaluate, ctx.progress)
+            write_csv(out / "rollouts.csv", log.rows)
+            settings = {"routes": f"the carla-route {args.route_preset} preset's "
+                        f"({route_exp.rollouts} per town, seed {ctx.seed}), not drawn",
+                        "towns": ", ".join(args.towns), "samples per step (guided)":
+                        str(guidance.samples), "command look-ahead": f"{guidance.lookahead_m:g} m",
+                        "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
+            page = report_commands.write_guided_page(out, log.rows, settings)
+        print(f"guide: {page}")
+        return 0
+
     def report_stage(self, ctx: Context) -> Path:
         return report_driving.write_report(ctx.out, self.name, self.route_conditioned, ctx.data_dir)
 
@@ -600,8 +644,12 @@ class _Evaluator:
         sampler: dict | None = None,
         precision: str | None = None,
         starts: tuple[int, int] | None = None,
+        guidance: Guidance | None = None,
+        hide_route: bool = False,
     ) -> None:
         self.experiment, self.exp, self.seed = experiment, exp, seed
+        self.guidance = guidance  # navigation commands pick among the policy's samples
+        self.hide_route = hide_route  # the route protocol without the route in the view
         self.data_dir, self.progress = data_dir, progress
         self.rollouts = rollouts or exp.rollouts
         self.starts = starts  # route-free: (starts, rollouts each) instead of the fixed start
@@ -658,6 +706,10 @@ class _Evaluator:
         }
         if self.exp.collision_at != "roadside":
             settings["collision_at"] = self.exp.collision_at
+        if self.hide_route:
+            settings["route_shown"] = False
+        if self.guidance is not None:
+            settings["guidance"] = asdict(self.guidance)
         if self.precision is not None:  # `sweep.fingerprint` puts it in the policy's identity
             settings["inference_precision"] = self.precision
         return settings
@@ -676,11 +728,13 @@ class _Evaluator:
             config = replace(config, infractions=inf)
         if not self.experiment.route_conditioned:
             config = config.for_route_free()
+        if self.hide_route:
+            config = replace(config, show_route=False)
         options = self.options(town)
         start = time.perf_counter()
         results, policy_seconds = rollout(
             policy, config, options, spec, self.seed, self.progress,
-            f"{ckpt.run} epoch {ckpt.epoch} {town}",
+            f"{ckpt.run} epoch {ckpt.epoch} {town}", guidance=self.guidance,
         )  # fmt: skip
         steps = max(r.steps for r in results)
         extra = {

@@ -163,6 +163,12 @@ class Experiment(ABC, Generic[P]):
             "measures (mode coverage, the junction probe) score a policy's samples"
         )
 
+    def guide(self, args: argparse.Namespace) -> int:
+        raise D2BCError(
+            f"guide {self.name}: command-guided driving steers route-free driving policies "
+            "(carla-free)"
+        )
+
     def reproduce(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)

@@ -55,6 +55,9 @@ class DrivingConfig:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     random_route_length: tuple[float, float] = (300.0, 1500.0)  # this project's choice
     route_ahead_m: float = 60.0  # how much of the route is drawn (this project's choice)
+    # The route-conditioned protocol draws the route in the view; False keeps its routes,
+    # checks and scoring without drawing it (a route-free policy driven by commands).
+    show_route: bool = True
     data_dir: str | None = None
 
     def with_testbed(self, testbed: str, termination: str | None = None) -> DrivingConfig:
@@ -198,7 +201,7 @@ class DrivingEnv(gym.Env):
 
     # ------------------------------------------------------------------ outputs
     def _route_ahead(self) -> np.ndarray | None:
-        if not self.config.route_conditioned or self.route is None:
+        if not (self.config.route_conditioned and self.config.show_route) or self.route is None:
             return None
         cum = self.route.cumulative
         end = int(np.searchsorted(cum, cum[self.route_index] + self.config.route_ahead_m))

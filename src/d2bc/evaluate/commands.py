@@ -1,0 +1,125 @@
+"""Command-guided mode selection: a route-free policy driven along a route by navigation
+commands, without retraining (beyond the paper, which names it as future work).
+
+A route-free policy trained on demonstrations that take every exit has several modes at a
+junction. A navigation command from the route picks one at inference:
+
+    command     the manoeuvre (left, straight, right) of the next junction on the route when
+                its entry is at most `lookahead_m` ahead or the car is inside it; else follow
+    sampling    the policy draws `samples` actions for every observation, every step
+    selection   follow: the first sample (the policy's own draw); a turn: the sample whose
+                steering is at the command's quantile among them (`QUANTILES`: left 1/6,
+                straight 1/2, right 5/6, the middles of the lowest, middle and highest thirds;
+                CARLA steers right with positive values)
+
+This is this project's rule, chosen before any evaluation: the samples are not reweighted
+and the sampler is not guided; a mode holding at least a third of the samples on its side is
+the one taken. A deterministic policy's samples are all one action, so a command cannot
+change it: MSE-BC under commands drives exactly as without them. The look-ahead of 20 m is
+this project's choice too (the expert starts its turn look-ahead 7.5 m before a turn; the
+probe's window opens 8 m before the entry).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from d2bc.envs.driving.junctions import turn_kind
+from d2bc.envs.driving.routes import Route
+from d2bc.envs.driving.town import Town
+from d2bc.evaluate.runner import Decide
+from d2bc.policies import Policy
+
+QUANTILES = {"left": 1 / 6, "straight": 1 / 2, "right": 5 / 6}
+COMMANDS = ("follow", *QUANTILES)
+
+
+@dataclass(frozen=True)
+class Guidance:
+    """How commands steer a sampling policy (its fields go into the results' fingerprint)."""
+
+    samples: int = 16
+    lookahead_m: float = 20.0
+
+
+@dataclass(frozen=True)
+class RouteJunction:
+    """One junction the route crosses: route indices of its last point before and first after."""
+
+    entry: int
+    exit: int
+    kind: str  # left | straight | right
+
+
+def route_junctions(town: Town, route: Route) -> list[RouteJunction]:
+    """The junctions along `route`, in order (one that the route starts or ends in is left out:
+    it has no manoeuvre)."""
+    inside = town.lanes.junction[np.asarray(route.nodes)]
+    found, i = [], 0
+    while i < len(inside):
+        if not inside[i]:
+            i += 1
+            continue
+        end = i
+        while end + 1 < len(inside) and inside[end + 1]:
+            end += 1
+        if i > 0 and end + 1 < len(inside):
+            kind = turn_kind(float(route.yaw[i - 1]), float(route.yaw[end + 1]))
+            found.append(RouteJunction(i - 1, end + 1, kind))
+        i = end + 1
+    return found
+
+
+def command_at(route: Route, junctions: list[RouteJunction], index: int, lookahead_m: float) -> str:
+    """The command at route point `index`: the next junction's manoeuvre once its entry is
+    within `lookahead_m` (and until its exit), else "follow"."""
+    here = route.cumulative[index]
+    for j in junctions:
+        if j.exit <= index:
+            continue
+        return j.kind if route.cumulative[j.entry] - here <= lookahead_m else "follow"
+    return "follow"
+
+
+def select(actions: np.ndarray, commands: list[str]) -> np.ndarray:
+    """(B, N, action_dim) samples -> (B, action_dim): per row, the sample its command picks."""
+    chosen = actions[:, 0].copy()
+    for row, command in enumerate(commands):
+        if command == "follow":
+            continue
+        steer = actions[row, :, 0]
+        rank = round(QUANTILES[command] * (len(steer) - 1))
+        chosen[row] = actions[row, int(np.argsort(steer, kind="stable")[rank])]
+    return chosen
+
+
+def command_decider(
+    policy: Policy, seed: int, rows: int, envs, guidance: Guidance, town: Town
+) -> tuple[Decide, list[str]]:
+    """A `decide` over `envs` (a `DrivingVectorEnv` driving routes) that acts on each
+    environment's current command; also the list it appends every step's commands to (for
+    the record: how often each command was active). Padding rows, as in `policy_decider`,
+    keep each environment's noise independent of how many others still run."""
+    generator = torch.Generator(device=policy.device).manual_seed(seed)
+    junctions = {id(env): None for env in envs.envs}
+    seen: list[str] = []
+
+    def decide(obs: np.ndarray) -> np.ndarray:
+        commands = []
+        for env in envs.envs:
+            if junctions[id(env)] is None or junctions[id(env)][0] is not env.route:
+                junctions[id(env)] = (env.route, route_junctions(town, env.route))
+            route, js = junctions[id(env)]
+            commands.append(command_at(route, js, env.route_index, guidance.lookahead_m))
+        seen.extend(commands)
+        batch = torch.from_numpy(np.ascontiguousarray(obs)).to(policy.device)
+        if rows > len(batch):
+            batch = torch.cat([batch, batch[:1].expand(rows - len(batch), *batch.shape[1:])])
+        samples = 1 if policy.deterministic else guidance.samples
+        actions = policy.act(batch, samples, generator)[: len(obs)].float().cpu().numpy()
+        return select(actions, commands)
+
+    return decide, seen
