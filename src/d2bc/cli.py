@@ -202,15 +202,15 @@ def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
             return summary
         policy = read_policy_config(path)
         weights = path / "model.safetensors"
+        # The saved sampler's section: policy.diffusion or policy.flow (none: deterministic).
+        family = policy_class(policy["kind"]).sampler_family
         summary = {
             "kind": "policy",
             "path": str(path),
             "policy": policy["kind"],
             "observation": policy.get("observation"),
             "action": policy.get("action"),
-            "diffusion": None
-            if policy_class(policy["kind"]).deterministic
-            else policy["policy"].get("diffusion"),
+            "sampler": policy["policy"].get(family) if family else None,
             "weights_mb": round(weights.stat().st_size / 2**20, 2) if weights.is_file() else None,
             "metadata": policy.get("metadata"),
         }

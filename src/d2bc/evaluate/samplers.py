@@ -9,9 +9,11 @@ milliseconds per action on this machine, two ways:
     batched   `BATCH` observations, one sample each, in one call: the per-action share of a
               vectorised evaluation (`VectorEnv`'s case)
 
-Each time is the median of `repeats` calls after warm-up calls (the first call builds the
-compiled CPU step; a sampler's time tokens are cached on its first call). The observations are
-random frames of the policy's input shape: the time does not depend on what they show.
+Every configuration is timed side by side, after warm-up calls (the first call builds the
+compiled CPU step; a sampler's time tokens are cached on its first call): in rounds that
+each time every configuration in turn, the median over rounds (`latencies_ms`). The
+observations are random frames of the policy's input shape: the time does not depend on what
+they show.
 
 Every sampler offered here runs on the compiled CPU chain where the chain applies (float32 on
 a CPU, outside autocast): DDPM, Diffusion-X and DDIM as `NoiseSchedule.reverse_steps` rows,
@@ -93,24 +95,48 @@ def network_passes(policy) -> int:
     return 1
 
 
-def latency_ms(policy, repeats: int, seed: int = 0, warmup: int = 3) -> tuple[float, float]:
-    """(ms per action at batch 1, ms per action in a batch of `BATCH`), medians of `repeats`."""
+def _inputs(policy, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random frames of the policy's input shape: one, and a batch of `BATCH`."""
     g = torch.Generator().manual_seed(seed)
     shape = tuple(policy.config.obs_shape)
     one = torch.randint(0, 256, (1, *shape), generator=g, dtype=torch.uint8)
     many = torch.randint(0, 256, (BATCH, *shape), generator=g, dtype=torch.uint8)
-    times = []
-    for obs in (one, many):
-        generator = torch.Generator(device=policy.device).manual_seed(seed)
-        for _ in range(warmup):
-            policy.act(obs.to(policy.device), 1, generator)
-        seconds = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            policy.act(obs.to(policy.device), 1, generator)
-            seconds.append(time.perf_counter() - start)
-        times.append(1000 * float(np.median(seconds)) / obs.shape[0])
-    return times[0], times[1]
+    return one.to(policy.device), many.to(policy.device)
+
+
+def _call_seconds(policy, obs: torch.Tensor, calls: int, generator) -> float:
+    """The median wall time of `calls` act calls on `obs`."""
+    seconds = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        policy.act(obs, 1, generator)
+        seconds.append(time.perf_counter() - start)
+    return float(np.median(seconds))
+
+
+def latencies_ms(
+    policies: Sequence[Any], repeats: int, rounds: int = 5, seed: int = 0, warmup: int = 3
+) -> list[tuple[float, float]]:
+    """Per policy: (ms per action at batch 1, ms per action in a batch of `BATCH`).
+
+    Measured side by side: `rounds` rounds, each timing every policy in turn (`repeats`
+    calls, their median), and the median over rounds. A slow spell of a shared machine then
+    lands on every policy of a round alike instead of on whichever ran during it."""
+    inputs = [_inputs(p, seed) for p in policies]
+    generators = [torch.Generator(device=p.device).manual_seed(seed) for p in policies]
+    for policy, (one, many), g in zip(policies, inputs, generators, strict=True):
+        for _ in range(warmup):  # compiles the CPU step, caches the sampler's time tokens
+            policy.act(one, 1, g)
+            policy.act(many, 1, g)
+    calls = max(1, repeats // rounds)
+    times = np.zeros((rounds, len(policies), 2))
+    for r in range(rounds):
+        for i, (policy, (one, many), g) in enumerate(zip(policies, inputs, generators,
+                                                         strict=True)):  # fmt: skip
+            times[r, i] = (_call_seconds(policy, one, calls, g),
+                           _call_seconds(policy, many, calls, g) / BATCH)  # fmt: skip
+    median = 1000 * np.median(times, axis=0)
+    return [(float(a), float(b)) for a, b in median]
 
 
 # policy -> the task's quality columns for it (e.g. mean_distance, mode_coverage)
@@ -125,8 +151,9 @@ def sweep_rows(
     repeats: int,
     progress: Callable[[str], None] = lambda _: None,
 ) -> list[dict[str, Any]]:
-    """One row per policy and sampler: its quality, latencies and how it ran."""
-    rows = []
+    """One row per policy and sampler: its quality, latencies (`latencies_ms`, every
+    configuration side by side) and how it ran."""
+    rows, loaded = [], []
     for entry in policies:
         for name in entry.samplers:
             sampler = None if name == DETERMINISTIC else name
@@ -135,7 +162,7 @@ def sweep_rows(
             start = time.perf_counter()
             scores = quality(policy)
             quality_s = time.perf_counter() - start
-            batch1, batched = latency_ms(policy, repeats)
+            loaded.append(policy)
             rows.append(
                 {
                     "method": method_name(entry.kind),
@@ -143,10 +170,12 @@ def sweep_rows(
                     "sampler": name,
                     "network_passes": network_passes(policy),
                     **{k: round(float(v), 4) for k, v in scores.items()},
-                    "ms_per_action_batch1": round(batch1, 3),
-                    f"ms_per_action_batch{BATCH}": round(batched, 3),
                     "chain": chain(name),
                     "quality_s": round(quality_s, 1),
                 }
             )
+    progress(f"latencies: {len(loaded)} configurations side by side")
+    for row, (batch1, batched) in zip(rows, latencies_ms(loaded, repeats), strict=True):
+        row["ms_per_action_batch1"] = round(batch1, 3)
+        row[f"ms_per_action_batch{BATCH}"] = round(batched, 3)
     return rows

@@ -160,8 +160,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                    "euler-K, midpoint-K (flow); each policy takes those of its family "
                    "(default: ddpm diffusion-x16 ddim-1 ddim-2 ddim-5 ddim-10 euler-1 euler-2 "
                    "euler-4 euler-8)")  # fmt: skip
-    p.add_argument("--repeats", type=int, default=20,
-                   help="timed act calls per latency (their median; default 20)")  # fmt: skip
+    p.add_argument("--repeats", type=int, default=50,
+                   help="timed act calls per configuration and batch size, over 5 rounds that "
+                   "each time every configuration in turn (default 50)")  # fmt: skip
     p.add_argument("--samples", type=int, default=None,
                    help="samples per scene (claw; default 300) or per frame (carla-free: "
                    "default 64)")  # fmt: skip

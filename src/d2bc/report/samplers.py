@@ -2,7 +2,7 @@
 
 DIR/sample_sweep.csv            one row per policy and sampler: quality, ms per action, chain
 DIR/sample_sweep.md             the table, how it was measured, the figure
-DIR/figures/sample_sweep.png    quality against ms per action (batch 1), a line per policy
+DIR/figures/sample_sweep.png    quality and ms per action against network passes, a line per policy
 """
 
 from __future__ import annotations
@@ -18,25 +18,38 @@ FIGURE = "figures/sample_sweep.png"
 
 
 def plot_curve(path: Path, rows: Sequence[dict], quality: dict[str, str]) -> None:
-    """One panel per quality column (its label in `quality`): each policy's samplers as
-    points joined in order of latency, named by sampler, on a log time axis."""
-    fig, axes = plt.subplots(1, len(quality), figsize=(5.2 * len(quality), 4.2), squeeze=False)
+    """One panel per quality column (its label in `quality`) and one of milliseconds per
+    action, all against network passes per action (log): each policy's samplers as points
+    joined in order of passes, named by sampler. Passes, not milliseconds, on the shared
+    axis: they are exact, while a few-millisecond time on a shared CPU varies by tens of
+    percent from run to run (the table has both)."""
+    panels = len(quality) + 1
+    fig, axes = plt.subplots(1, panels, figsize=(4.6 * panels, 4.2), squeeze=False)
     runs = list(dict.fromkeys(r["run"] for r in rows))
-    for ax, (column, label) in zip(axes[0], quality.items(), strict=True):
-        for run in runs:
+    columns = [*quality.items(), ("ms_per_action_batch1", "ms per action, batch 1")]
+    for ax, (column, label) in zip(axes[0], columns, strict=True):
+        for k, run in enumerate(runs):
             mine = sorted((r for r in rows if r["run"] == run),
-                          key=lambda r: float(r["ms_per_action_batch1"]))  # fmt: skip
-            x = [float(r["ms_per_action_batch1"]) for r in mine]
+                          key=lambda r: int(r["network_passes"]))  # fmt: skip
+            x = [int(r["network_passes"]) for r in mine]
             y = [float(r[column]) for r in mine]
-            ax.plot(x, y, marker="o", label=f"{mine[0]['method']} ({run})")
+            colour = f"C{k % 10}"
+            ax.plot(x, y, marker="o", color=colour, label=f"{mine[0]['method']} ({run})")
+            if column == "ms_per_action_batch1":
+                batched = [float(r[f"ms_per_action_batch{BATCH}"]) for r in mine]
+                ax.plot(x, batched, marker=".", linestyle=":", color=colour)
             for r, xi, yi in zip(mine, x, y, strict=True):
-                ax.annotate(str(r["sampler"]), (xi, yi), fontsize=7, xytext=(3, 3),
+                ax.annotate(str(r["sampler"]), (xi, yi), fontsize=6, xytext=(3, 3),
                             textcoords="offset points")  # fmt: skip
+        values = [float(r[column]) for r in rows]
+        if min(values) > 0 and max(values) / min(values) > 5:
+            ax.set_yscale("log")
         ax.set_xscale("log")
-        ax.set_xlabel("ms per action, batch 1 (log)")
-        ax.set_ylabel(label)
+        ax.set_xlabel("network passes per action (log)")
+        ax.set_ylabel(label if column != "ms_per_action_batch1"
+                      else f"ms per action: batch 1 (solid), batch {BATCH} (dotted)")  # fmt: skip
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+    axes[0][0].legend(fontsize=6)
     fig.tight_layout()
     save_figure(fig, path)
 
