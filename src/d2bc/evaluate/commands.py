@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from d2bc.envs.driving.junctions import turn_kind
+from d2bc.envs.driving.junctions import crossings, turn_kind
 from d2bc.envs.driving.routes import Route
 from d2bc.envs.driving.town import Town
 from d2bc.evaluate.runner import Decide
@@ -58,19 +58,10 @@ def route_junctions(town: Town, route: Route) -> list[RouteJunction]:
     """The junctions along `route`, in order (one that the route starts or ends in is left out:
     it has no manoeuvre)."""
     inside = town.lanes.junction[np.asarray(route.nodes)]
-    found, i = [], 0
-    while i < len(inside):
-        if not inside[i]:
-            i += 1
-            continue
-        end = i
-        while end + 1 < len(inside) and inside[end + 1]:
-            end += 1
-        if i > 0 and end + 1 < len(inside):
-            kind = turn_kind(float(route.yaw[i - 1]), float(route.yaw[end + 1]))
-            found.append(RouteJunction(i - 1, end + 1, kind))
-        i = end + 1
-    return found
+    return [
+        RouteJunction(t - 1, end + 1, turn_kind(float(route.yaw[t - 1]), float(route.yaw[end + 1])))
+        for t, end in crossings(inside)
+    ]
 
 
 def command_at(route: Route, junctions: list[RouteJunction], index: int, lookahead_m: float) -> str:

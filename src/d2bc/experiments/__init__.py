@@ -84,6 +84,27 @@ def _run(stage: str):
     return run
 
 
+def _checkpoint_command(
+    sub: argparse._SubParsersAction, name: str, text: str, experiments: str, writes: str
+) -> argparse.ArgumentParser:
+    """A command that measures trained checkpoints (`probe`, `sample-sweep`, `guide`): the
+    arguments they share; the caller adds its own."""
+    p = sub.add_parser(name, help=text, description=text)
+    p.add_argument("experiment", help=experiments)
+    p.add_argument("runs", nargs="+", help="training run folders (or saved policies)")
+    p.add_argument("--out", required=True, help=f"folder for {writes}")
+    p.add_argument("--seed", type=int, default=0, help="the sampling seed (guide: and the routes')")
+    p.add_argument("--preset", default="quick",
+                   help=experiment_preset_help("the preset the runs were trained with: a run that differs "
+                   "from its configuration is named by what it changes (default: quick)"))  # fmt: skip
+    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
+    p.add_argument("--inference-precision", choices=("auto", "fp32", "bf16"),
+                   help="run every policy at this precision instead of its saved one")  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run(name.replace("-", "_")))
+    return p
+
+
 def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     names = sorted(EXPERIMENTS)
     stages = {
@@ -127,34 +148,16 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         p.set_defaults(func=_run(stage))
     text = ("the junction probe: open-loop mode commitment of route-free driving checkpoints "
             "at every junction approach with more than one way out (Town01, Town02)")  # fmt: skip
-    p = sub.add_parser("probe", help=text, description=text)
-    p.add_argument("experiment", help="carla-free")
-    p.add_argument("runs", nargs="+", help="training run folders")
-    p.add_argument("--out", required=True, help="folder for probe.md, its CSVs and figure")
+    p = _checkpoint_command(sub, "probe", text, "carla-free", "probe.md, its CSVs and figure")
     p.add_argument("--epochs", type=int, nargs="+", help="only these checkpoints' epochs")
     p.add_argument("--towns", nargs="+", default=["Town01", "Town02"],
                    choices=["Town01", "Town02"])  # fmt: skip
     p.add_argument("--samples", type=int, default=64, help="steering samples per frame")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", default="quick",
-                   help=experiment_preset_help("the preset the runs were trained with: a run that differs "
-                   "from its configuration is named by what it changes (default: quick)"))  # fmt: skip
-    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
-    p.add_argument(
-        "--inference-precision",
-        choices=("auto", "fp32", "bf16"),
-        help="probe every policy at this precision instead of its saved one",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=_run("probe"))
     text = ("the quality-versus-latency curve: each trained policy under each sampler it "
             "takes (DDPM, Diffusion-X, DDIM, flow Euler steps), its task's quality beside "
             "milliseconds per action on this machine")  # fmt: skip
-    p = sub.add_parser("sample-sweep", help=text, description=text)
-    p.add_argument("experiment", help="claw or carla-free")
-    p.add_argument("runs", nargs="+", help="training run folders or saved policies")
-    p.add_argument("--out", required=True,
-                   help="folder for sample_sweep.md, sample_sweep.csv and the figure")  # fmt: skip
+    p = _checkpoint_command(sub, "sample-sweep", text, "claw or carla-free",
+                            "sample_sweep.md, sample_sweep.csv and the figure")  # fmt: skip
     p.add_argument("--samplers", nargs="+",
                    help="sampler spellings: ddpm, diffusion-xM, ddim-K, ddim-K-xM (diffusion), "
                    "euler-K, midpoint-K (flow); each policy takes those of its family "
@@ -168,35 +171,18 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                    "default 64)")  # fmt: skip
     p.add_argument("--towns", nargs="+", default=["Town01"], choices=["Town01", "Town02"],
                    help="carla-free: the towns whose junctions are probed (default Town01)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", default="quick", help="carla-free: the preset the runs were "
-                   "trained with (names a run by what it changes; default: quick)")  # fmt: skip
-    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
-    p.add_argument("--inference-precision", choices=("auto", "fp32", "bf16"),
-                   help="run every policy at this precision instead of its saved one")  # fmt: skip
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=_run("sample_sweep"))
     text = ("command-guided mode selection: route-free driving checkpoints on the "
             "route-conditioned protocol's routes, unguided and with navigation commands "
             "picking among their samples")  # fmt: skip
-    p = sub.add_parser("guide", help=text, description=text)
-    p.add_argument("experiment", help="carla-free")
-    p.add_argument("runs", nargs="+", help="training run folders")
-    p.add_argument("--out", required=True, help="folder for guided.md, the rollouts and the figure")
+    p = _checkpoint_command(
+        sub, "guide", text, "carla-free", "guided.md, the rollouts and the figure"
+    )
     p.add_argument("--epochs", type=int, nargs="+", help="only these checkpoints' epochs")
     p.add_argument("--towns", nargs="+", default=["Town01"], choices=["Town01", "Town02"])
     p.add_argument("--samples", type=int, default=16,
                    help="samples per step among which a command picks (default 16)")  # fmt: skip
     p.add_argument("--route-preset", default="quick",
                    help="the carla-route preset whose routes are driven (default: quick)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="the routes' and the sampling seed")
-    p.add_argument("--preset", default="quick", help="the carla-free preset the runs were "
-                   "trained with (names a run by what it changes; default: quick)")  # fmt: skip
-    p.add_argument("--data-dir", help="folder with the CARLA maps (default: $D2BC_DATA_DIR)")
-    p.add_argument("--inference-precision", choices=("auto", "fp32", "bf16"),
-                   help="run every policy at this precision instead of its saved one")  # fmt: skip
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=_run("guide"))
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "
             "by side: each seed's headline numbers, their mean and spread, beside the paper's")  # fmt: skip
     p = sub.add_parser("seeds", help=text, description=text)

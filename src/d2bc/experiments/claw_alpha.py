@@ -24,21 +24,15 @@ SCHEDULES = (
 )
 KINDS = ("diffusion_bc", "diffusion_2bc")  # Diffusion-BC: alpha = 0
 
+
+def _preset(num_pairs: int, run: str) -> ClawPreset:
+    return ClawPreset(num_pairs=num_pairs, run_preset=run, fractions=(1.0,), kinds=KINDS,
+                      alphas=SCHEDULES)  # fmt: skip
+
+
 PRESETS = {
-    "paper": ClawPreset(
-        num_pairs=20_000,
-        run_preset="claw-alpha/paper",
-        fractions=(1.0,),
-        kinds=KINDS,
-        alphas=SCHEDULES,
-    ),
-    "quick": ClawPreset(
-        num_pairs=8_000,
-        run_preset="claw-alpha/quick",
-        fractions=(1.0,),
-        kinds=KINDS,
-        alphas=SCHEDULES,
-    ),
+    "paper": _preset(20_000, "claw-alpha/paper"),
+    "quick": _preset(8_000, "claw-alpha/quick"),
 }
 # Claw's run configurations, each schedule set in place of the run's own alpha.
 RUNS = {"claw-alpha/paper": claw.RUNS["claw/paper"], "claw-alpha/quick": claw.RUNS["claw/quick"]}

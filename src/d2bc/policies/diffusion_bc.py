@@ -14,6 +14,14 @@ from d2bc.policies.registry import register_policy
 from d2bc.policies.schedule import NoiseSchedule
 
 
+def repeat_draws(
+    features: torch.Tensor, target: torch.Tensor, draws: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each observation's features and target `draws` times (`diffusion.noise_draws`): the
+    encoder ran once, the generative loss averages over that many noise draws."""
+    return (features.repeat(draws, 1), target.repeat(draws, 1)) if draws > 1 else (features, target)
+
+
 @register_policy
 class DiffusionBCPolicy(Policy):
     kind, name = "diffusion_bc", "Diffusion-BC"
@@ -31,10 +39,7 @@ class DiffusionBCPolicy(Policy):
         """L_DBC: a timestep and a noise vector drawn independently per sample (and per draw,
         with `noise_draws` > 1: the mean over draws, an unbiased estimate of the same loss).
         """
-        draws = self.config.diffusion.noise_draws
-        if draws > 1:
-            features = features.repeat(draws, 1)
-            target = target.repeat(draws, 1)
+        features, target = repeat_draws(features, target, self.config.diffusion.noise_draws)
         batch = target.shape[0]
         index = torch.randint(0, self.schedule.num_steps, (batch,), device=target.device)
         noise = torch.randn_like(target)

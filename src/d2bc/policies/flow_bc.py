@@ -21,6 +21,7 @@ from d2bc.policies.auxiliary import AuxiliaryRegression
 from d2bc.policies.base import LossTerms, Policy
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.denoiser import TransformerDenoiser
+from d2bc.policies.diffusion_bc import repeat_draws
 from d2bc.policies.mse_bc import regression_loss
 from d2bc.policies.normalizer import ActionNormalizer
 from d2bc.policies.registry import register_policy
@@ -57,10 +58,7 @@ class FlowBCPolicy(Policy):
     def generative_loss(self, features: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """The flow-matching loss: s and eps drawn independently per sample (and per draw,
         with `diffusion.noise_draws` > 1: the mean over draws)."""
-        draws = self.config.diffusion.noise_draws
-        if draws > 1:
-            features = features.repeat(draws, 1)
-            target = target.repeat(draws, 1)
+        features, target = repeat_draws(features, target, self.config.diffusion.noise_draws)
         s = torch.rand((target.shape[0], 1), device=target.device)
         noise = torch.randn_like(target)
         path = (1.0 - s) * target + s * noise

@@ -177,27 +177,35 @@ class Traversal:
     step: int  # the path's step at the last sample before the junction
 
 
+def crossings(inside: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) index of each run of True in `inside` with a False on both sides: the
+    junctions a path crosses (one it starts or ends in has no way in or out)."""
+    found, t = [], 0
+    while t < len(inside):
+        if not inside[t]:
+            t += 1
+            continue
+        end = t
+        while end + 1 < len(inside) and inside[end + 1]:
+            end += 1
+        if t > 0 and end + 1 < len(inside):
+            found.append((t, end))
+        t = end + 1
+    return found
+
+
 def traversals(town: Town, poses: np.ndarray) -> list[Traversal]:
     """The junctions a driven path (T, 3: x, y, yaw) crossed, in order; a path that starts or
     ends inside a junction does not count that junction."""
     lanes = town.lanes
     nodes = [town.nearest_node(float(x), float(y), float(yaw), radius=6.0) for x, y, yaw in poses]
-    inside = lanes.junction[nodes]
-    found, t = [], 0
-    while t < len(nodes):
-        if not inside[t]:
-            t += 1
-            continue
-        end = t
-        while end + 1 < len(nodes) and inside[end + 1]:
-            end += 1
-        if t > 0 and end + 1 < len(nodes):
-            before, after = nodes[t - 1], nodes[end + 1]
-            middle = nodes[(t + end) // 2]
-            junction, road_lane = approach_key(town, before, junction_id(town, middle))
-            kind = turn_kind(lanes.yaw[before], lanes.yaw[after])
-            found.append(Traversal(junction, road_lane, kind, t - 1))
-        t = end + 1
+    found = []
+    for t, end in crossings(lanes.junction[nodes]):
+        before, after = nodes[t - 1], nodes[end + 1]
+        middle = nodes[(t + end) // 2]
+        junction, road_lane = approach_key(town, before, junction_id(town, middle))
+        kind = turn_kind(lanes.yaw[before], lanes.yaw[after])
+        found.append(Traversal(junction, road_lane, kind, t - 1))
     return found
 
 
