@@ -30,7 +30,7 @@ import torch
 from d2bc.envs.driving.junctions import crossings, turn_kind
 from d2bc.envs.driving.routes import Route
 from d2bc.envs.driving.town import Town
-from d2bc.evaluate.runner import Decide
+from d2bc.evaluate.runner import Decide, policy_decider
 from d2bc.policies import Policy
 
 QUANTILES = {"left": 1 / 6, "straight": 1 / 2, "right": 5 / 6}
@@ -97,6 +97,9 @@ def command_decider(
     generator = torch.Generator(device=policy.device).manual_seed(seed)
     junctions = {id(env): None for env in envs.envs}
     seen: list[str] = []
+    # One action per observation: a command cannot pick among samples. The unguided decider
+    # then gives the same bits (it evaluates each distinct observation once).
+    unguided = policy_decider(policy, seed, rows) if policy.deterministic else None
 
     def decide(obs: np.ndarray) -> np.ndarray:
         commands = []
@@ -106,11 +109,12 @@ def command_decider(
             route, js = junctions[id(env)]
             commands.append(command_at(route, js, env.route_index, guidance.lookahead_m))
         seen.extend(commands)
+        if unguided is not None:
+            return unguided(obs)
         batch = torch.from_numpy(np.ascontiguousarray(obs)).to(policy.device)
         if rows > len(batch):
             batch = torch.cat([batch, batch[:1].expand(rows - len(batch), *batch.shape[1:])])
-        samples = 1 if policy.deterministic else guidance.samples
-        actions = policy.act(batch, samples, generator)[: len(obs)].float().cpu().numpy()
+        actions = policy.act(batch, guidance.samples, generator)[: len(obs)].float().cpu().numpy()
         return select(actions, commands)
 
     return decide, seen
