@@ -10,7 +10,9 @@ junction. A navigation command from the route picks one at inference:
     selection   follow: the first sample (the policy's own draw); a turn: the sample whose
                 steering is at the command's quantile among them (`QUANTILES`: left 1/6,
                 straight 1/2, right 5/6, the middles of the lowest, middle and highest thirds;
-                CARLA steers right with positive values)
+                CARLA steers right with positive values), at rank round(q (N - 1)); Python
+                rounds halves to even, so with 16 samples left takes the 3rd-lowest and right
+                the 4th-highest (an asymmetry of the rule as first measured)
 
 This is this project's rule, chosen before any evaluation: the samples are not reweighted
 and the sampler is not guided; a mode holding at least a third of the samples on its side is
