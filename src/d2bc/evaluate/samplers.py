@@ -34,7 +34,7 @@ import torch
 
 from d2bc.errors import D2BCError
 from d2bc.policies import load_policy, parse_sampler
-from d2bc.policies.io import read_policy_config
+from d2bc.policies.io import read_policy_config, saved_config, with_sampler
 from d2bc.policies.registry import method_name, policy_class
 
 # The issue's list: DDPM over all T steps, the authors' Diffusion-X (M = 16), DDIM with
@@ -58,16 +58,18 @@ class SweepPolicy:
 def plan(policies: Sequence[tuple[Path, str]], samplers: Sequence[str]) -> list[SweepPolicy]:
     """Each (policy folder, label) with the samplers of `samplers` it takes (a deterministic
     policy: its one action). Every spelling is parsed, and every sampler built on its policy's
-    schedule, before any work: a misspelt or impossible one is refused by name."""
+    schedule (configurations only, no weights read), before any work: a misspelt or impossible
+    one is refused by name."""
     families = {name: parse_sampler(name)[0] for name in samplers}
     found = []
     for path, label in policies:
         kind = read_policy_config(path)["kind"]
         family = policy_class(kind).sampler_family
         own = tuple(n for n in samplers if families[n] == family) if family else (DETERMINISTIC,)
+        config = saved_config(path)
         for name in own:
             if name != DETERMINISTIC:
-                load_policy(path, "cpu", sampler=name)  # refuses e.g. ddim-50 on a 20-step schedule
+                with_sampler(config, name, path)  # refuses e.g. ddim-50 on a 20-step schedule
         found.append(SweepPolicy(path, label, kind, own))
     if not any(p.samplers for p in found):
         raise D2BCError(f"none of the samplers {list(samplers)} applies to any of the policies")

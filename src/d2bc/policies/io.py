@@ -137,6 +137,25 @@ def check_precision_override(value: str | None) -> None:
         )
 
 
+def with_sampler(
+    config: PolicyConfig, sampler: str | Mapping[str, Any], source: Path
+) -> PolicyConfig:
+    """`config` with its sampler replaced (a spelling, or fields of `policy.diffusion`),
+    checked: a sampler of the other family, or one its schedule cannot run, is refused."""
+    from d2bc.policies.registry import policy_class  # the registry's policies import this module
+
+    family, fields = parse_sampler(sampler) if isinstance(sampler, str) else ("diffusion", sampler)
+    own = policy_class(config.kind)
+    if own.sampler_family != family:
+        takes = f"takes {own.sampler_family} samplers" if own.sampler_family else "samples nothing"
+        raise D2BCError(f"{source}: sampler {sampler!r} is a {family} sampler; a {own.name} "
+                        f"policy {takes}")  # fmt: skip
+    config = dataclasses.replace(config)
+    setattr(config, family, dataclasses.replace(getattr(config, family), **fields))
+    config.validate()
+    return config
+
+
 def load_policy(
     path: str | Path,
     device: str | torch.device = "cpu",
@@ -150,7 +169,6 @@ def load_policy(
     (e.g. {"sampler": "ddim", "ddim_steps": 10}); `weights="raw"` loads the raw weights of a
     policy that also holds their moving average (which `"ema"` prefers)."""
     from d2bc.policies import build_policy  # the registry imports this module
-    from d2bc.policies.registry import policy_class
 
     check_precision_override(inference_precision)
     path = Path(path)
@@ -160,21 +178,7 @@ def load_policy(
     if inference_precision is not None:
         config.inference_precision = inference_precision
     if sampler:
-        family, fields = (
-            parse_sampler(sampler) if isinstance(sampler, str) else ("diffusion", sampler)
-        )
-        own = policy_class(config.kind)
-        if own.sampler_family != family:
-            raise D2BCError(
-                f"{directory}: sampler {sampler!r} is a {family} sampler; a {own.name} policy "
-                + (
-                    f"takes {own.sampler_family} samplers"
-                    if own.sampler_family
-                    else "samples nothing"
-                )
-            )
-        setattr(config, family, dataclasses.replace(getattr(config, family), **fields))
-        config.validate()
+        config = with_sampler(config, sampler, directory)
     normalizer = ActionNormalizer(payload["normalizer"]["low"], payload["normalizer"]["high"])
     policy = build_policy(config, normalizer, for_inference=True)
     weights_path = weights_file(directory, weights)
@@ -254,7 +258,7 @@ def _saved_policy_config(directory: Path, payload: dict[str, Any]) -> PolicyConf
     )
 
 
-def _config_at(path: str | Path) -> PolicyConfig:
+def saved_config(path: str | Path) -> PolicyConfig:
     """The saved configuration of the policy at `path` (its folder or a file in it)."""
     directory = Path(path) if Path(path).is_dir() else Path(path).parent
     return _saved_policy_config(directory, read_policy_config(directory))
@@ -266,7 +270,7 @@ def inference_precision(path: str | Path, device: torch.device, override: str | 
     if override is not None:
         check_precision_override(override)
         return precision_name(override, device)
-    return precision_name(_config_at(path).inference_precision, device)
+    return precision_name(saved_config(path).inference_precision, device)
 
 
 def results_identity(
@@ -279,7 +283,7 @@ def results_identity(
     from d2bc.policies.registry import policy_class  # the registry's policies import this module
 
     check_precision_override(override)
-    config = _config_at(path)  # read once, for the precision and the class
+    config = saved_config(path)  # read once, for the precision and the class
     identity = {"weights": weights_digest(path)}
     if (precision := precision_name(override or config.inference_precision, device)) != "fp32":
         identity["inference_precision"] = precision
