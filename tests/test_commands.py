@@ -7,10 +7,20 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 
 from d2bc.envs.driving.routes import Route
-from d2bc.evaluate.commands import Guidance, command_at, command_decider, route_junctions, select
+from d2bc.errors import D2BCError
+from d2bc.evaluate.commands import (
+    QUANTILES,
+    Guidance,
+    command_at,
+    command_decider,
+    quantile_rank,
+    route_junctions,
+    select,
+)
 
 
 def _route_with_a_left_turn():
@@ -43,6 +53,30 @@ def test_selection_takes_the_commands_quantile_of_the_steering_samples():
     assert chosen[2, 0] == 0.0  # straight: the median
     assert chosen[3, 0] == 0.8  # right: the 5/6 quantile
     np.testing.assert_array_equal(chosen[:, 1], np.linspace(0, 1, 7)[[0, 3, 5, 4]])  # whole rows
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 15, 16, 17, 64])
+def test_mirrored_ranks_put_left_and_right_equally_far_from_their_ends(n):
+    left, right = (quantile_rank(QUANTILES[c], n) for c in ("left", "right"))
+    assert left == n - 1 - right
+    assert 0 <= left <= quantile_rank(QUANTILES["straight"], n) <= right <= n - 1
+
+
+def test_the_first_measurements_rule_is_kept_and_is_asymmetric_at_16_samples():
+    assert [quantile_rank(QUANTILES[c], 16) for c in QUANTILES] == [3, 8, 12]
+    assert [quantile_rank(QUANTILES[c], 16, "half-even") for c in QUANTILES] == [2, 8, 12]
+    steer = np.linspace(-1, 1, 16)[::-1].copy()  # sorted descending: ranks are not indices
+    actions = np.stack([steer, steer], -1)[None].repeat(2, 0)
+    mirrored = select(actions, ["left", "right"])[:, 0]
+    np.testing.assert_allclose(mirrored, [-1 + 3 * 2 / 15, 1 - 3 * 2 / 15])
+    assert select(actions, ["left"], "half-even")[0, 0] == -1 + 2 * 2 / 15
+
+
+def test_guidance_refuses_an_unknown_rank_rule_and_too_few_samples():
+    with pytest.raises(D2BCError, match="ranks 'nearest'"):
+        Guidance(ranks="nearest")
+    with pytest.raises(D2BCError, match="samples 0"):
+        Guidance(samples=0)
 
 
 class _TwoModePolicy:

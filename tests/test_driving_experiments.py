@@ -324,6 +324,23 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     again = read_csv(tmp_path / "p2" / "probe_approaches.csv")
     assert again == read_csv(tmp_path / "p1" / "probe_approaches.csv")  # same seed, same shares
     assert main(["probe", "carla-route", *runs, "--out", str(tmp_path / "p3"), *probe_args]) == 2
+    # Closed loop: the several-start rollouts, watched; watching does not change them.
+    closed = tmp_path / "c1"
+    assert main(["probe", "carla-free", *runs, "--closed-loop", "--out", str(closed),
+                 *probe_args[:2], *probe_args[4:]]) == 0  # fmt: skip
+    multi = [r for r in rows if r["group"] == "multistart" and r["town"] == "Town01"]
+    watched = read_csv(closed / "closed_loop_pooled.csv")
+    assert {(r["method"], int(r["epoch"])) for r in watched} == {(m, e) for m in methods
+                                                                 for e in (1, 2)}  # fmt: skip
+    matched = 0
+    for r in watched:
+        same = [float(m["distance_m"]) for m in multi
+                if (m["run"], m["epoch"]) == (r["run"], r["epoch"])]  # fmt: skip
+        if same:
+            matched += 1
+            assert float(r["mean_distance_m"]) == pytest.approx(np.mean(same), abs=0.06)
+    assert matched >= 3 * 2  # each method's best checkpoint, both scopes
+    assert "Closed-loop junction probe" in (closed / "closed_loop.md").read_text()
     # A run that has not finished is refused before any rollout, nothing written.
     unfinished = tmp_path / "unfinished"
     shutil.copytree(runs[0], unfinished)

@@ -122,3 +122,65 @@ def test_probe_is_deterministic_and_refuses_a_wrong_steerer(frames01):
         probe(frames01, lambda f: np.zeros((3, 2)), CONFIG)
     with pytest.raises(D2BCError, match=r"probe\.band"):
         ProbeConfig(band=0.7)
+
+
+# --------------------------------------------------------------------- closed loop
+def _drive_watched(town, config, drivers, route):
+    """Three cars from the start of `route`, each steered by `drivers[i](state)`, watched."""
+    from d2bc.envs.driving.bev import BEVConfig
+    from d2bc.envs.driving.env import DrivingConfig
+    from d2bc.envs.driving.vector import DrivingVectorEnv
+    from d2bc.evaluate.closed_loop import JunctionRecorder
+    from d2bc.evaluate.runner import run_episodes
+
+    env_config = DrivingConfig(town="Town01", bev=BEVConfig().scaled(32), horizon=400,
+                               data_dir=DATA).for_route_free()  # fmt: skip
+    envs = DrivingVectorEnv(len(drivers), env_config)
+    recorder = JunctionRecorder(town, config)
+
+    def decide(obs):
+        return np.stack([d(env.state) for d, env in zip(drivers, envs.envs, strict=True)])
+
+    watched = recorder.wrap(decide, envs)
+    episodes = run_episodes(watched, envs, [{"route": route}] * len(drivers), SPEC, 400,
+                            on_step=recorder.on_step)  # fmt: skip
+    recorder.finish([info["ending"] for info in episodes.infos])
+    return recorder
+
+
+def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01):
+    """An expert taking the left exit of a T-stem is in the left mode on every decisive frame
+    and never switches; one flipping between the two exits' experts every step switches."""
+    from d2bc.envs.driving.expert import PIDExpert
+    from d2bc.envs.driving.junctions import extend
+    from d2bc.envs.driving.routes import route_from_nodes
+    from d2bc.evaluate.closed_loop import pass_rows, summary
+
+    stem = next(a for a in junction_approaches(town01) if a.t_stem)
+    rng = np.random.default_rng(0)
+    lead = extend(town01, [stem.entry], 40.0, rng, forward=False)
+    routes = {m.kind: route_from_nodes(town01, extend(town01, [*lead, *m.nodes[1:]], 30.0, rng,
+                                                      forward=True)) for m in stem.exits}  # fmt: skip
+    left, right = PIDExpert(routes["left"].xy), PIDExpert(routes["right"].xy)
+    flip_l, flip_r = PIDExpert(routes["left"].xy), PIDExpert(routes["right"].xy)
+    turn = iter(range(10**6))
+
+    def flipping(state):
+        a, b = flip_l.act(state), flip_r.act(state)
+        return a if next(turn) % 2 else b
+
+    recorder = _drive_watched(town01, CONFIG, [left.act, right.act, flipping], routes["left"])
+    frames, executed, pass_of = recorder.frames()
+    rows = pass_rows(recorder, executed, pass_of, frames.references)
+    at_stem = {r["env"]: r for r in rows if r["approach"] == stem.name}
+    assert at_stem[0]["outcome"] == "left" and at_stem[0]["executed_left"] == 1.0
+    assert at_stem[0]["switches"] == 0 and at_stem[0]["frames"] >= 5
+    assert at_stem[1]["outcome"] == "right" and at_stem[1]["executed_right"] == 1.0
+    assert at_stem[1]["switches"] == 0
+    assert at_stem[2]["switches"] >= 3  # the flipping driver: modes alternate step by step
+    assert summary(rows, t_stems_only=True)["passes_with_a_switch"] >= 1
+    assert frames.along_m.min() >= -CONFIG.before_m and frames.along_m.max() <= CONFIG.after_m
+    assert set(frames.exit_kind[pass_of == at_stem[0]["pass"]]) == {"left"}
+    # the policy's samples on these frames are classified as open loop
+    mixture = probe(frames, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
+    assert pooled(mixture, CONFIG)["commitment"] == 1.0

@@ -10,9 +10,12 @@ junction. A navigation command from the route picks one at inference:
     selection   follow: the first sample (the policy's own draw); a turn: the sample whose
                 steering is at the command's quantile among them (`QUANTILES`: left 1/6,
                 straight 1/2, right 5/6, the middles of the lowest, middle and highest thirds;
-                CARLA steers right with positive values), at rank round(q (N - 1)); Python
-                rounds halves to even, so with 16 samples left takes the 3rd-lowest and right
-                the 4th-highest (an asymmetry of the rule as first measured)
+                CARLA steers right with positive values), at the rank `Guidance.ranks` gives:
+                "mirrored" (default) takes rank floor(q (N - 1) + 1/2) for q <= 1/2 and its
+                mirror N - 1 - rank(1 - q) above, so left and right sit equally far from their
+                ends (4th-lowest and 4th-highest of 16); "half-even", the rule as first
+                measured, took round(q (N - 1)) with Python's halves to even (3rd-lowest left,
+                4th-highest right)
 
 This is this project's rule, chosen before any evaluation: the samples are not reweighted
 and the sampler is not guided; a mode holding at least a third of the samples on its side is
@@ -24,7 +27,9 @@ probe's window opens 8 m before the entry).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from fractions import Fraction
 
 import numpy as np
 import torch
@@ -32,11 +37,23 @@ import torch
 from d2bc.envs.driving.junctions import crossings, turn_kind
 from d2bc.envs.driving.routes import Route
 from d2bc.envs.driving.town import Town
+from d2bc.errors import D2BCError
 from d2bc.evaluate.runner import Decide, policy_decider
 from d2bc.policies import Policy
 
-QUANTILES = {"left": 1 / 6, "straight": 1 / 2, "right": 5 / 6}
+# Exact fractions: in floats 1 - 5/6 is not 1/6, and a rank on a half would tip either way.
+QUANTILES = {"left": Fraction(1, 6), "straight": Fraction(1, 2), "right": Fraction(5, 6)}
 COMMANDS = ("follow", *QUANTILES)
+RANKS = ("mirrored", "half-even")
+
+
+def quantile_rank(q: Fraction, n: int, ranks: str = "mirrored") -> int:
+    """The 0-based rank among `n` sorted samples that quantile `q` takes under rule `ranks`."""
+    if ranks == "half-even":
+        return round(q * (n - 1))
+    if q > 0.5:
+        return n - 1 - quantile_rank(1 - q, n)
+    return math.floor(q * (n - 1) + Fraction(1, 2))
 
 
 @dataclass(frozen=True)
@@ -45,6 +62,13 @@ class Guidance:
 
     samples: int = 16
     lookahead_m: float = 20.0
+    ranks: str = "mirrored"  # or "half-even", the first measurement's rule (see the module)
+
+    def __post_init__(self) -> None:
+        if self.ranks not in RANKS:
+            raise D2BCError(f"guidance ranks {self.ranks!r}: expected one of {RANKS}")
+        if self.samples < 1:
+            raise D2BCError(f"guidance samples {self.samples}: expected at least 1")
 
 
 @dataclass(frozen=True)
@@ -77,14 +101,14 @@ def command_at(route: Route, junctions: list[RouteJunction], index: int, lookahe
     return "follow"
 
 
-def select(actions: np.ndarray, commands: list[str]) -> np.ndarray:
+def select(actions: np.ndarray, commands: list[str], ranks: str = "mirrored") -> np.ndarray:
     """(B, N, action_dim) samples -> (B, action_dim): per row, the sample its command picks."""
     chosen = actions[:, 0].copy()
     for row, command in enumerate(commands):
         if command == "follow":
             continue
         steer = actions[row, :, 0]
-        rank = round(QUANTILES[command] * (len(steer) - 1))
+        rank = quantile_rank(QUANTILES[command], len(steer), ranks)
         chosen[row] = actions[row, int(np.argsort(steer, kind="stable")[rank])]
     return chosen
 
@@ -117,6 +141,6 @@ def command_decider(
         if rows > len(batch):
             batch = torch.cat([batch, batch[:1].expand(rows - len(batch), *batch.shape[1:])])
         actions = policy.act(batch, guidance.samples, generator)[: len(obs)].float().cpu().numpy()
-        return select(actions, commands)
+        return select(actions, commands, guidance.ranks)
 
     return decide, seen

@@ -56,6 +56,7 @@ def rollout(
     desc: str = "rollouts",
     batch_size: int | None = None,
     guidance: Guidance | None = None,
+    watch=None,
 ) -> tuple[list[Rollout], float]:
     """Drive every `options` entry ({"route": ...} or {"start": ...}) to its end.
 
@@ -63,7 +64,8 @@ def rollout(
     rollouts and the seconds spent in policy calls. The policy call is padded to `batch_size`
     rows (default N); see `runner.policy_decider` for why rollouts do not depend on the batch.
     With `guidance`, the routes' navigation commands pick among the policy's samples
-    (`commands.command_decider`).
+    (`commands.command_decider`). `watch` (a `closed_loop.JunctionRecorder`) sees every step
+    without changing it.
     """
     envs = DrivingVectorEnv(len(options), config)
     rows = max(batch_size or len(options), len(options))
@@ -71,7 +73,12 @@ def rollout(
         decide = policy_decider(policy, seed, rows)
     else:
         decide, _ = command_decider(policy, seed, rows, envs, guidance, envs.envs[0].town)
-    episodes = run_episodes(decide, envs, options, spec, config.horizon, progress, desc)
+    on_step = None
+    if watch is not None:
+        decide, on_step = watch.wrap(decide, envs), watch.on_step
+    episodes = run_episodes(
+        decide, envs, options, spec, config.horizon, progress, desc, on_step=on_step
+    )
     results = []
     for i, (env, info, opts) in enumerate(zip(envs.envs, episodes.infos, options, strict=True)):
         finished = info["ending"] in ("horizon", "route_completed")

@@ -153,6 +153,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--towns", nargs="+", default=["Town01", "Town02"],
                    choices=["Town01", "Town02"])  # fmt: skip
     p.add_argument("--samples", type=int, default=64, help="steering samples per frame")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="probe the policy's own frames: watch the preset's several-start "
+                   "rollouts at every approach (closed_loop.md)")  # fmt: skip
     text = ("the quality-versus-latency curve: each trained policy under each sampler it "
             "takes (DDPM, Diffusion-X, DDIM, flow Euler steps), its task's quality beside "
             "milliseconds per action on this machine")  # fmt: skip
@@ -181,6 +184,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--towns", nargs="+", default=["Town01"], choices=["Town01", "Town02"])
     p.add_argument("--samples", type=int, default=16,
                    help="samples per step among which a command picks (default 16)")  # fmt: skip
+    p.add_argument("--ranks", default="mirrored", choices=["mirrored", "half-even"],
+                   help="which sorted sample a command's quantile takes (d2bc.evaluate.commands; "
+                   "default mirrored, half-even is the first measurement's rule)")  # fmt: skip
     p.add_argument("--route-preset", default="quick",
                    help="the carla-route preset whose routes are driven (default: quick)")  # fmt: skip
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "

@@ -52,6 +52,8 @@ from d2bc.envs.driving.infractions import COLLISION_LINES, TERMINATIONS
 from d2bc.envs.driving.junctions import CLEAR_M
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.errors import D2BCError
+from d2bc.evaluate import closed_loop
+from d2bc.evaluate.closed_loop import JunctionRecorder
 from d2bc.evaluate.commands import Guidance
 from d2bc.evaluate.executors import make_executor
 from d2bc.evaluate.probe import (
@@ -455,22 +457,16 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         config = ProbeConfig(samples=args.samples, seed=ctx.seed)
         epochs = set(args.epochs) if args.epochs else None
         runs = [Path(r) for r in args.runs]
+        stage = self.closed_probe_stage if args.closed_loop else self.probe_stage
         with one_writer(ctx.out):
-            page = self.probe_stage(ctx, exp, runs, epochs, args.towns, config)
+            page = stage(ctx, exp, runs, epochs, args.towns, config)
         print(f"probe: {page}")
         return 0
 
-    def probe_stage(
-        self,
-        ctx: Context,
-        exp: DrivingPreset,
-        runs: list[Path],
-        epochs: set[int] | None,
-        towns: list[str],
-        config: ProbeConfig,
-    ) -> Path:
-        """The junction probe (`d2bc.evaluate.probe`) of every checkpoint of `runs` (or those
-        of `epochs`) in each town; writes the files `d2bc.report.probe` lists."""
+    def _probed_checkpoints(
+        self, exp: DrivingPreset, runs: list[Path], epochs: set[int] | None
+    ) -> list[Checkpoint]:
+        """The checkpoints of `runs` (those of `epochs`) the probe measures, checked first."""
         if self.route_conditioned:
             raise D2BCError(
                 f"probe {self.name}: the probe shows no route, so it measures route-free "
@@ -485,6 +481,82 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"probe {self.name}")
+        return checkpoints
+
+    def closed_probe_stage(
+        self,
+        ctx: Context,
+        exp: DrivingPreset,
+        runs: list[Path],
+        epochs: set[int] | None,
+        towns: list[str],
+        config: ProbeConfig,
+    ) -> Path:
+        """The closed-loop junction probe (`d2bc.evaluate.closed_loop`) of every checkpoint:
+        the preset's several-start rollouts, watched at every junction approach; writes the
+        files `d2bc.report.closed_loop` lists."""
+        checkpoints = self._probed_checkpoints(exp, runs, epochs)
+        if exp.multi_start is None:
+            raise D2BCError(f"probe --closed-loop {self.name}: the preset has no several-start "
+                            "protocol (multi_start) whose rollouts it would watch")  # fmt: skip
+        starts = exp.multi_start
+        evaluate = _Evaluator(self, exp, ctx.seed, ctx.data_dir, ctx.progress, starts=starts,
+                              precision=ctx.inference_precision)  # fmt: skip
+        out, device = ctx.out, resolve_device("auto")
+        out.mkdir(parents=True, exist_ok=True)
+        pooled_rows, pass_rows, profiles = [], [], []
+        bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
+        todo = [(c, t) for c in checkpoints for t in towns]
+        for ckpt, town in tqdm(todo, desc="closed-loop probe", disable=not ctx.progress,
+                               unit="checkpoint"):  # fmt: skip
+            recorder = JunctionRecorder(load_town(town, ctx.data_dir)[0], config)
+            results, extra = evaluate(ckpt, town, watch=recorder)
+            recorder.finish([r.ending for r in results])
+            frames, executed, pass_of = recorder.frames()
+            policy = load_policy(ckpt.path, device, ctx.inference_precision)
+            who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
+            passes = [{**who, **r} for r in
+                      closed_loop.pass_rows(recorder, executed, pass_of, frames.references)]  # fmt: skip
+            pass_rows += passes
+            result = probe(frames, policy_steerer(policy, config), config) if len(frames) else None
+            rows = result.approach_rows(config) if result is not None else []
+            distance = float(np.mean([r.distance for r in results]))
+            for scope, stems in (("all", False), ("t_stems", True)):
+                pooled_rows.append({**who, "scope": scope, "rollouts": len(results),
+                                    "mean_distance_m": round(distance, 1),
+                                    **closed_loop.summary(passes, stems),
+                                    **pooled(rows, config, stems, "decisive"),
+                                    "rollout_s": extra["wall_s"],
+                                    "probe_s": round(result.seconds if result else 0.0, 1)})  # fmt: skip
+            if result is not None:
+                title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
+                profiles.append({"title": title, "shares": along_profile(result, bins)})
+            write_csv(out / "closed_loop_pooled.csv", pooled_rows)
+            write_csv(out / "closed_loop_passes.csv", pass_rows)
+        settings = {"rollouts": f"{starts[0]} seeded starts x {starts[1]} (the preset's "
+                    "several-start protocol)", "horizon": f"{exp.horizon} steps",
+                    "samples per frame": config.samples, "window": f"{-config.before_m:g} to "
+                    f"+{config.after_m:g} m", "min_gap": config.min_gap,
+                    "band": round(config.band, 3), "seed": ctx.seed,
+                    "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
+        report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles, bins,
+                                   "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
+        page = out / "closed_loop.md"
+        atomic_write_bytes(page, report_probe.closed_loop_page(pooled_rows, settings).encode())
+        return page
+
+    def probe_stage(
+        self,
+        ctx: Context,
+        exp: DrivingPreset,
+        runs: list[Path],
+        epochs: set[int] | None,
+        towns: list[str],
+        config: ProbeConfig,
+    ) -> Path:
+        """The junction probe (`d2bc.evaluate.probe`) of every checkpoint of `runs` (or those
+        of `epochs`) in each town; writes the files `d2bc.report.probe` lists."""
+        checkpoints = self._probed_checkpoints(exp, runs, epochs)
         out, device = ctx.out, resolve_device("auto")
         out.mkdir(parents=True, exist_ok=True)
         approach_rows, pooled_rows, profile_rows, profiles = [], [], [], []
@@ -595,7 +667,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"guide {self.name}")
-        guidance = Guidance(samples=args.samples)
+        guidance = Guidance(samples=args.samples, ranks=args.ranks)
         out = ctx.out
         with one_writer(out):
             log = RolloutLog(out)
@@ -609,6 +681,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                         f"({route_exp.rollouts} per town, seed {ctx.seed}), not drawn",
                         "towns": ", ".join(args.towns), "samples per step (guided)":
                         str(guidance.samples), "command look-ahead": f"{guidance.lookahead_m:g} m",
+                        "sample ranks": guidance.ranks,
                         "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
             page = report_commands.write_guided_page(out, log.rows, settings)
         print(f"guide: {page}")
@@ -714,7 +787,9 @@ class _Evaluator:
             settings["inference_precision"] = self.precision
         return settings
 
-    def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]:
+    def __call__(self, ckpt: Checkpoint, town: str, watch=None) -> tuple[list[Rollout], dict]:
+        """The rollouts of `ckpt` in `town` and what to record beside them; `watch` (a
+        `closed_loop.JunctionRecorder`) sees every step without changing it."""
         policy: Policy = load_policy(ckpt.path, self.device, self.precision, sampler=self.sampler)
         spec = read_observation_spec(ckpt.path)
         config = DrivingConfig(
@@ -734,7 +809,7 @@ class _Evaluator:
         start = time.perf_counter()
         results, policy_seconds = rollout(
             policy, config, options, spec, self.seed, self.progress,
-            f"{ckpt.run} epoch {ckpt.epoch} {town}", guidance=self.guidance,
+            f"{ckpt.run} epoch {ckpt.epoch} {town}", guidance=self.guidance, watch=watch,
         )  # fmt: skip
         steps = max(r.steps for r in results)
         extra = {

@@ -5,6 +5,13 @@ DIR/probe_pooled.csv            the same, one row per checkpoint, town and scope
 DIR/probe_approaches.csv        one row per checkpoint, town and junction approach
 DIR/probe_profile.csv           T-stem shares by distance past the junction entry
 DIR/figures/probe_t_stems.png   those profiles, one panel per checkpoint
+
+`d2bc probe --closed-loop` (`d2bc.evaluate.closed_loop`):
+DIR/closed_loop.md                  per checkpoint and town: passes, their endings, the
+                                    samples' and the executed steering's shares, switches
+DIR/closed_loop_pooled.csv          the same, one row per checkpoint, town and scope
+DIR/closed_loop_passes.csv          one row per pass of a car through an approach
+DIR/figures/closed_loop_t_stems.png the samples' shares on the policy's own T-stem frames
 """
 
 from __future__ import annotations
@@ -61,7 +68,54 @@ def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_profiles(path: Path, profiles: Sequence[dict], bins: np.ndarray) -> None:
+def closed_loop_page(pooled_rows: Sequence[dict], settings: dict) -> str:
+    """Markdown: per checkpoint and town, the passes and what the policy did on them."""
+    header = ["method", "run", "epoch", "town", "scope", "mean distance m", "passes",
+              "ended in window", "frames", "samples: averaging", "samples: commitment (95% CI)",
+              "executed: in a mode", "executed: averaging", "switches per pass",
+              "passes with a switch", "s (rollouts + probe)"]  # fmt: skip
+
+    def commitment(r: dict) -> str:
+        if not r.get("approaches"):
+            return "-"
+        return f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})"
+
+    rows = [
+        [r["method"], r["run"], r["epoch"], r["town"], r["scope"], r["mean_distance_m"],
+         r["passes"], r.get("ended_in_window", 0), r["frames"], r.get("averaging", "-"),
+         commitment(r), r.get("executed_in_mode", "-"), r.get("executed_averaging", "-"),
+         r.get("switches_per_pass", "-"), r.get("passes_with_a_switch", 0),
+         f"{r['rollout_s']:.0f} + {r['probe_s']:.0f}"]
+        for r in pooled_rows
+    ]  # fmt: skip
+    lines = [
+        "# Closed-loop junction probe",
+        "",
+        "The preset's several-start rollouts, watched at every junction approach with more "
+        "than one way out: a *pass* is one car's way through one approach, its frames those "
+        "from 8 m before the entry to 4 m past it on the car's own states. On every decisive "
+        "frame (the exits' expert steering, computed from the car's own state, differs by "
+        "0.15 or more) the policy's samples are classified as in the open-loop probe, and so "
+        "is the one steering the car executed. *Switches*: how often the executed steering "
+        "went from one exit's mode to another's within a pass. *Ended in window*: passes in "
+        "which the rollout ended. Commitment intervals: percentile bootstrap over approaches.",
+        "",
+        markdown_table(header, rows),
+        "",
+        "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()),
+        "",
+        "![closed-loop T-stem profiles](figures/closed_loop_t_stems.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def plot_profiles(
+    path: Path,
+    profiles: Sequence[dict],
+    bins: np.ndarray,
+    title: str = "Junction probe: T-stem approaches",
+) -> None:
     """One stacked-share panel per checkpoint: T-stem shares against metres past the entry."""
     if not profiles:
         return
@@ -83,5 +137,5 @@ def plot_profiles(path: Path, profiles: Sequence[dict], bins: np.ndarray) -> Non
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     axes.flat[0].legend(loc="lower left", fontsize=7)
-    fig.suptitle("Junction probe: T-stem approaches", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
