@@ -149,12 +149,12 @@ def _drive_watched(town, config, drivers, route):
 
 
 def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01):
-    """An expert taking the left exit of a T-stem is in the left mode on every decisive frame
-    and never switches; one flipping between the two exits' experts every step switches."""
+    """An expert taking the left exit of a T-stem chooses left on every decisive frame and
+    never switches; one flipping between the two exits' experts every step switches."""
     from d2bc.envs.driving.expert import PIDExpert
     from d2bc.envs.driving.junctions import extend
     from d2bc.envs.driving.routes import route_from_nodes
-    from d2bc.evaluate.closed_loop import pass_rows, summary
+    from d2bc.evaluate.closed_loop import measure, pass_rows, summary
 
     stem = next(a for a in junction_approaches(town01) if a.t_stem)
     rng = np.random.default_rng(0)
@@ -170,17 +170,36 @@ def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01)
         return a if next(turn) % 2 else b
 
     recorder = _drive_watched(town01, CONFIG, [left.act, right.act, flipping], routes["left"])
-    frames, executed, pass_of = recorder.frames()
-    rows = pass_rows(recorder, executed, pass_of, frames.references)
+    mixture = measure(recorder, mixture_steerer(CONFIG))
+    rows = pass_rows(recorder, mixture)
     at_stem = {r["env"]: r for r in rows if r["approach"] == stem.name}
     assert at_stem[0]["outcome"] == "left" and at_stem[0]["executed_left"] == 1.0
     assert at_stem[0]["switches"] == 0 and at_stem[0]["frames"] >= 5
+    assert at_stem[0]["executed_beyond"] == 0.0 and at_stem[0]["executed_between"] == 0.0
     assert at_stem[1]["outcome"] == "right" and at_stem[1]["executed_right"] == 1.0
     assert at_stem[1]["switches"] == 0
-    assert at_stem[2]["switches"] >= 3  # the flipping driver: modes alternate step by step
+    assert at_stem[2]["switches"] >= 3  # the flipping driver: exits alternate step by step
     assert summary(rows, t_stems_only=True)["passes_with_a_switch"] >= 1
+    frames = mixture.frames
     assert frames.along_m.min() >= -CONFIG.before_m and frames.along_m.max() <= CONFIG.after_m
-    assert set(frames.exit_kind[pass_of == at_stem[0]["pass"]]) == {"left"}
-    # the policy's samples on these frames are classified as open loop
-    mixture = probe(frames, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
-    assert pooled(mixture, CONFIG)["commitment"] == 1.0
+    assert set(frames.exit_kind[mixture.pass_of == at_stem[0]["pass"]]) == {"left"}
+    # the known committed steerer splits evenly and never lies between; their mean always does
+    stems = [r for r in rows if r["t_stem"]]
+    assert all(r["samples_between"] == 0.0 for r in rows)
+    assert all(0.3 <= r["samples_split"] <= 0.5 for r in stems)
+    averaged = pass_rows(recorder, measure(recorder, mean_steerer(CONFIG)))
+    assert all(r["samples_between"] == 1.0 and r["samples_split"] == 0.0 for r in averaged)
+
+
+def test_sides_read_steering_beyond_every_mode_as_the_outer_exit():
+    from d2bc.evaluate.closed_loop import side_shares, sides, split
+
+    refs = np.array([[0.1, 0.4, np.nan]])  # left 0.1, right 0.4: bands of 0.1 on each side
+    steer = np.array([[-0.5, 0.1, 0.19, 0.25, 0.31, 0.4, 0.9]])
+    assert sides(steer, refs, 1 / 3).tolist() == [[0, 0, 0, -1, 1, 1, 1]]
+    shares = side_shares(sides(steer, refs, 1 / 3))
+    np.testing.assert_allclose(shares[0], [3 / 7, 3 / 7, 0, 1 / 7, 0])
+    assert split(shares)[0] == pytest.approx(0.5)
+    assert sides(np.array([[-0.7, 0.05]]), np.array([[-0.6, np.nan, 0.0]]), 1 / 3).tolist() == [
+        [0, 2]
+    ]

@@ -13,8 +13,8 @@ approach's window with one expert per exit, each on its own route from the car's
                 observation the policy acted on, the steering it executed, and what each
                 exit's expert would steer from that very state (the modes, as open loop)
     executed    the steering the car acted on, classified like one sample of the frame
-    switches    per pass: how often the executed steering moved from one exit's mode to
-                another's (frames in no mode skipped). A policy whose samples split between
+    switches    per pass: how often the executed steering moved from one exit to another
+                (read by `sides`, below; frames between the modes skipped). A policy whose samples split between
                 the exits but that draws afresh every step can flip between them, and on
                 average drive between them: the open-loop probe cannot see this
     outcome     the exit whose route the car is nearest when it leaves the window; "lost"
@@ -23,15 +23,25 @@ approach's window with one expert per exit, each on its own route from the car's
 
 The experts start with the pass, so their PID history spans the steps before the window
 (as in the open-loop probe, whose experts follow from 40 m before). After the rollouts the
-decisive frames get the open-loop probe's samples (`policy_steerer`) and classification
-(`classify`). There are no ambiguous frames: closed loop there is no second recording to
-compare with. This is this project's diagnostic (not the paper's).
+decisive frames (the exits' expert steering at least `min_gap` apart) get the open-loop
+probe's samples (`policy_steerer`). Closed loop the experts also correct the car's own
+offset (a car left of both routes gets two right-steering references), so a policy that
+chooses an exit often steers beyond that exit's band: each value is therefore read by the
+exit it chooses (`sides`: its mode, or beyond every mode the outer exit on that side; between
+the modes it chooses none), and
+
+    split       per frame: the share of the samples that choose an exit that do not choose
+                the frame's majority exit (0: all one way; 0.5: an even split of two)
+
+There are no ambiguous frames: closed loop there is no second recording to compare with.
+This is this project's diagnostic (not the paper's).
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -42,7 +52,17 @@ from d2bc.envs.driving.junctions import Approach, extend, junction_approaches
 from d2bc.envs.driving.routes import route_from_nodes
 from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
-from d2bc.evaluate.probe import CATEGORIES, ProbeConfig, ProbeFrames, classify, decisive, subset
+from d2bc.evaluate.probe import (
+    CATEGORIES,
+    ProbeConfig,
+    ProbeFrames,
+    ProbeResult,
+    along_profile,
+    classify,
+    decisive,
+    subset,
+)
+from d2bc.evaluate.stats import bootstrap_ci
 
 KINDS = ("left", "right", "straight")  # the column order of ProbeFrames.references
 MODE_COLUMNS = 3  # CATEGORIES[:3] are the exits' modes
@@ -217,53 +237,119 @@ def _off_route(expert: PIDExpert, state) -> float:
     return math.hypot(state.x - x, state.y - y)
 
 
-def executed_categories(executed: np.ndarray, references: np.ndarray, band: float) -> np.ndarray:
-    """(F,) the category index (into CATEGORIES) of each frame's executed steering."""
-    shares = classify(executed[:, None], references, band)
-    return shares.argmax(1)
+def sides(steer: np.ndarray, references: np.ndarray, band: float) -> np.ndarray:
+    """(F, S) steering -> (F, S) the exit (column of `references`) each value chose: its
+    mode's band (as in `probe.classify`), or, beyond every mode, the outer exit on that side
+    (steering harder left than the left expert still chooses left); -1 between the modes."""
+    out = np.full(steer.shape, -1, np.int64)
+    for i, (values, r) in enumerate(zip(steer, references, strict=True)):
+        kinds = np.array(sorted((k for k in range(3) if np.isfinite(r[k])), key=lambda k: r[k]))
+        refs = r[kinds]
+        gaps = np.diff(refs)
+        seg = np.clip(np.searchsorted(refs, values) - 1, 0, len(refs) - 2)  # refs[seg] .. [seg+1]
+        low = values <= refs[seg] + band * gaps[seg]
+        high = values >= refs[seg + 1] - band * gaps[seg]
+        out[i] = np.where(low, kinds[seg], np.where(high, kinds[seg + 1], -1))
+    return out
 
 
-def switches(categories: np.ndarray) -> int:
-    """Changes from one exit's mode to another's along a pass (frames in no mode skipped)."""
-    modes = [c for c in categories if c < MODE_COLUMNS]
-    return sum(a != b for a, b in itertools.pairwise(modes))
+def side_shares(chosen: np.ndarray) -> np.ndarray:
+    """(F, S) `sides` -> (F, 5) shares in CATEGORIES' layout: each exit, between, 0 beyond."""
+    shares = np.zeros((len(chosen), len(CATEGORIES)))
+    for k in range(MODE_COLUMNS):
+        shares[:, k] = (chosen == k).mean(1)
+    shares[:, CATEGORIES.index("averaging")] = (chosen < 0).mean(1)
+    return shares
 
 
-def pass_rows(
-    recorder: JunctionRecorder, executed: np.ndarray, pass_of: np.ndarray, references: np.ndarray
-) -> list[dict]:
+def split(shares: np.ndarray) -> np.ndarray:
+    """(F,) the share of a frame's exit-choosing samples not on its majority exit: 0 when
+    every sample chooses one exit, 0.5 for an even split between two."""
+    chosen = shares[:, :MODE_COLUMNS]
+    total = chosen.sum(1)
+    return np.where(total > 0, 1 - chosen.max(1) / np.maximum(total, 1e-12), 0.0)
+
+
+def switches(chosen: np.ndarray) -> int:
+    """Changes from one exit to another along a pass (`sides` of the executed steering;
+    frames between the modes skipped)."""
+    picked = [c for c in chosen if c >= 0]
+    return sum(a != b for a, b in itertools.pairwise(picked))
+
+
+@dataclass
+class ClosedLoopResult:
+    """What the samples and the executed steering did on one checkpoint's decisive frames."""
+
+    frames: ProbeFrames
+    pass_of: np.ndarray  # (F,) index into the recorder's passes
+    executed: np.ndarray  # (F,) the exit the executed steering chose (-1: between)
+    beyond: np.ndarray  # (F,) the executed steering lay beyond every mode
+    shares: np.ndarray  # (F, 5) the samples' `side_shares`
+    seconds: float  # spent drawing the samples
+
+    def profile(self, bins: np.ndarray) -> np.ndarray:
+        """(len(bins) - 1, 5) the samples' shares on T-stem frames by metres past the entry."""
+        return along_profile(ProbeResult(self.frames.town, self.shares, self.frames, 0.0), bins)
+
+
+def measure(recorder: JunctionRecorder, steerer) -> ClosedLoopResult:
+    """Classify the samples of `steerer` (a `probe.Steerer`) and the executed steering on the
+    recorder's decisive frames."""
+    frames, executed, pass_of = recorder.frames()
+    band = recorder.config.band
+    start = time.perf_counter()
+    steer = np.asarray(steerer(frames), np.float64) if len(frames) else np.zeros((0, 1))
+    seconds = time.perf_counter() - start
+    outside = CATEGORIES.index("outside")
+    beyond = classify(executed[:, None], frames.references, band)[:, outside] > 0.5
+    return ClosedLoopResult(
+        frames,
+        pass_of,
+        sides(executed[:, None], frames.references, band)[:, 0],
+        beyond,
+        side_shares(sides(steer, frames.references, band)),
+        seconds,
+    )
+
+
+def pass_rows(recorder: JunctionRecorder, result: ClosedLoopResult) -> list[dict]:
     """One row per pass with decisive frames: approach, outcome, frames, the executed
-    steering's category shares and its mode switches."""
-    cats = executed_categories(executed, references, recorder.config.band)
+    steering's exits and switches, the samples' share between the exits and their split."""
     rows = []
-    for p in np.unique(pass_of):
-        mine = cats[pass_of == p]
+    splits = split(result.shares)
+    between = CATEGORIES.index("averaging")
+    for p in np.unique(result.pass_of):
+        mine = result.pass_of == p
         the_pass = recorder.passes[int(p)]
         approach = recorder.approaches[the_pass.approach]
         row = {"pass": int(p), "env": the_pass.env, "approach": approach.name,
-               "t_stem": approach.t_stem, "outcome": the_pass.outcome, "frames": len(mine)}  # fmt: skip
-        row.update({f"executed_{c}": round(float(np.mean(mine == k)), 4)
-                    for k, c in enumerate(CATEGORIES)})  # fmt: skip
-        row["switches"] = int(switches(mine))
+               "t_stem": approach.t_stem, "outcome": the_pass.outcome, "frames": int(mine.sum())}  # fmt: skip
+        for k, kind in enumerate(KINDS):
+            row[f"executed_{kind}"] = round(float(np.mean(result.executed[mine] == k)), 4)
+        row["executed_between"] = round(float(np.mean(result.executed[mine] < 0)), 4)
+        row["executed_beyond"] = round(float(np.mean(result.beyond[mine])), 4)
+        row["switches"] = switches(result.executed[mine])
+        row["samples_between"] = round(float(result.shares[mine, between].mean()), 4)
+        row["samples_split"] = round(float(splits[mine].mean()), 4)
         rows.append(row)
     return rows
 
 
-def summary(rows: list[dict], t_stems_only: bool = False) -> dict:
-    """Passes pooled: how many, how they ended, executed shares and switches (per pass)."""
+def summary(rows: list[dict], t_stems_only: bool = False, seed: int = 0) -> dict:
+    """Passes pooled: how many, how they ended, and the pass rows' measures averaged over
+    passes (95% bootstrap intervals over passes for the samples' split and the switches)."""
     chosen = [r for r in rows if r["t_stem"] or not t_stems_only]
     out: dict = {"passes": len(chosen), "frames": sum(r["frames"] for r in chosen)}
     if not chosen:
         return out
     out["ended_in_window"] = sum(r["outcome"].startswith("ended") for r in chosen)
-    for c in ("averaging", "outside"):
-        out[f"executed_{c}"] = round(float(np.mean([r[f"executed_{c}"] for r in chosen])), 4)
-    out["executed_in_mode"] = round(
-        float(
-            np.mean([sum(r[f"executed_{c}"] for c in CATEGORIES[:MODE_COLUMNS]) for r in chosen])
-        ),
-        4,
-    )
-    out["switches_per_pass"] = round(float(np.mean([r["switches"] for r in chosen])), 3)
+    for name in ("executed_between", "executed_beyond", "samples_between"):
+        out[name] = round(float(np.mean([r[name] for r in chosen])), 4)
+    for name in ("samples_split", "switches"):
+        values = np.array([r[name] for r in chosen], np.float64)
+        lo, hi = bootstrap_ci(values, seed, 1000)
+        out.update({name: round(float(values.mean()), 4), f"{name}_ci_low": round(lo, 4),
+                    f"{name}_ci_high": round(hi, 4)})  # fmt: skip
     out["passes_with_a_switch"] = sum(r["switches"] > 0 for r in chosen)
     return out

@@ -512,25 +512,20 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             recorder = JunctionRecorder(load_town(town, ctx.data_dir)[0], config)
             results, extra = evaluate(ckpt, town, watch=recorder)
             recorder.finish([r.ending for r in results])
-            frames, executed, pass_of = recorder.frames()
             policy = load_policy(ckpt.path, device, ctx.inference_precision)
+            result = closed_loop.measure(recorder, policy_steerer(policy, config))
             who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
-            passes = [{**who, **r} for r in
-                      closed_loop.pass_rows(recorder, executed, pass_of, frames.references)]  # fmt: skip
+            passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
             pass_rows += passes
-            result = probe(frames, policy_steerer(policy, config), config) if len(frames) else None
-            rows = result.approach_rows(config) if result is not None else []
             distance = float(np.mean([r.distance for r in results]))
             for scope, stems in (("all", False), ("t_stems", True)):
                 pooled_rows.append({**who, "scope": scope, "rollouts": len(results),
                                     "mean_distance_m": round(distance, 1),
-                                    **closed_loop.summary(passes, stems),
-                                    **pooled(rows, config, stems, "decisive"),
+                                    **closed_loop.summary(passes, stems, ctx.seed),
                                     "rollout_s": extra["wall_s"],
-                                    "probe_s": round(result.seconds if result else 0.0, 1)})  # fmt: skip
-            if result is not None:
-                title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
-                profiles.append({"title": title, "shares": along_profile(result, bins)})
+                                    "probe_s": round(result.seconds, 1)})  # fmt: skip
+            title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
+            profiles.append({"title": title, "shares": result.profile(bins)})
             write_csv(out / "closed_loop_pooled.csv", pooled_rows)
             write_csv(out / "closed_loop_passes.csv", pass_rows)
         settings = {"rollouts": f"{starts[0]} seeded starts x {starts[1]} (the preset's "

@@ -8,7 +8,7 @@ DIR/figures/probe_t_stems.png   those profiles, one panel per checkpoint
 
 `d2bc probe --closed-loop` (`d2bc.evaluate.closed_loop`):
 DIR/closed_loop.md                  per checkpoint and town: passes, their endings, the
-                                    samples' and the executed steering's shares, switches
+                                    samples' split, the executed steering's exits, switches
 DIR/closed_loop_pooled.csv          the same, one row per checkpoint, town and scope
 DIR/closed_loop_passes.csv          one row per pass of a car through an approach
 DIR/figures/closed_loop_t_stems.png the samples' shares on the policy's own T-stem frames
@@ -71,21 +71,21 @@ def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
 def closed_loop_page(pooled_rows: Sequence[dict], settings: dict) -> str:
     """Markdown: per checkpoint and town, the passes and what the policy did on them."""
     header = ["method", "run", "epoch", "town", "scope", "mean distance m", "passes",
-              "ended in window", "frames", "samples: averaging", "samples: commitment (95% CI)",
-              "executed: in a mode", "executed: averaging", "switches per pass",
-              "passes with a switch", "s (rollouts + probe)"]  # fmt: skip
+              "ended in window", "frames", "samples: between", "samples: split (95% CI)",
+              "executed: between", "executed: beyond", "switches per pass (95% CI)",
+              "passes with a switch", "s (rollouts + samples)"]  # fmt: skip
 
-    def commitment(r: dict) -> str:
-        if not r.get("approaches"):
+    def with_ci(r: dict, name: str) -> str:
+        if name not in r or r[name] in ("", None):
             return "-"
-        return f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})"
+        return f"{float(r[name]):.3f} ({float(r[name + '_ci_low']):.3f}-{float(r[name + '_ci_high']):.3f})"
 
     rows = [
         [r["method"], r["run"], r["epoch"], r["town"], r["scope"], r["mean_distance_m"],
-         r["passes"], r.get("ended_in_window", 0), r["frames"], r.get("averaging", "-"),
-         commitment(r), r.get("executed_in_mode", "-"), r.get("executed_averaging", "-"),
-         r.get("switches_per_pass", "-"), r.get("passes_with_a_switch", 0),
-         f"{r['rollout_s']:.0f} + {r['probe_s']:.0f}"]
+         r["passes"], r.get("ended_in_window", 0), r["frames"], r.get("samples_between", "-"),
+         with_ci(r, "samples_split"), r.get("executed_between", "-"),
+         r.get("executed_beyond", "-"), with_ci(r, "switches"),
+         r.get("passes_with_a_switch", 0), f"{r['rollout_s']:.0f} + {r['probe_s']:.0f}"]
         for r in pooled_rows
     ]  # fmt: skip
     lines = [
@@ -93,12 +93,15 @@ def closed_loop_page(pooled_rows: Sequence[dict], settings: dict) -> str:
         "",
         "The preset's several-start rollouts, watched at every junction approach with more "
         "than one way out: a *pass* is one car's way through one approach, its frames those "
-        "from 8 m before the entry to 4 m past it on the car's own states. On every decisive "
-        "frame (the exits' expert steering, computed from the car's own state, differs by "
-        "0.15 or more) the policy's samples are classified as in the open-loop probe, and so "
-        "is the one steering the car executed. *Switches*: how often the executed steering "
-        "went from one exit's mode to another's within a pass. *Ended in window*: passes in "
-        "which the rollout ended. Commitment intervals: percentile bootstrap over approaches.",
+        "from 8 m before the entry to 4 m past it on the car's own states, where the exits' "
+        "expert steering (computed from the car's own state) differs by 0.15 or more. Each "
+        "steering value, sampled or executed, is read by the exit it chooses: its mode, or "
+        "beyond every mode the outer exit on that side; *between* the modes it chooses none. "
+        "*Split*: the share of a frame's exit-choosing samples not on its majority exit (0: "
+        "all one way; 0.5: an even split). *Beyond*: executed steering outside every mode. "
+        "*Switches*: how often the executed steering went from one exit to another within a "
+        "pass. *Ended in window*: passes in which the rollout ended. Means over passes; "
+        "intervals: percentile bootstrap over passes.",
         "",
         markdown_table(header, rows),
         "",
