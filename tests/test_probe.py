@@ -154,7 +154,7 @@ def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01)
     from d2bc.envs.driving.expert import PIDExpert
     from d2bc.envs.driving.junctions import extend
     from d2bc.envs.driving.routes import route_from_nodes
-    from d2bc.evaluate.closed_loop import measure, pass_rows, summary
+    from d2bc.evaluate.closed_loop import measure, outcome_rows, pass_rows, summary
 
     stem = next(a for a in junction_approaches(town01) if a.t_stem)
     rng = np.random.default_rng(0)
@@ -189,6 +189,12 @@ def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01)
     assert all(0.3 <= r["samples_split"] <= 0.5 for r in stems)
     averaged = pass_rows(recorder, measure(recorder, mean_steerer(CONFIG)))
     assert all(r["samples_between"] == 1.0 and r["samples_split"] == 0.0 for r in averaged)
+    # grouped by where the passes went, for the page
+    who = {"method": "expert", "run": "r", "epoch": 1, "town": "Town01"}
+    grouped = outcome_rows([{**who, **r} for r in rows])
+    assert sum(g["passes"] for g in grouped) == len(rows)
+    (right_stem,) = [g for g in grouped if g["t_stem"] and g["outcome"] == "right"]
+    assert right_stem["passes"] == 1 and right_stem["executed_right"] == 1.0
 
 
 def test_sides_read_steering_beyond_every_mode_as_the_outer_exit():

@@ -353,3 +353,22 @@ def summary(rows: list[dict], t_stems_only: bool = False, seed: int = 0) -> dict
                     f"{name}_ci_high": round(hi, 4)})  # fmt: skip
     out["passes_with_a_switch"] = sum(r["switches"] > 0 for r in chosen)
     return out
+
+
+def outcome_rows(rows: list[dict]) -> list[dict]:
+    """Pass rows grouped by checkpoint, town, T-stem or not, and outcome: how many passes
+    and their mean executed exits, between and beyond shares, samples between, switches."""
+    keys = ("method", "run", "epoch", "town")
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        group = (*(r[k] for k in keys), str(r["t_stem"]) in ("True", "true", "1"), r["outcome"])
+        groups.setdefault(group, []).append(r)
+    out = []
+    for (*who, t_stem, outcome), mine in groups.items():
+        row = {**dict(zip(keys, who, strict=True)), "t_stem": t_stem, "outcome": outcome,
+               "passes": len(mine)}  # fmt: skip
+        for name in (*(f"executed_{k}" for k in KINDS), "executed_between", "executed_beyond",
+                     "samples_between", "switches"):  # fmt: skip
+            row[name] = round(float(np.mean([float(r[name]) for r in mine])), 3)
+        out.append(row)
+    return out

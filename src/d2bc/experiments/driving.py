@@ -494,7 +494,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
     ) -> Path:
         """The closed-loop junction probe (`d2bc.evaluate.closed_loop`) of every checkpoint:
         the preset's several-start rollouts, watched at every junction approach; writes the
-        files `d2bc.report.closed_loop` lists."""
+        files `d2bc.report.probe` lists under `--closed-loop`."""
         checkpoints = self._probed_checkpoints(exp, runs, epochs)
         if exp.multi_start is None:
             raise D2BCError(f"probe --closed-loop {self.name}: the preset has no several-start "
@@ -537,7 +537,10 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles, bins,
                                    "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
         page = out / "closed_loop.md"
-        atomic_write_bytes(page, report_probe.closed_loop_page(pooled_rows, settings).encode())
+        text = report_probe.closed_loop_page(
+            pooled_rows, closed_loop.outcome_rows(pass_rows), settings
+        )
+        atomic_write_bytes(page, text.encode())
         return page
 
     def probe_stage(

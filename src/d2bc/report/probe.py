@@ -68,8 +68,11 @@ def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
     return "\n".join(lines)
 
 
-def closed_loop_page(pooled_rows: Sequence[dict], settings: dict) -> str:
-    """Markdown: per checkpoint and town, the passes and what the policy did on them."""
+def closed_loop_page(
+    pooled_rows: Sequence[dict], outcome_rows: Sequence[dict], settings: dict
+) -> str:
+    """Markdown: per checkpoint and town, the passes and what the policy did on them; then
+    the passes by where they went (`closed_loop.outcome_rows`)."""
     header = ["method", "run", "epoch", "town", "scope", "mean distance m", "passes",
               "ended in window", "frames", "samples: between", "samples: split (95% CI)",
               "executed: between", "executed: beyond", "switches per pass (95% CI)",
@@ -88,6 +91,17 @@ def closed_loop_page(pooled_rows: Sequence[dict], settings: dict) -> str:
          r.get("passes_with_a_switch", 0), f"{r['rollout_s']:.0f} + {r['probe_s']:.0f}"]
         for r in pooled_rows
     ]  # fmt: skip
+    by_outcome_header = ["method", "run", "epoch", "town", "T-stem", "outcome", "passes",
+                         "executed: left", "right", "straight", "between", "beyond",
+                         "samples: between", "switches per pass"]  # fmt: skip
+    by_outcome = [
+        [r["method"], r["run"], r["epoch"], r["town"], "yes" if r["t_stem"] else "no",
+         r["outcome"], r["passes"], r["executed_left"], r["executed_right"],
+         r["executed_straight"], r["executed_between"], r["executed_beyond"],
+         r["samples_between"], r["switches"]]
+        for r in sorted(outcome_rows, key=lambda r: (str(r["run"]), str(r["epoch"]), r["town"],
+                                                     not r["t_stem"], r["outcome"]))
+    ]  # fmt: skip
     lines = [
         "# Closed-loop junction probe",
         "",
@@ -104,6 +118,12 @@ def closed_loop_page(pooled_rows: Sequence[dict], settings: dict) -> str:
         "intervals: percentile bootstrap over passes.",
         "",
         markdown_table(header, rows),
+        "",
+        "By where each pass went (the exit whose route the car was nearest 4 m past the entry; "
+        "`ended:` the rollout ended inside the pass), the mean share of its frames on which "
+        "the executed steering chose each exit, chose none (between) or lay beyond every mode:",
+        "",
+        markdown_table(by_outcome_header, by_outcome),
         "",
         "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()),
         "",
