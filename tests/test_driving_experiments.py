@@ -490,6 +490,19 @@ def test_guide_drives_route_free_checkpoints_on_the_route_protocols_routes(
     assert mse["unguided"] == mse["guided"]
     assert "# Command-guided mode selection" in (out / "guided.md").read_text()
     assert (out / "figures" / "guided.png").is_file()
+    # Watched again at every junction: the rollouts recorded are found done, the watched
+    # ones are the same guided rollouts.
+    assert main([*command, "--out", str(out), "--closed-loop"]) == 0
+    watched = read_csv(out / "closed-loop" / "closed_loop_pooled.csv")
+    for r in watched:
+        guided = [float(g["distance_m"]) for g in rows
+                  if g["group"] == "guided" and g["run"] == r["run"]]  # fmt: skip
+        assert float(r["mean_distance_m"]) == pytest.approx(np.mean(guided), abs=0.06)
+    assert len(watched) == 2 * 2  # two checkpoints, two scopes
+    # The rank rule is part of what the guided rows record: the other rule is refused here.
+    capsys.readouterr()
+    assert main([*command, "--out", str(out), "--ranks", "half-even"]) == 2
+    assert "guidance" in capsys.readouterr().err
     capsys.readouterr()
     assert main(["guide", "carla-route", *tiny_free_runs, "--out", str(tmp_path / "x"),
                  "--data-dir", DATA]) == 2  # fmt: skip

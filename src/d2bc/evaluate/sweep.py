@@ -228,7 +228,8 @@ def sweep(
                 raise D2BCError(
                     f"{log.path}: holds {group} results for {ckpt.run} epoch {ckpt.epoch} in "
                     f"{town} from other weights or evaluation settings (seed, preset, horizon, "
-                    "routes, sampler, inference precision, or an earlier d2bc's noise stream); "
+                    "routes, sampler, guidance, inference precision, or an earlier d2bc's noise "
+                    "stream); "
                     "evaluate into a new --out, or "
                     "delete that folder to redo it"
                 )

@@ -189,6 +189,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                    "default mirrored, half-even is the first measurement's rule)")  # fmt: skip
     p.add_argument("--route-preset", default="quick",
                    help="the carla-route preset whose routes are driven (default: quick)")  # fmt: skip
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also drive the guided rollouts again watched at every junction "
+                   "(the closed-loop probe, in OUT/closed-loop/)")  # fmt: skip
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "
             "by side: each seed's headline numbers, their mean and spread, beside the paper's")  # fmt: skip
     p = sub.add_parser("seeds", help=text, description=text)

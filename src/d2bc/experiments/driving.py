@@ -502,46 +502,10 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         starts = exp.multi_start
         evaluate = _Evaluator(self, exp, ctx.seed, ctx.data_dir, ctx.progress, starts=starts,
                               precision=ctx.inference_precision)  # fmt: skip
-        out, device = ctx.out, resolve_device("auto")
-        out.mkdir(parents=True, exist_ok=True)
-        pooled_rows, pass_rows, profiles = [], [], []
-        bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
         todo = [(c, t) for c in checkpoints for t in towns]
-        for ckpt, town in tqdm(todo, desc="closed-loop probe", disable=not ctx.progress,
-                               unit="checkpoint"):  # fmt: skip
-            recorder = JunctionRecorder(load_town(town, ctx.data_dir)[0], config)
-            results, extra = evaluate(ckpt, town, watch=recorder)
-            recorder.finish([r.ending for r in results])
-            policy = load_policy(ckpt.path, device, ctx.inference_precision)
-            result = closed_loop.measure(recorder, policy_steerer(policy, config))
-            who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
-            passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
-            pass_rows += passes
-            distance = float(np.mean([r.distance for r in results]))
-            for scope, stems in (("all", False), ("t_stems", True)):
-                pooled_rows.append({**who, "scope": scope, "rollouts": len(results),
-                                    "mean_distance_m": round(distance, 1),
-                                    **closed_loop.summary(passes, stems, ctx.seed),
-                                    "rollout_s": extra["wall_s"],
-                                    "probe_s": round(result.seconds, 1)})  # fmt: skip
-            title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
-            profiles.append({"title": title, "shares": result.profile(bins)})
-            write_csv(out / "closed_loop_pooled.csv", pooled_rows)
-            write_csv(out / "closed_loop_passes.csv", pass_rows)
-        settings = {"rollouts": f"{starts[0]} seeded starts x {starts[1]} (the preset's "
-                    "several-start protocol)", "horizon": f"{exp.horizon} steps",
-                    "samples per frame": config.samples, "window": f"{-config.before_m:g} to "
-                    f"+{config.after_m:g} m", "min_gap": config.min_gap,
-                    "band": round(config.band, 3), "seed": ctx.seed,
-                    "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
-        report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles, bins,
-                                   "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
-        page = out / "closed_loop.md"
-        text = report_probe.closed_loop_page(
-            pooled_rows, closed_loop.outcome_rows(pass_rows), settings
-        )
-        atomic_write_bytes(page, text.encode())
-        return page
+        rollouts = f"{starts[0]} seeded starts x {starts[1]} (the preset's several-start protocol)"
+        return watch_junctions(evaluate, todo, config, ctx, ctx.out,
+                               {"rollouts": rollouts, "horizon": f"{exp.horizon} steps"})  # fmt: skip
 
     def probe_stage(
         self,
@@ -674,6 +638,13 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                                       precision=ctx.inference_precision, guidance=how,
                                       hide_route=True)  # fmt: skip
                 sweep(log, group, checkpoints, args.towns, evaluate, ctx.progress)
+            if args.closed_loop:  # the guided rollouts again, watched at every junction
+                todo = [(c, t) for c in checkpoints for t in args.towns]
+                protocol = {"rollouts": f"the guided rollouts (carla-route {args.route_preset} "
+                            f"routes, not drawn; {guidance.samples} samples, ranks "
+                            f"{guidance.ranks})"}  # fmt: skip
+                watch_junctions(evaluate, todo, ProbeConfig(seed=ctx.seed), ctx,
+                                out / "closed-loop", protocol)  # fmt: skip
             write_csv(out / "rollouts.csv", log.rows)
             settings = {"routes": f"the carla-route {args.route_preset} preset's "
                         f"({route_exp.rollouts} per town, seed {ctx.seed}), not drawn",
@@ -698,6 +669,54 @@ class DrivingExperiment(Experiment[DrivingPreset]):
 def _sampler_family(ckpt: Checkpoint) -> str:
     """Which samplers a saved policy takes ("diffusion", "flow"; "" for a deterministic one)."""
     return policy_class(read_policy_config(ckpt.path)["kind"]).sampler_family
+
+
+def watch_junctions(
+    evaluate: _Evaluator,
+    todo: list[tuple[Checkpoint, str]],
+    config: ProbeConfig,
+    ctx: Context,
+    out: Path,
+    protocol: dict,
+) -> Path:
+    """The closed-loop junction probe (`d2bc.evaluate.closed_loop`) of `evaluate`'s rollouts
+    for every (checkpoint, town) of `todo`; writes the files `d2bc.report.probe` lists under
+    `--closed-loop` into `out`. `protocol` says on the page which rollouts were watched."""
+    device = resolve_device("auto")
+    out.mkdir(parents=True, exist_ok=True)
+    pooled_rows, pass_rows, profiles = [], [], []
+    bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
+    for ckpt, town in tqdm(todo, desc="closed-loop probe", disable=not ctx.progress,
+                           unit="checkpoint"):  # fmt: skip
+        recorder = JunctionRecorder(load_town(town, ctx.data_dir)[0], config)
+        results, extra = evaluate(ckpt, town, watch=recorder)
+        recorder.finish([r.ending for r in results])
+        policy = load_policy(ckpt.path, device, ctx.inference_precision)
+        result = closed_loop.measure(recorder, policy_steerer(policy, config))
+        who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
+        passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
+        pass_rows += passes
+        distance = float(np.mean([r.distance for r in results]))
+        for scope, stems in (("all", False), ("t_stems", True)):
+            pooled_rows.append({**who, "scope": scope, "rollouts": len(results),
+                                "mean_distance_m": round(distance, 1),
+                                **closed_loop.summary(passes, stems, ctx.seed),
+                                "rollout_s": extra["wall_s"],
+                                "probe_s": round(result.seconds, 1)})  # fmt: skip
+        title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
+        profiles.append({"title": title, "shares": result.profile(bins)})
+        write_csv(out / "closed_loop_pooled.csv", pooled_rows)
+        write_csv(out / "closed_loop_passes.csv", pass_rows)
+    settings = {**protocol, "samples per frame": config.samples,
+                "window": f"{-config.before_m:g} to +{config.after_m:g} m",
+                "min_gap": config.min_gap, "band": round(config.band, 3), "seed": ctx.seed,
+                "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
+    report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles, bins,
+                               "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
+    page = out / "closed_loop.md"
+    text = report_probe.closed_loop_page(pooled_rows, closed_loop.outcome_rows(pass_rows), settings)
+    atomic_write_bytes(page, text.encode())
+    return page
 
 
 class _Evaluator:
