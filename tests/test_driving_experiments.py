@@ -368,6 +368,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=1,
         demo_routes=2, episode_steps=20, overrides=(*TINY, "train.epochs=1"),
         terminations=("paper",), samplers=False, variants=variants, probe=True, probe_samples=2,
+        multi_start=(1, 1), closed_loop_probe=True,
     )  # fmt: skip
     monkeypatch.setitem(FREE.presets, "tiny-variants", tiny)
     out = tmp_path / "variants"
@@ -382,8 +383,21 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     pooled = read_csv(out / "probe" / "probe_pooled.csv")
     assert {r["method"] for r in pooled} == names
     assert {r["town"] for r in pooled} == {"Town01", "Town02"}
+    # the closed-loop probe watched each variant's several-start rollouts, in both towns
+    watched = read_csv(out / "closed-loop" / "closed_loop_pooled.csv")
+    assert {(r["method"], r["town"]) for r in watched} == {(n, t) for n in names
+                                                            for t in ("Town01", "Town02")}  # fmt: skip
+    multi = {(r["run"], r["epoch"], r["town"]): float(r["distance_m"]) for r in rows
+             if r["group"] == "multistart"}  # fmt: skip
+    for r in watched:  # one start, one rollout: the same rollout, watched
+        assert float(r["mean_distance_m"]) == pytest.approx(
+            multi[(r["run"], r["epoch"], r["town"])], abs=0.06
+        )
     page = (out / "report.md").read_text()
     assert all(name in page for name in names)
+    with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
+        driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,
+                              samplers=False)  # fmt: skip
 
 
 def tiny_route_preset(horizon: int = 20, episode_steps: int = 40) -> driving.DrivingPreset:

@@ -64,7 +64,7 @@ ABLATION = (
 )  # fmt: skip
 PRESETS["quick-ablation"] = DrivingPreset(
     "carla-free/quick", trainings=1, horizon=3000, rollouts=5, top_k=2, multi_start=MULTI_START,
-    variants=ABLATION, probe=True, samplers=False,
+    variants=ABLATION, probe=True, closed_loop_probe=True, samplers=False,
 )  # fmt: skip
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)

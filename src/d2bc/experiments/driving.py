@@ -155,6 +155,9 @@ class DrivingPreset:
     # by what it changes (`DrivingExperiment.table_names`). Empty: every registered method.
     variants: tuple[tuple[str, str, tuple[str, ...]], ...] = ()
     probe: bool = False  # the junction probe of every checkpoint (DIR/probe/), in evaluate
+    # The closed-loop probe (`closed_loop`) of each method's best Town01 checkpoint on the
+    # several-start rollouts, in both towns (DIR/closed-loop/), in evaluate; needs multi_start.
+    closed_loop_probe: bool = False
     probe_samples: int = 64  # steering samples per probe frame (the issue suggests up to 256)
     # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
     # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
@@ -173,6 +176,9 @@ class DrivingPreset:
                 f"multi_start {self.multi_start!r}: expected (starts, rollouts per start), "
                 "both >= 1, or None"
             )
+        if self.closed_loop_probe and self.multi_start is None:
+            raise D2BCError("closed_loop_probe: watches the several-start rollouts; set "
+                            "multi_start too")  # fmt: skip
         if self.collision_at not in COLLISION_LINES:
             raise D2BCError(
                 f"collision_at {self.collision_at!r}: expected one of {COLLISION_LINES}"
@@ -423,6 +429,14 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             probe_ctx = replace(ctx, out=out / "probe")
             config = ProbeConfig(samples=exp.probe_samples, seed=seed)
             self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), config)
+        if exp.closed_loop_probe and not self.route_conditioned:
+            config = ProbeConfig(samples=exp.probe_samples, seed=seed)
+            starts = exp.multi_start
+            rollouts = (f"{starts[0]} seeded starts x {starts[1]} (several starts), each "
+                        "method's best Town01 checkpoint")  # fmt: skip
+            watch_junctions(evaluator_with(starts=starts), [(c, t) for c in best for t in towns],
+                            config, ctx, out / "closed-loop",
+                            {"rollouts": rollouts, "horizon": f"{exp.horizon} steps"})  # fmt: skip
         return log
 
     def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
