@@ -17,6 +17,7 @@ from d2bc.evaluate.commands import (
     Guidance,
     command_at,
     command_decider,
+    command_labeller,
     quantile_rank,
     route_junctions,
     select,
@@ -42,6 +43,14 @@ def test_a_route_gives_its_junctions_manoeuvre_within_the_look_ahead_only():
     assert commands[:4] == ["follow"] * 4  # the entry (point 7) is more than 3 m ahead
     assert commands[4:12] == ["left"] * 8  # within 3 m of the entry, and inside
     assert commands[12:] == ["follow"] * 8  # past the exit
+
+
+def test_the_labeller_names_each_cars_current_command():
+    town, route = _route_with_a_left_turn()
+    label = command_labeller(town, lookahead_m=3.0)
+    assert [label(SimpleNamespace(route=route, route_index=i)) for i in (0, 5, 12)] == [
+        "follow", "left", "follow"
+    ]  # fmt: skip
 
 
 def test_selection_takes_the_commands_quantile_of_the_steering_samples():

@@ -125,7 +125,7 @@ def test_probe_is_deterministic_and_refuses_a_wrong_steerer(frames01):
 
 
 # --------------------------------------------------------------------- closed loop
-def _drive_watched(town, config, drivers, route):
+def _drive_watched(town, config, drivers, route, label=None):
     """Three cars from the start of `route`, each steered by `drivers[i](state)`, watched."""
     from d2bc.envs.driving.bev import BEVConfig
     from d2bc.envs.driving.env import DrivingConfig
@@ -136,7 +136,7 @@ def _drive_watched(town, config, drivers, route):
     env_config = DrivingConfig(town="Town01", bev=BEVConfig().scaled(32), horizon=400,
                                data_dir=DATA).for_route_free()  # fmt: skip
     envs = DrivingVectorEnv(len(drivers), env_config)
-    recorder = JunctionRecorder(town, config)
+    recorder = JunctionRecorder(town, config, label=label)
 
     def decide(obs):
         return np.stack([d(env.state) for d, env in zip(drivers, envs.envs, strict=True)])
@@ -169,11 +169,13 @@ def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01)
         a, b = flip_l.act(state), flip_r.act(state)
         return a if next(turn) % 2 else b
 
-    recorder = _drive_watched(town01, CONFIG, [left.act, right.act, flipping], routes["left"])
+    recorder = _drive_watched(town01, CONFIG, [left.act, right.act, flipping], routes["left"],
+                              label=lambda env: "at" if env.state.speed > 0 else "still")  # fmt: skip
     mixture = measure(recorder, mixture_steerer(CONFIG))
     rows = pass_rows(recorder, mixture)
     at_stem = {r["env"]: r for r in rows if r["approach"] == stem.name}
     assert at_stem[0]["outcome"] == "left" and at_stem[0]["executed_left"] == 1.0
+    assert {r["label"] for r in rows} == {"at"}  # each pass carries its frames' label
     assert at_stem[0]["switches"] == 0 and at_stem[0]["frames"] >= 5
     assert at_stem[0]["executed_beyond"] == 0.0 and at_stem[0]["executed_between"] == 0.0
     assert at_stem[1]["outcome"] == "right" and at_stem[1]["executed_right"] == 1.0

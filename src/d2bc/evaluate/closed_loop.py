@@ -42,6 +42,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -96,6 +97,13 @@ class _Pass:
     entry_s: dict[str, float]
     frames: list[int] = field(default_factory=list)  # indices into the recorder's frames
     outcome: str = ""
+    labels: list[str] = field(default_factory=list)  # `label` at each frame of the window
+
+    @property
+    def label(self) -> str:
+        """The label most of the pass's frames carried ("" without a `label`)."""
+        counts = Counter(self.labels)
+        return counts.most_common(1)[0][0] if counts else ""
 
 
 class JunctionRecorder:
@@ -104,11 +112,19 @@ class JunctionRecorder:
     Use `rollout(..., watch=recorder)`; afterwards `frames()` gives the decisive frames (as
     `ProbeFrames`, `exit_kind` holding each frame's pass outcome) and `passes` every pass."""
 
-    def __init__(self, town: Town, config: ProbeConfig, settle_m: float = 15.0) -> None:
+    def __init__(
+        self,
+        town: Town,
+        config: ProbeConfig,
+        settle_m: float = 15.0,
+        label: Callable[[object], str] | None = None,
+    ) -> None:
+        """`label(env)`, when given, names something about each frame of a pass (`d2bc guide`:
+        the navigation command then active); a pass carries its most common label."""
         if settle_m < config.before_m:
             raise D2BCError(f"closed-loop probe: settle_m {settle_m} must be at least "
                             f"before_m {config.before_m}")  # fmt: skip
-        self.town, self.config = town, config
+        self.town, self.config, self.label = town, config, label
         self.approaches = junction_approaches(town)
         self.leads = approach_leads(town, self.approaches, settle_m)
         self.passes: list[_Pass] = []
@@ -168,6 +184,8 @@ class JunctionRecorder:
             self._along.append(along)
             self._refs.append([refs.get(k, math.nan) for k in KINDS])
             self._pass_of.append(-1)  # numbered when the pass closes
+            if self.label is not None:
+                current.labels.append(self.label(env))
 
     def _start(self, i: int, state) -> _Pass | None:
         try:
@@ -324,6 +342,7 @@ def pass_rows(recorder: JunctionRecorder, result: ClosedLoopResult) -> list[dict
         the_pass = recorder.passes[int(p)]
         approach = recorder.approaches[the_pass.approach]
         row = {"pass": int(p), "env": the_pass.env, "approach": approach.name,
+               "label": the_pass.label,
                "t_stem": approach.t_stem, "outcome": the_pass.outcome, "frames": int(mine.sum())}  # fmt: skip
         for k, kind in enumerate(KINDS):
             row[f"executed_{kind}"] = round(float(np.mean(result.executed[mine] == k)), 4)
@@ -356,17 +375,18 @@ def summary(rows: list[dict], t_stems_only: bool = False, seed: int = 0) -> dict
 
 
 def outcome_rows(rows: list[dict]) -> list[dict]:
-    """Pass rows grouped by checkpoint, town, T-stem or not, and outcome: how many passes
+    """Pass rows grouped by checkpoint, town, T-stem or not, label and outcome: how many passes
     and their mean executed exits, between and beyond shares, samples between, switches."""
     keys = ("method", "run", "epoch", "town")
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        group = (*(r[k] for k in keys), str(r["t_stem"]) in ("True", "true", "1"), r["outcome"])
+        stem = str(r["t_stem"]) in ("True", "true", "1")
+        group = (*(r[k] for k in keys), stem, r.get("label", ""), r["outcome"])
         groups.setdefault(group, []).append(r)
     out = []
-    for (*who, t_stem, outcome), mine in groups.items():
-        row = {**dict(zip(keys, who, strict=True)), "t_stem": t_stem, "outcome": outcome,
-               "passes": len(mine)}  # fmt: skip
+    for (*who, t_stem, label, outcome), mine in groups.items():
+        row = {**dict(zip(keys, who, strict=True)), "t_stem": t_stem, "label": label,
+               "outcome": outcome, "passes": len(mine)}  # fmt: skip
         for name in (*(f"executed_{k}" for k in KINDS), "executed_between", "executed_beyond",
                      "samples_between", "switches"):  # fmt: skip
             row[name] = round(float(np.mean([float(r[name]) for r in mine])), 3)

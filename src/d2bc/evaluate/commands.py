@@ -101,6 +101,20 @@ def command_at(route: Route, junctions: list[RouteJunction], index: int, lookahe
     return "follow"
 
 
+def command_labeller(town: Town, lookahead_m: float):
+    """`env -> its current command`, for the closed-loop probe's `label` (a driving env on a
+    route; the route's junctions are found once per route)."""
+    cache: dict[int, tuple[Route, list[RouteJunction]]] = {}
+
+    def label(env) -> str:
+        if id(env.route) not in cache:
+            cache[id(env.route)] = (env.route, route_junctions(town, env.route))
+        route, junctions = cache[id(env.route)]
+        return command_at(route, junctions, env.route_index, lookahead_m)
+
+    return label
+
+
 def select(actions: np.ndarray, commands: list[str], ranks: str = "mirrored") -> np.ndarray:
     """(B, N, action_dim) samples -> (B, action_dim): per row, the sample its command picks."""
     chosen = actions[:, 0].copy()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -51,10 +52,11 @@ from d2bc.envs.driving.env import (
 from d2bc.envs.driving.infractions import COLLISION_LINES, TERMINATIONS
 from d2bc.envs.driving.junctions import CLEAR_M
 from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
+from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
 from d2bc.evaluate import closed_loop
 from d2bc.evaluate.closed_loop import JunctionRecorder
-from d2bc.evaluate.commands import Guidance
+from d2bc.evaluate.commands import Guidance, command_labeller
 from d2bc.evaluate.executors import make_executor
 from d2bc.evaluate.probe import (
     CATEGORIES,
@@ -658,7 +660,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                             f"routes, not drawn; {guidance.samples} samples, ranks "
                             f"{guidance.ranks})"}  # fmt: skip
                 watch_junctions(evaluate, todo, ProbeConfig(seed=ctx.seed), ctx,
-                                out / "closed-loop", protocol)  # fmt: skip
+                                out / "closed-loop", protocol,
+                                lambda town: command_labeller(town, guidance.lookahead_m))  # fmt: skip
             write_csv(out / "rollouts.csv", log.rows)
             settings = {"routes": f"the carla-route {args.route_preset} preset's "
                         f"({route_exp.rollouts} per town, seed {ctx.seed}), not drawn",
@@ -692,17 +695,21 @@ def watch_junctions(
     ctx: Context,
     out: Path,
     protocol: dict,
+    label_for: Callable[[Town], Callable] | None = None,
 ) -> Path:
     """The closed-loop junction probe (`d2bc.evaluate.closed_loop`) of `evaluate`'s rollouts
     for every (checkpoint, town) of `todo`; writes the files `d2bc.report.probe` lists under
-    `--closed-loop` into `out`. `protocol` says on the page which rollouts were watched."""
+    `--closed-loop` into `out`. `protocol` says on the page which rollouts were watched;
+    `label_for(town)` gives the recorder's `label` (guide: the active command)."""
     device = resolve_device("auto")
     out.mkdir(parents=True, exist_ok=True)
     pooled_rows, pass_rows, profiles = [], [], []
     bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
     for ckpt, town in tqdm(todo, desc="closed-loop probe", disable=not ctx.progress,
                            unit="checkpoint"):  # fmt: skip
-        recorder = JunctionRecorder(load_town(town, ctx.data_dir)[0], config)
+        town_map = load_town(town, ctx.data_dir)[0]
+        label = label_for(town_map) if label_for is not None else None
+        recorder = JunctionRecorder(town_map, config, label=label)
         results, extra = evaluate(ckpt, town, watch=recorder)
         recorder.finish([r.ending for r in results])
         policy = load_policy(ckpt.path, device, ctx.inference_precision)

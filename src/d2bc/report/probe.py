@@ -91,16 +91,19 @@ def closed_loop_page(
          r.get("passes_with_a_switch", 0), f"{r['rollout_s']:.0f} + {r['probe_s']:.0f}"]
         for r in pooled_rows
     ]  # fmt: skip
-    by_outcome_header = ["method", "run", "epoch", "town", "T-stem", "outcome", "passes",
+    labelled = any(r.get("label") for r in outcome_rows)
+    by_outcome_header = ["method", "run", "epoch", "town", "T-stem",
+                         *(["command"] if labelled else []), "outcome", "passes",
                          "executed: left", "right", "straight", "between", "beyond",
                          "samples: between", "switches per pass"]  # fmt: skip
     by_outcome = [
         [r["method"], r["run"], r["epoch"], r["town"], "yes" if r["t_stem"] else "no",
-         r["outcome"], r["passes"], r["executed_left"], r["executed_right"],
+         *([r.get("label") or "-"] if labelled else []), r["outcome"], r["passes"], r["executed_left"], r["executed_right"],
          r["executed_straight"], r["executed_between"], r["executed_beyond"],
          r["samples_between"], r["switches"]]
         for r in sorted(outcome_rows, key=lambda r: (str(r["run"]), str(r["epoch"]), r["town"],
-                                                     not r["t_stem"], r["outcome"]))
+                                                     not r["t_stem"], r.get("label", ""),
+                                                     r["outcome"]))
     ]  # fmt: skip
     lines = [
         "# Closed-loop junction probe",
@@ -120,7 +123,8 @@ def closed_loop_page(
         markdown_table(header, rows),
         "",
         "By where each pass went (the exit whose route the car was nearest 4 m past the entry; "
-        "`ended:` the rollout ended inside the pass), the mean share of its frames on which "
+        "`ended:` the rollout ended inside the pass; `command`, where shown: the navigation "
+        "command active on most of the pass's frames), the mean share of its frames on which "
         "the executed steering chose each exit, chose none (between) or lay beyond every mode:",
         "",
         markdown_table(by_outcome_header, by_outcome),
