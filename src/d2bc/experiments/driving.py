@@ -470,7 +470,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
     def probe(self, args) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)
-        config = ProbeConfig(samples=args.samples, seed=ctx.seed)
+        config = ProbeConfig(samples=args.samples, seed=ctx.seed, after_m=args.after_m)
         epochs = set(args.epochs) if args.epochs else None
         runs = [Path(r) for r in args.runs]
         stage = self.closed_probe_stage if args.closed_loop else self.probe_stage
@@ -646,6 +646,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"guide {self.name}")
         guidance = Guidance(samples=args.samples, ranks=args.ranks)
+        watched = ProbeConfig(seed=ctx.seed, after_m=args.after_m)  # checked before any rollout
         out = ctx.out
         with one_writer(out):
             log = RolloutLog(out)
@@ -659,7 +660,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 protocol = {"rollouts": f"the guided rollouts (carla-route {args.route_preset} "
                             f"routes, not drawn; {guidance.samples} samples, ranks "
                             f"{guidance.ranks})"}  # fmt: skip
-                watch_junctions(evaluate, todo, ProbeConfig(seed=ctx.seed), ctx,
+                watch_junctions(evaluate, todo, watched, ctx,
                                 out / "closed-loop", protocol,
                                 lambda town: command_labeller(town, guidance.lookahead_m))  # fmt: skip
             write_csv(out / "rollouts.csv", log.rows)
