@@ -181,7 +181,9 @@ def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01)
     assert at_stem[1]["outcome"] == "right" and at_stem[1]["executed_right"] == 1.0
     assert at_stem[1]["switches"] == 0
     assert at_stem[2]["switches"] >= 3  # the flipping driver: exits alternate step by step
-    assert summary(rows, t_stems_only=True)["passes_with_a_switch"] >= 1
+    stem_summary = summary(rows, t_stems_only=True)
+    assert stem_summary["passes_with_a_switch"] >= 1
+    assert stem_summary["distinct_approaches"] == 1 and stem_summary["passes"] == 3
     frames = mixture.frames
     assert frames.along_m.min() >= -CONFIG.before_m and frames.along_m.max() <= CONFIG.after_m
     assert set(frames.exit_kind[mixture.pass_of == at_stem[0]["pass"]]) == {"left"}

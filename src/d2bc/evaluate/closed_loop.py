@@ -362,6 +362,7 @@ def summary(rows: list[dict], t_stems_only: bool = False, seed: int = 0) -> dict
     out: dict = {"passes": len(chosen), "frames": sum(r["frames"] for r in chosen)}
     if not chosen:
         return out
+    out["distinct_approaches"] = len({r["approach"] for r in chosen})
     out["ended_in_window"] = sum(r["outcome"].startswith("ended") for r in chosen)
     for name in ("executed_between", "executed_beyond", "samples_between"):
         out[name] = round(float(np.mean([r[name] for r in chosen])), 4)

@@ -74,7 +74,7 @@ def closed_loop_page(
     """Markdown: per checkpoint and town, the passes and what the policy did on them; then
     the passes by where they went (`closed_loop.outcome_rows`)."""
     header = ["method", "run", "epoch", "town", "scope", "mean distance m", "passes",
-              "ended in window", "frames", "samples: between", "samples: split (95% CI)",
+              "at approaches", "ended in window", "frames", "samples: between", "samples: split (95% CI)",
               "executed: between", "executed: beyond", "switches per pass (95% CI)",
               "passes with a switch", "s (rollouts + samples)"]  # fmt: skip
 
@@ -85,7 +85,7 @@ def closed_loop_page(
 
     rows = [
         [r["method"], r["run"], r["epoch"], r["town"], r["scope"], r["mean_distance_m"],
-         r["passes"], r.get("ended_in_window", 0), r["frames"], r.get("samples_between", "-"),
+         r["passes"], r.get("distinct_approaches", 0), r.get("ended_in_window", 0), r["frames"], r.get("samples_between", "-"),
          with_ci(r, "samples_split"), r.get("executed_between", "-"),
          r.get("executed_beyond", "-"), with_ci(r, "switches"),
          r.get("passes_with_a_switch", 0), f"{r['rollout_s']:.0f} + {r['probe_s']:.0f}"]
@@ -117,7 +117,9 @@ def closed_loop_page(
         "*Split*: the share of a frame's exit-choosing samples not on its majority exit (0: "
         "all one way; 0.5: an even split). *Beyond*: executed steering outside every mode. "
         "*Switches*: how often the executed steering went from one exit to another within a "
-        "pass. *Ended in window*: passes in which the rollout ended. Means over passes; "
+        "pass. *At approaches*: how many distinct approaches the passes were at (a car circling "
+        "a block passes the same ones again). *Ended in window*: passes in which the rollout "
+        "ended. Means over passes; "
         "intervals: percentile bootstrap over passes.",
         "",
         markdown_table(header, rows),
