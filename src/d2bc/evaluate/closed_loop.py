@@ -12,11 +12,12 @@ approach's window with one expert per exit, each on its own route from the car's
     frame       a step of a pass from `before_m` before the entry to `after_m` past it: the
                 observation the policy acted on, the steering it executed, and what each
                 exit's expert would steer from that very state (the modes, as open loop)
-    executed    the steering the car acted on, classified like one sample of the frame
+    executed    the steering the car acted on, read like one sample of the frame
     switches    per pass: how often the executed steering moved from one exit to another
-                (read by `sides`, below; frames between the modes skipped). A policy whose samples split between
-                the exits but that draws afresh every step can flip between them, and on
-                average drive between them: the open-loop probe cannot see this
+                (read by `sides`, below; frames between the modes skipped). A policy whose
+                samples split between the exits but that draws afresh every step can flip
+                between them, and on average drive between them: the open-loop probe
+                cannot see this
     outcome     the exit whose route the car is nearest when it leaves the window; "lost"
                 when it gets `LOST_M` from every exit's route first; "ended:<ending>" when
                 the rollout ended inside the pass; "horizon" when the rollout's steps ran out
@@ -34,7 +35,8 @@ the modes it chooses none), and
                 the frame's majority exit (0: all one way; 0.5: an even split of two)
 
 There are no ambiguous frames: closed loop there is no second recording to compare with.
-This is this project's diagnostic (not the paper's).
+This is this project's diagnostic (not the paper's). `settle_m` (15 m) and `LOST_M` are this
+project's choices, fixed before any policy was probed.
 """
 
 from __future__ import annotations
@@ -107,7 +109,8 @@ class _Pass:
 
 
 class JunctionRecorder:
-    """Watches one `rollout` of a vector of route-free cars (see the module docstring).
+    """Watches one `rollout` of a vector of cars, route-free or on routes (see the module
+    docstring).
 
     Use `rollout(..., watch=recorder)`; afterwards `frames()` gives the decisive frames (as
     `ProbeFrames`, `exit_kind` holding each frame's pass outcome) and `passes` every pass."""
@@ -140,7 +143,6 @@ class JunctionRecorder:
     # --------------------------------------------------------------- the rollout's hooks
     def wrap(self, decide: Callable[[np.ndarray], np.ndarray], envs) -> Callable:
         """`decide` that also records, for every running car, the state it acts from."""
-        self._envs = envs
         self._done = np.zeros(envs.num_envs, bool)
 
         def watched(obs: np.ndarray) -> np.ndarray:
