@@ -110,7 +110,7 @@ def closed_loop_page(
         "",
         "The preset's several-start rollouts, watched at every junction approach with more "
         "than one way out: a *pass* is one car's way through one approach, its frames those "
-        "from 8 m before the entry to 4 m past it on the car's own states, where the exits' "
+        "in the window (settings) on the car's own states, where the exits' "
         "expert steering (computed from the car's own state) differs by 0.15 or more. Each "
         "steering value, sampled or executed, is read by the exit it chooses: its mode, or "
         "beyond every mode the outer exit on that side; *between* the modes it chooses none. "
@@ -124,7 +124,8 @@ def closed_loop_page(
         "",
         markdown_table(header, rows),
         "",
-        "By where each pass went (the exit whose route the car was nearest 4 m past the entry; "
+        "By where each pass went (the exit whose route the car was nearest at the window's end; "
+        "`lost`: 6 m from every exit's route first; "
         "`ended:` the rollout ended inside the pass; `command`, where shown: the navigation "
         "command active on most of the pass's frames), the mean share of its frames on which "
         "the executed steering chose each exit, chose none (between) or lay beyond every mode:",
