@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from d2bc.evaluate.closed_loop import LOST_M
 from d2bc.report.figures import plt, save_figure
 from d2bc.report.tables import markdown_table
 
@@ -125,7 +126,7 @@ def closed_loop_page(
         markdown_table(header, rows),
         "",
         "By where each pass went (the exit whose route the car was nearest at the window's end; "
-        "`lost`: 6 m from every exit's route first; "
+        f"`lost`: {LOST_M:g} m from every exit's route first; "
         "`ended:` the rollout ended inside the pass; `command`, where shown: the navigation "
         "command active on most of the pass's frames), the mean share of its frames on which "
         "the executed steering chose each exit, chose none (between) or lay beyond every mode:",
