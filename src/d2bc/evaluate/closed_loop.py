@@ -67,8 +67,8 @@ from d2bc.evaluate.probe import (
 )
 from d2bc.evaluate.stats import bootstrap_ci
 
-KINDS = ("left", "right", "straight")  # the column order of ProbeFrames.references
 MODE_COLUMNS = 3  # CATEGORIES[:3] are the exits' modes
+KINDS = CATEGORIES[:MODE_COLUMNS]  # the column order of ProbeFrames.references
 LOST_M = 6.0  # a car this far from every exit's route has left the approach (half a road)
 
 

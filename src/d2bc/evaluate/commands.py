@@ -135,19 +135,14 @@ def command_decider(
     the record: how often each command was active). Padding rows, as in `policy_decider`,
     keep each environment's noise independent of how many others still run."""
     generator = torch.Generator(device=policy.device).manual_seed(seed)
-    junctions = {id(env): None for env in envs.envs}
+    command_of = command_labeller(town, guidance.lookahead_m)
     seen: list[str] = []
     # One action per observation: a command cannot pick among samples. The unguided decider
     # then gives the same bits (it evaluates each distinct observation once).
     unguided = policy_decider(policy, seed, rows) if policy.deterministic else None
 
     def decide(obs: np.ndarray) -> np.ndarray:
-        commands = []
-        for env in envs.envs:
-            if junctions[id(env)] is None or junctions[id(env)][0] is not env.route:
-                junctions[id(env)] = (env.route, route_junctions(town, env.route))
-            route, js = junctions[id(env)]
-            commands.append(command_at(route, js, env.route_index, guidance.lookahead_m))
+        commands = [command_of(env) for env in envs.envs]
         seen.extend(commands)
         if unguided is not None:
             return unguided(obs)

@@ -433,12 +433,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), config)
         if exp.closed_loop_probe and not self.route_conditioned:
             config = ProbeConfig(samples=exp.probe_samples, seed=seed)
-            starts = exp.multi_start
-            rollouts = (f"{starts[0]} seeded starts x {starts[1]} (several starts), each "
-                        "method's best Town01 checkpoint")  # fmt: skip
-            watch_junctions(evaluator_with(starts=starts), [(c, t) for c in best for t in towns],
-                            config, ctx, out / "closed-loop",
-                            {"rollouts": rollouts, "horizon": f"{exp.horizon} steps"})  # fmt: skip
+            self._watch_several_starts(replace(ctx, out=out / "closed-loop"), exp,
+                                       [(c, t) for c in best for t in towns], config)  # fmt: skip
         return log
 
     def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
@@ -515,10 +511,17 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         if exp.multi_start is None:
             raise D2BCError(f"probe --closed-loop {self.name}: the preset has no several-start "
                             "protocol (multi_start) whose rollouts it would watch")  # fmt: skip
+        todo = [(c, t) for c in checkpoints for t in towns]
+        return self._watch_several_starts(ctx, exp, todo, config)
+
+    def _watch_several_starts(
+        self, ctx: Context, exp: DrivingPreset, todo: list[tuple[Checkpoint, str]],
+        config: ProbeConfig,
+    ) -> Path:  # fmt: skip
+        """`watch_junctions` on the preset's several-start rollouts, into `ctx.out`."""
         starts = exp.multi_start
         evaluate = _Evaluator(self, exp, ctx.seed, ctx.data_dir, ctx.progress, starts=starts,
                               precision=ctx.inference_precision)  # fmt: skip
-        todo = [(c, t) for c in checkpoints for t in towns]
         rollouts = f"{starts[0]} seeded starts x {starts[1]} (the preset's several-start protocol)"
         return watch_junctions(evaluate, todo, config, ctx, ctx.out,
                                {"rollouts": rollouts, "horizon": f"{exp.horizon} steps"})  # fmt: skip
