@@ -323,6 +323,29 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     main(["probe", "carla-free", *runs, "--out", str(tmp_path / "p2"), *probe_args])
     again = read_csv(tmp_path / "p2" / "probe_approaches.csv")
     assert again == read_csv(tmp_path / "p1" / "probe_approaches.csv")  # same seed, same shares
+    # A probe killed part-way resumes from its finished pieces: one checkpoint's piece is gone
+    # (as if killed before it was written), so only that one is measured again, to the same rows.
+    pieces = sorted((tmp_path / "p2" / "parts").glob("*.json"))
+    assert len(pieces) == 3  # one per (checkpoint, town)
+    pieces[0].unlink()
+    measured = []
+    real_piece = driving.DrivingExperiment._probe_piece
+    monkeypatch.setattr(driving.DrivingExperiment, "_probe_piece",
+                        staticmethod(lambda *a: measured.append(a[1].run) or real_piece(*a)))  # fmt: skip
+    assert main(["probe", "carla-free", *runs, "--out", str(tmp_path / "p2"), *probe_args]) == 0
+    assert len(measured) == 1 and pieces[0].name.startswith(measured[0])
+    assert read_csv(tmp_path / "p2" / "probe_approaches.csv") == again
+
+    def untimed(rows):
+        return [{k: v for k, v in r.items() if not k.endswith("_s") and k != "seconds"}
+                for r in rows]  # fmt: skip
+
+    assert untimed(read_csv(tmp_path / "p2" / "probe_pooled.csv")) == untimed(pooled)
+    # Pieces from other settings are refused, not reused or overwritten.
+    other = [a if a != "4" else "8" for a in probe_args]
+    kept = pieces[1].read_bytes()
+    assert main(["probe", "carla-free", *runs, "--out", str(tmp_path / "p2"), *other]) == 2
+    assert pieces[1].read_bytes() == kept
     assert main(["probe", "carla-route", *runs, "--out", str(tmp_path / "p3"), *probe_args]) == 2
     # Closed loop: the several-start rollouts, watched; watching does not change them.
     closed = tmp_path / "c1"
@@ -341,6 +364,11 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
             assert float(r["mean_distance_m"]) == pytest.approx(np.mean(same), abs=0.06)
     assert matched >= 3 * 2  # each method's best checkpoint, both scopes
     assert "Closed-loop junction probe" in (closed / "closed_loop.md").read_text()
+    # Resumed from its pieces, one of them measured again: the same table.
+    (closed / "parts" / sorted(p.name for p in (closed / "parts").iterdir())[-1]).unlink()
+    assert main(["probe", "carla-free", *runs, "--closed-loop", "--out", str(closed),
+                 *probe_args[:2], *probe_args[4:]]) == 0  # fmt: skip
+    assert untimed(read_csv(closed / "closed_loop_pooled.csv")) == untimed(watched)
     # A run that has not finished is refused before any rollout, nothing written.
     unfinished = tmp_path / "unfinished"
     shutil.copytree(runs[0], unfinished)

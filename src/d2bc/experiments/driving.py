@@ -58,6 +58,7 @@ from d2bc.evaluate import closed_loop
 from d2bc.evaluate.closed_loop import JunctionRecorder
 from d2bc.evaluate.commands import Guidance, command_labeller
 from d2bc.evaluate.executors import make_executor
+from d2bc.evaluate.parts import Parts
 from d2bc.evaluate.probe import (
     CATEGORIES,
     ProbeConfig,
@@ -69,7 +70,14 @@ from d2bc.evaluate.probe import (
 )
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.samplers import DEFAULT_SAMPLERS, plan, sweep_rows
-from d2bc.evaluate.sweep import Checkpoint, RolloutLog, run_checkpoints, sweep, top_checkpoints
+from d2bc.evaluate.sweep import (
+    Checkpoint,
+    RolloutLog,
+    fingerprint,
+    run_checkpoints,
+    sweep,
+    top_checkpoints,
+)
 from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, method_trainings, train_all
 from d2bc.experiments.protocol import Context, Experiment
@@ -538,30 +546,24 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         """The junction probe (`d2bc.evaluate.probe`) of every checkpoint of `runs` (or those
         of `epochs`) in each town; writes the files `d2bc.report.probe` lists."""
         checkpoints = self._probed_checkpoints(exp, runs, epochs)
-        out, device = ctx.out, resolve_device("auto")
+        out = ctx.out
         out.mkdir(parents=True, exist_ok=True)
         approach_rows, pooled_rows, profile_rows, profiles = [], [], [], []
         bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
         todo = [(c, t) for c in checkpoints for t in towns]
-        for ckpt, town in tqdm(todo, desc="probe", disable=not ctx.progress, unit="checkpoint"):
-            policy = load_policy(ckpt.path, device, ctx.inference_precision)
-            frames = record_frames(town, read_observation_spec(ckpt.path), config, ctx.data_dir)
-            result = probe(frames, policy_steerer(policy, config), config)
-            who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch}
-            rows = [{**who, **r} for r in result.approach_rows(config)]
-            approach_rows += rows
-            for frame_set, (scope, stems) in itertools.product(
-                ("ambiguous", "decisive"), (("all", False), ("t_stems", True))
-            ):
-                pooled_rows.append({**who, "town": town, "frame_set": frame_set, "scope": scope,
-                                    **pooled(rows, config, stems, frame_set),
-                                    "seconds": round(result.seconds, 1)})  # fmt: skip
-            shares = along_profile(result, bins)
+        items = [((c.run, c.epoch, t), fingerprint("probe", c, t, {"probe": asdict(config),
+                  "inference_precision": ctx.inference_precision})) for c, t in todo]  # fmt: skip
+        pieces = Parts(out / "parts", "junction probe").resume(
+            items, lambda i: self._probe_piece(ctx, *todo[i], config, bins)
+        )
+        bar = tqdm(zip(todo, pieces, strict=True), total=len(todo), desc="probe",
+                   disable=not ctx.progress, unit="checkpoint")  # fmt: skip
+        for (ckpt, town), piece in bar:
+            approach_rows += piece["approach_rows"]
+            pooled_rows += piece["pooled_rows"]
+            profile_rows += piece["profile_rows"]
             title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
-            profiles.append({"title": title, "shares": shares})
-            for b, row in enumerate(shares):
-                profile_rows.append({**who, "town": town, "from_m": bins[b], "to_m": bins[b + 1],
-                                     **dict(zip(CATEGORIES, np.round(row, 4), strict=True))})  # fmt: skip
+            profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
             write_csv(out / "probe_approaches.csv", approach_rows)
             write_csv(out / "probe_pooled.csv", pooled_rows)
             write_csv(out / "probe_profile.csv", profile_rows)
@@ -573,6 +575,30 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         page = out / "probe.md"
         atomic_write_bytes(page, report_probe.probe_page(pooled_rows, settings).encode())
         return page
+
+    @staticmethod
+    def _probe_piece(
+        ctx: Context, ckpt: Checkpoint, town: str, config: ProbeConfig, bins: np.ndarray
+    ) -> dict:
+        """The open-loop probe of one checkpoint in one town: its rows of the three tables and
+        its profile (the figure's shares per distance bin)."""
+        policy = load_policy(ckpt.path, resolve_device("auto"), ctx.inference_precision)
+        frames = record_frames(town, read_observation_spec(ckpt.path), config, ctx.data_dir)
+        result = probe(frames, policy_steerer(policy, config), config)
+        who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch}
+        rows = [{**who, **r} for r in result.approach_rows(config)]
+        pooled_rows = [
+            {**who, "town": town, "frame_set": frame_set, "scope": scope,
+             **pooled(rows, config, stems, frame_set), "seconds": round(result.seconds, 1)}
+            for frame_set, (scope, stems) in itertools.product(
+                ("ambiguous", "decisive"), (("all", False), ("t_stems", True)))
+        ]  # fmt: skip
+        shares = along_profile(result, bins)
+        profile_rows = [{**who, "town": town, "from_m": bins[b], "to_m": bins[b + 1],
+                         **dict(zip(CATEGORIES, np.round(row, 4), strict=True))}
+                        for b, row in enumerate(shares)]  # fmt: skip
+        return {"approach_rows": rows, "pooled_rows": pooled_rows, "profile_rows": profile_rows,
+                "shares": shares}  # fmt: skip
 
     def sample_sweep(self, args) -> int:
         """`d2bc sample-sweep carla-free RUN...`: the junction probe's commitment (T-stems on
@@ -692,6 +718,35 @@ def _sampler_family(ckpt: Checkpoint) -> str:
     return policy_class(read_policy_config(ckpt.path)["kind"]).sampler_family
 
 
+def _watched_piece(
+    evaluate: _Evaluator,
+    ckpt: Checkpoint,
+    town: str,
+    config: ProbeConfig,
+    ctx: Context,
+    bins: np.ndarray,
+    label_for: Callable[[Town], Callable] | None,
+) -> dict:
+    """The closed-loop probe of one checkpoint's rollouts in one town: its pass rows, its
+    pooled rows and its profile (the figure's shares per distance bin)."""
+    town_map = load_town(town, ctx.data_dir)[0]
+    label = label_for(town_map) if label_for is not None else None
+    recorder = JunctionRecorder(town_map, config, label=label)
+    results, extra = evaluate(ckpt, town, watch=recorder)
+    recorder.finish([r.ending for r in results])
+    policy = load_policy(ckpt.path, resolve_device("auto"), ctx.inference_precision)
+    result = closed_loop.measure(recorder, policy_steerer(policy, config))
+    who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
+    passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
+    distance = float(np.mean([r.distance for r in results]))
+    pooled_rows = [{**who, "scope": scope, "rollouts": len(results),
+                    "mean_distance_m": round(distance, 1),
+                    **closed_loop.summary(passes, stems, ctx.seed),
+                    "rollout_s": extra["wall_s"], "probe_s": round(result.seconds, 1)}
+                   for scope, stems in (("all", False), ("t_stems", True))]  # fmt: skip
+    return {"pass_rows": passes, "pooled_rows": pooled_rows, "shares": result.profile(bins)}
+
+
 def watch_junctions(
     evaluate: _Evaluator,
     todo: list[tuple[Checkpoint, str]],
@@ -705,31 +760,22 @@ def watch_junctions(
     for every (checkpoint, town) of `todo`; writes the files `d2bc.report.probe` lists under
     `--closed-loop` into `out`. `protocol` says on the page which rollouts were watched;
     `label_for(town)` gives the recorder's `label` (guide: the active command)."""
-    device = resolve_device("auto")
     out.mkdir(parents=True, exist_ok=True)
     pooled_rows, pass_rows, profiles = [], [], []
     bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
-    for ckpt, town in tqdm(todo, desc="closed-loop probe", disable=not ctx.progress,
-                           unit="checkpoint"):  # fmt: skip
-        town_map = load_town(town, ctx.data_dir)[0]
-        label = label_for(town_map) if label_for is not None else None
-        recorder = JunctionRecorder(town_map, config, label=label)
-        results, extra = evaluate(ckpt, town, watch=recorder)
-        recorder.finish([r.ending for r in results])
-        policy = load_policy(ckpt.path, device, ctx.inference_precision)
-        result = closed_loop.measure(recorder, policy_steerer(policy, config))
-        who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
-        passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
-        pass_rows += passes
-        distance = float(np.mean([r.distance for r in results]))
-        for scope, stems in (("all", False), ("t_stems", True)):
-            pooled_rows.append({**who, "scope": scope, "rollouts": len(results),
-                                "mean_distance_m": round(distance, 1),
-                                **closed_loop.summary(passes, stems, ctx.seed),
-                                "rollout_s": extra["wall_s"],
-                                "probe_s": round(result.seconds, 1)})  # fmt: skip
+    items = [((c.run, c.epoch, t), fingerprint("closed-loop", c, t, {**evaluate.settings(t),
+              "probe": asdict(config), "protocol": protocol,
+              "labelled": label_for is not None})) for c, t in todo]  # fmt: skip
+    pieces = Parts(out / "parts", "closed-loop probe").resume(
+        items, lambda i: _watched_piece(evaluate, *todo[i], config, ctx, bins, label_for)
+    )
+    bar = tqdm(zip(todo, pieces, strict=True), total=len(todo), desc="closed-loop probe",
+               disable=not ctx.progress, unit="checkpoint")  # fmt: skip
+    for (ckpt, town), piece in bar:
+        pass_rows += piece["pass_rows"]
+        pooled_rows += piece["pooled_rows"]
         title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
-        profiles.append({"title": title, "shares": result.profile(bins)})
+        profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
         write_csv(out / "closed_loop_pooled.csv", pooled_rows)
         write_csv(out / "closed_loop_passes.csv", pass_rows)
     settings = {**protocol, "samples per frame": config.samples,

@@ -12,6 +12,9 @@ DIR/closed_loop.md                  per checkpoint and town: passes, their endin
 DIR/closed_loop_pooled.csv          the same, one row per checkpoint, town and scope
 DIR/closed_loop_passes.csv          one row per pass of a car through an approach
 DIR/figures/closed_loop_t_stems.png the samples' shares on the policy's own T-stem frames
+
+Both write each finished checkpoint and town to DIR/parts/ first (`d2bc.evaluate.parts`), so
+a killed probe resumes where it stopped; the tables above are rebuilt from those pieces.
 """
 
 from __future__ import annotations
