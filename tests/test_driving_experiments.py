@@ -423,9 +423,25 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         )
     page = (out / "report.md").read_text()
     assert all(name in page for name in names)
+    # `d2bc seeds` compares the several-start distance and the probes' numbers at the peak.
+    found = {(h.row, h.metric): h.value for h in FREE.headline(out)}
+    selection = json.loads((out / "selection.json").read_text())
+    for name in names:
+        assert found[(name, "Town01, several starts (m)")] == pytest.approx(np.mean(
+            [float(r["distance_m"]) for r in rows
+             if (r["group"], r["method"], r["town"]) == ("multistart", name, "Town01")]))  # fmt: skip
+        [(run, epoch)] = selection[name]
+        [stem] = [r for r in pooled if (r["method"], r["run"], int(r["epoch"]), r["town"],
+                  r["frame_set"], r["scope"]) == (name, run, epoch, "Town01", "ambiguous",
+                  "t_stems")]  # fmt: skip
+        assert found[(name, "Town01, T-stem commitment (open loop)")] == pytest.approx(
+            float(stem["commitment"]), nan_ok=True
+        )
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,
                               samplers=False)  # fmt: skip
+    with pytest.raises(D2BCError, match="closed_loop_after_m -1.0: expected a distance"):
+        driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_after_m=-1.0)
 
 
 def tiny_route_preset(horizon: int = 20, episode_steps: int = 40) -> driving.DrivingPreset:
@@ -564,3 +580,24 @@ def test_sample_sweep_probes_driving_commitment_under_each_sampler(tiny_free_run
         for scope in ("Town01_t_stems_ambiguous", "Town01_all_decisive"):
             assert 0.0 <= float(row[scope]) <= 1.0
     assert "commitment against latency" in (out / "sample_sweep.md").read_text()
+
+
+def test_junction_headlines_read_the_peak_checkpoints_t_stem_passes(tmp_path):
+    from d2bc.report.driving import junction_headlines
+    from d2bc.report.tables import write_csv
+
+    who = {"method": "Diffusion-2BC", "run": "diffusion-2bc-0", "epoch": 8, "town": "Town01"}
+    passes = [{**who, "t_stem": True, "outcome": o, "executed_between": b}
+              for o, b in (("left", 0.0), ("lost", 1.0), ("lost", 0.5), ("right", 0.1))]  # fmt: skip
+    passes += [{**who, "t_stem": False, "outcome": "straight", "executed_between": 0.0},
+               {**who, "epoch": 6, "t_stem": True, "outcome": "left", "executed_between": 0.0}]  # fmt: skip
+    (tmp_path / "closed-loop").mkdir()
+    write_csv(tmp_path / "closed-loop" / "closed_loop_passes.csv", passes)
+    found = {h.metric: h.value for h in junction_headlines(tmp_path, "Diffusion-2BC",
+                                                           ("diffusion-2bc-0", 8))}  # fmt: skip
+    assert found == {"T-stem passes (closed loop)": 4.0,
+                     "T-stem passes left (closed loop share)": 0.25,
+                     "T-stem passes right (closed loop share)": 0.25,
+                     "T-stem passes lost (closed loop share)": 0.5,
+                     "T-stem steering between exits (closed loop share)": pytest.approx(0.4)}  # fmt: skip
+    assert junction_headlines(tmp_path, "MSE-BC", ("mse-bc-0", 8)) == []

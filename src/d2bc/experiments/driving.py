@@ -168,6 +168,11 @@ class DrivingPreset:
     # The closed-loop probe (`closed_loop`) of each method's best Town01 checkpoint on the
     # several-start rollouts, in both towns (DIR/closed-loop/), in evaluate; needs multi_start.
     closed_loop_probe: bool = False
+    # Where its window ends past the entry (`ProbeConfig.after_m`, `--after-m`): 12 m, since at
+    # 4 m a car still steering between the exits is nearer one exit's route than the other's
+    # and reads as a turn (Diffusion-2BC, quick preset, seed 0: 10 "right turns" at 4 m, of which
+    # 1 remained at 12 m; docs/results/junction-probe.md, "Closed loop"). This project's choice.
+    closed_loop_after_m: float = 12.0
     probe_samples: int = 64  # steering samples per probe frame (the issue suggests up to 256)
     # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
     # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
@@ -189,6 +194,9 @@ class DrivingPreset:
         if self.closed_loop_probe and self.multi_start is None:
             raise D2BCError("closed_loop_probe: watches the several-start rollouts; set "
                             "multi_start too")  # fmt: skip
+        if not np.isfinite(self.closed_loop_after_m) or self.closed_loop_after_m < 0:
+            raise D2BCError(f"closed_loop_after_m {self.closed_loop_after_m!r}: expected a "
+                            "distance past the junction entry >= 0 (metres)")  # fmt: skip
         if self.collision_at not in COLLISION_LINES:
             raise D2BCError(
                 f"collision_at {self.collision_at!r}: expected one of {COLLISION_LINES}"
@@ -440,7 +448,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             config = ProbeConfig(samples=exp.probe_samples, seed=seed)
             self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), config)
         if exp.closed_loop_probe and not self.route_conditioned:
-            config = ProbeConfig(samples=exp.probe_samples, seed=seed)
+            config = ProbeConfig(samples=exp.probe_samples, seed=seed,
+                                 after_m=exp.closed_loop_after_m)  # fmt: skip
             self._watch_several_starts(replace(ctx, out=out / "closed-loop"), exp,
                                        [(c, t) for c in best for t in towns], config)  # fmt: skip
         return log

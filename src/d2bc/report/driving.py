@@ -6,6 +6,7 @@ report can be rewritten at any time, also while a sweep is still running.
 
 from __future__ import annotations
 
+import csv
 import json
 from collections import Counter, defaultdict
 from collections.abc import Sequence
@@ -385,7 +386,47 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
         jitter = [r["steer_jitter"] for r in table
                   if (r["group"], r["town"], r["method"]) == ("sweep", "Town01", method)]  # fmt: skip
         found.append(Headline(method, "steer jitter (sweep)", float(np.nanmean(jitter))))
+        if not route_conditioned and (peak := _best(table, "sweep", "Town01", method)):
+            for town in ("Town01", "Town02"):
+                if several := _best(table, "multistart", town, method):
+                    found.append(Headline(method, f"{town}, several starts (m)",
+                                          float(several["distance_mean"])))  # fmt: skip
+            found += junction_headlines(out, method, (str(peak["run"]), int(peak["epoch"])))
     return [replace(h, precision=ran_at) for h in found]
+
+
+def _read_rows(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def junction_headlines(out: Path, method: str, peak: tuple[str, int]) -> list[Headline]:
+    """The junction probes' numbers at a method's Town01 peak checkpoint, where `evaluate` ran
+    them (`probe`, `closed_loop_probe`): the open-loop T-stem commitment on ambiguous frames
+    per town, and how its closed-loop T-stem passes ended, both towns pooled."""
+    found = []
+
+    def at_peak(r: dict) -> bool:
+        return (r["method"], r["run"], int(r["epoch"])) == (method, *peak)
+
+    for r in _read_rows(out / "probe" / "probe_pooled.csv"):
+        if at_peak(r) and (r["frame_set"], r["scope"]) == ("ambiguous", "t_stems"):
+            found.append(Headline(method, f"{r['town']}, T-stem commitment (open loop)",
+                                  float(r["commitment"])))  # fmt: skip
+    stems = [r for r in _read_rows(out / "closed-loop" / "closed_loop_passes.csv")
+             if at_peak(r) and r["t_stem"] == "True"]  # fmt: skip
+    if stems:
+        found.append(Headline(method, "T-stem passes (closed loop)", float(len(stems))))
+        for outcome in ("left", "right", "lost"):
+            share = np.mean([r["outcome"] == outcome for r in stems])
+            found.append(Headline(method, f"T-stem passes {outcome} (closed loop share)",
+                                  float(share)))  # fmt: skip
+        between = np.mean([float(r["executed_between"]) for r in stems])
+        found.append(Headline(method, "T-stem steering between exits (closed loop share)",
+                              float(between)))  # fmt: skip
+    return found
 
 
 def compute_table(out: Path) -> str:
