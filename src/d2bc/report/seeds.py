@@ -136,15 +136,22 @@ def _summary(values: np.ndarray) -> tuple[str, str, str]:
     return mean, f"{values.std(ddof=1):.3f}", f"{values.min():.3f}-{values.max():.3f}"
 
 
+PANELS_PER_LINE = 4  # the figure wraps its metric panels, so a long headline stays readable
+
+
 def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: str) -> None:
     import matplotlib.pyplot as plt
 
     metrics = list(dict.fromkeys(r["metric"] for r in rows))
     labels = list(dict.fromkeys(r["row"] for r in rows))
-    fig, axes = plt.subplots(
-        1, len(metrics), figsize=(4.2 * len(metrics), 0.9 + 0.35 * len(labels)), squeeze=False
-    )
-    for ax, metric in zip(axes[0], metrics, strict=True):
+    columns = min(len(metrics), PANELS_PER_LINE)
+    lines = -(-len(metrics) // columns)
+    fig, grid = plt.subplots(lines, columns, squeeze=False,
+                             figsize=(4.2 * columns, lines * (0.9 + 0.35 * len(labels))))  # fmt: skip
+    axes = grid.ravel()
+    for ax in axes[len(metrics) :]:
+        ax.set_visible(False)
+    for i, (ax, metric) in enumerate(zip(axes, metrics, strict=False)):
         for y, label in enumerate(labels):
             cells = [r for r in rows if (r["row"], r["metric"]) == (label, metric)]
             for r in cells:
@@ -153,12 +160,12 @@ def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: st
             if cells:
                 ax.plot(np.mean([r["value"] for r in cells]), y, "k|", ms=14, mew=2,
                         label="mean" if y == 0 else None)  # fmt: skip
-        ax.set_yticks(range(len(labels)), labels if ax is axes[0][0] else [""] * len(labels),
+        ax.set_yticks(range(len(labels)), labels if i % columns == 0 else [""] * len(labels),
                       fontsize=7)  # fmt: skip
         ax.invert_yaxis()
         ax.set_title(metric, fontsize=8)
         ax.grid(alpha=0.3, axis="x")
-    axes[0][0].legend(fontsize=7, loc="best")
+    axes[0].legend(fontsize=7, loc="best")
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
 
