@@ -440,7 +440,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,
                               samplers=False)  # fmt: skip
-    with pytest.raises(D2BCError, match="closed_loop_after_m -1.0: expected a distance"):
+    with pytest.raises(D2BCError, match=r"closed_loop_after_m -1\.0: expected a distance"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_after_m=-1.0)
 
 

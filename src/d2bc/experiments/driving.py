@@ -58,7 +58,7 @@ from d2bc.evaluate import closed_loop
 from d2bc.evaluate.closed_loop import JunctionRecorder
 from d2bc.evaluate.commands import Guidance, command_labeller
 from d2bc.evaluate.executors import make_executor
-from d2bc.evaluate.parts import Parts
+from d2bc.evaluate.parts import Parts, piece_key
 from d2bc.evaluate.probe import (
     CATEGORIES,
     ProbeConfig,
@@ -560,8 +560,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         approach_rows, pooled_rows, profile_rows, profiles = [], [], [], []
         bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
         todo = [(c, t) for c in checkpoints for t in towns]
-        items = [((c.run, c.epoch, t), fingerprint("probe", c, t, {"probe": asdict(config),
-                  "inference_precision": ctx.inference_precision})) for c, t in todo]  # fmt: skip
+        settings = {"probe": asdict(config), "inference_precision": ctx.inference_precision}
+        items = [(piece_key(c, t), fingerprint("probe", c, t, settings)) for c, t in todo]
         pieces = Parts(out / "parts", "junction probe").resume(
             items, lambda i: self._probe_piece(ctx, *todo[i], config, bins)
         )
@@ -772,9 +772,9 @@ def watch_junctions(
     out.mkdir(parents=True, exist_ok=True)
     pooled_rows, pass_rows, profiles = [], [], []
     bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
-    items = [((c.run, c.epoch, t), fingerprint("closed-loop", c, t, {**evaluate.settings(t),
-              "probe": asdict(config), "protocol": protocol,
-              "labelled": label_for is not None})) for c, t in todo]  # fmt: skip
+    watched = {"probe": asdict(config), "protocol": protocol, "labelled": label_for is not None}
+    items = [(piece_key(c, t), fingerprint("closed-loop", c, t, evaluate.settings(t) | watched))
+             for c, t in todo]  # fmt: skip
     pieces = Parts(out / "parts", "closed-loop probe").resume(
         items, lambda i: _watched_piece(evaluate, *todo[i], config, ctx, bins, label_for)
     )
