@@ -393,7 +393,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         ("diffusion-bc-ema", "diffusion_bc", ("train.ema_decay=0.9",)),
     )
     tiny = driving.DrivingPreset(
-        "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=1,
+        "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=0,
         demo_routes=2, episode_steps=20, overrides=(*TINY, "train.epochs=1"),
         terminations=("paper",), samplers=False, variants=variants, probe=True, probe_samples=2,
         multi_start=(1, 1), closed_loop_probe=True,
@@ -407,6 +407,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     names = {"Diffusion-2BC", "Diffusion-2BC (cosine)", "Diffusion-BC (EMA 0.9)"}
     rows = read_csv(out / "rollouts.csv")
     assert {r["method"] for r in rows} == names
+    assert "overlay" not in {r["group"] for r in rows}  # overlay_rollouts=0: no Fig. 6
     assert (out / "runs" / "diffusion-bc-ema-0" / "policy" / "ema.safetensors").is_file()
     pooled = read_csv(out / "probe" / "probe_pooled.csv")
     assert {r["method"] for r in pooled} == names
@@ -440,6 +441,8 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,
                               samplers=False)  # fmt: skip
+    with pytest.raises(D2BCError, match="overlay_rollouts -1: expected rollouts"):
+        driving.DrivingPreset("carla-free/quick", trainings=1, overlay_rollouts=-1)
     with pytest.raises(D2BCError, match=r"closed_loop_after_m -1\.0: expected a distance"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_after_m=-1.0)
 

@@ -62,9 +62,11 @@ ABLATION = (
     ("diffusion-bc-ema", "diffusion_bc", ("train.ema_decay=0.999",)),
     ("diffusion-2bc-ema", "diffusion_2bc", ("train.ema_decay=0.999",)),
 )  # fmt: skip
+# Fig. 6's overlay rollouts are left out (about a sixth of the rollouts): the ablation asks for
+# distances, both termination variants, the several-start protocol and both probes.
 PRESETS["quick-ablation"] = DrivingPreset(
     "carla-free/quick", trainings=1, horizon=3000, rollouts=5, top_k=2, multi_start=MULTI_START,
-    variants=ABLATION, probe=True, closed_loop_probe=True, samplers=False,
+    variants=ABLATION, probe=True, closed_loop_probe=True, samplers=False, overlay_rollouts=0,
 )  # fmt: skip
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)

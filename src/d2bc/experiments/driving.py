@@ -144,7 +144,7 @@ class DrivingPreset:
     horizon: int = 3000
     rollouts: int = 10  # route-conditioned: random routes per model; route-free: per start
     top_k: int = 5  # route-free: Town01 checkpoints transferred to Town02, per method
-    overlay_rollouts: int = 10  # route-free: rollouts drawn from one start (Fig. 6)
+    overlay_rollouts: int = 10  # route-free: rollouts drawn from one start (Fig. 6); 0: none
     # Route-free, beside the paper's one fixed start: (starts, rollouts per start) seeded over
     # each town (`multi_starts`) for each method's best Town01 checkpoint (rollout group multistart);
     # None: off.
@@ -191,6 +191,9 @@ class DrivingPreset:
                 f"multi_start {self.multi_start!r}: expected (starts, rollouts per start), "
                 "both >= 1, or None"
             )
+        if self.overlay_rollouts < 0:
+            raise D2BCError(f"overlay_rollouts {self.overlay_rollouts!r}: expected rollouts "
+                            "from one start for Fig. 6, >= 0 (0: no overlay)")  # fmt: skip
         if self.closed_loop_probe and self.multi_start is None:
             raise D2BCError("closed_loop_probe: watches the several-start rollouts; set "
                             "multi_start too")  # fmt: skip
@@ -410,19 +413,13 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             sweep(log, "transfer", chosen, ["Town02"], evaluator, progress, executor)
             # Fig. 6: more rollouts from the start, at each method's Town01 peak and at its best
             # transferred checkpoint in Town02.
-            best02 = top_checkpoints(log.select("transfer", "Town02"), 1)
-            overlay = evaluator_with(rollouts=exp.overlay_rollouts)
-            peaks = [by_key[keys[0]] for keys in top.values()]
-            sweep(log, "overlay", peaks, ["Town01"], overlay, progress, executor)
-            sweep(
-                log,
-                "overlay",
-                [by_key[v[0]] for v in best02.values()],
-                ["Town02"],
-                overlay,
-                progress,
-                executor,
-            )
+            if exp.overlay_rollouts:
+                best02 = top_checkpoints(log.select("transfer", "Town02"), 1)
+                overlay = evaluator_with(rollouts=exp.overlay_rollouts)
+                peaks = [by_key[keys[0]] for keys in top.values()]
+                sweep(log, "overlay", peaks, ["Town01"], overlay, progress, executor)
+                sweep(log, "overlay", [by_key[v[0]] for v in best02.values()], ["Town02"],
+                      overlay, progress, executor)  # fmt: skip
         # Each method's best Town01 checkpoint under the other variants and samplers.
         best = [
             by_key[keys[0]] for keys in top_checkpoints(log.select("sweep", "Town01"), 1).values()
