@@ -8,8 +8,8 @@ evaluation holds dozens. Each finished one is written as
     OUT/parts/<run>-epoch_NNNN-<town>-<where>.json    {"fingerprint": ..., "payload": {...}}
 
 (`where`: 8 hex digits of the checkpoint's path, since the run folders of two seeds' outputs
-share their names.)
-and the stage's tables and pages are rebuilt from the pieces. A piece is reused only for the
+share their names), and the stage's tables and pages are built from the pieces once they are
+all there. A piece is reused only for the
 same `fingerprint` (the checkpoint's weights and every setting that decides the result); a
 piece from other weights or settings is refused, never silently reused or overwritten.
 """

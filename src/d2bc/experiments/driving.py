@@ -570,9 +570,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             profile_rows += piece["profile_rows"]
             title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
             profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
-            write_csv(out / "probe_approaches.csv", approach_rows)
-            write_csv(out / "probe_pooled.csv", pooled_rows)
-            write_csv(out / "probe_profile.csv", profile_rows)
+        write_csv(out / "probe_approaches.csv", approach_rows)  # the pieces are the record
+        write_csv(out / "probe_pooled.csv", pooled_rows)
+        write_csv(out / "probe_profile.csv", profile_rows)
         settings = {"samples per frame": config.samples, "window": f"{-config.before_m:g} to "
                     f"+{config.after_m:g} m", "every": f"{config.frame_every} frames",
                     "min_gap": config.min_gap, "band": round(config.band, 3), "seed": ctx.seed,
@@ -782,8 +782,8 @@ def watch_junctions(
         pooled_rows += piece["pooled_rows"]
         title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
         profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
-        write_csv(out / "closed_loop_pooled.csv", pooled_rows)
-        write_csv(out / "closed_loop_passes.csv", pass_rows)
+    write_csv(out / "closed_loop_pooled.csv", pooled_rows)  # the pieces are the record
+    write_csv(out / "closed_loop_passes.csv", pass_rows)
     settings = {**protocol, "samples per frame": config.samples,
                 "window": f"{-config.before_m:g} to +{config.after_m:g} m",
                 "min_gap": config.min_gap, "band": round(config.band, 3), "seed": ctx.seed,

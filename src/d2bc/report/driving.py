@@ -6,7 +6,6 @@ report can be rewritten at any time, also while a sweep is still running.
 
 from __future__ import annotations
 
-import csv
 import json
 from collections import Counter, defaultdict
 from collections.abc import Sequence
@@ -27,7 +26,7 @@ from d2bc.policies.registry import method_order
 from d2bc.report import paper_values
 from d2bc.report.figures import save_figure
 from d2bc.report.seeds import Headline
-from d2bc.report.tables import markdown_table, write_csv, write_page
+from d2bc.report.tables import markdown_table, read_csv, write_csv, write_page
 from d2bc.runs import RunDir
 
 METHOD_ORDER = method_order()
@@ -395,11 +394,12 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
     return [replace(h, precision=ran_at) for h in found]
 
 
-def _read_rows(path: Path) -> list[dict]:
-    if not path.is_file():
+def _rows_if_written(path: Path, columns: dict[str, type]) -> list[dict]:
+    """A probe table `evaluate` wrote (checked by `read_csv`), or none where it ran no probe
+    or the probe found nothing (no pass through an approach: the file has no header)."""
+    if not path.is_file() or not read_csv(path):
         return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    return read_csv(path, columns)
 
 
 def junction_headlines(out: Path, method: str, peak: tuple[str, int]) -> list[Headline]:
@@ -411,11 +411,14 @@ def junction_headlines(out: Path, method: str, peak: tuple[str, int]) -> list[He
     def at_peak(r: dict) -> bool:
         return (r["method"], r["run"], int(r["epoch"])) == (method, *peak)
 
-    for r in _read_rows(out / "probe" / "probe_pooled.csv"):
+    who = {"method": str, "run": str, "epoch": int}
+    pooled = {**who, "town": str, "frame_set": str, "scope": str, "commitment": float}
+    for r in _rows_if_written(out / "probe" / "probe_pooled.csv", pooled):
         if at_peak(r) and (r["frame_set"], r["scope"]) == ("ambiguous", "t_stems"):
             found.append(Headline(method, f"{r['town']}, T-stem commitment (open loop)",
                                   float(r["commitment"])))  # fmt: skip
-    stems = [r for r in _read_rows(out / "closed-loop" / "closed_loop_passes.csv")
+    passes = {**who, "t_stem": str, "outcome": str, "executed_between": float}
+    stems = [r for r in _rows_if_written(out / "closed-loop" / "closed_loop_passes.csv", passes)
              if at_peak(r) and r["t_stem"] == "True"]  # fmt: skip
     if stems:
         found.append(Headline(method, "T-stem passes (closed loop)", float(len(stems))))
