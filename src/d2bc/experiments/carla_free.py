@@ -6,6 +6,8 @@ Beside it, each method's best Town01 checkpoint is driven from 10 seeded starts 
 d2bc reproduce carla-free --preset quick|paper --out DIR
 """
 
+from dataclasses import replace
+
 from d2bc.experiments.driving import DrivingExperiment, DrivingPreset, carla_quick_run, carla_run
 from d2bc.policies.alpha import AlphaSchedule, matched_epochs
 
@@ -68,5 +70,15 @@ PRESETS["quick-ablation"] = DrivingPreset(
     "carla-free/quick", trainings=1, horizon=3000, rollouts=5, top_k=2, multi_start=MULTI_START,
     variants=ABLATION, probe=True, closed_loop_probe=True, samplers=False, overlay_rollouts=0,
 )  # fmt: skip
+
+# The ablation's decisive cells, sized so that one seed is collected, trained and evaluated
+# in about 100 minutes on 2 cores: Diffusion-2BC with the paper's exponential alpha beside alpha
+# fixed 0.3, the variant that moved seed 0's distances. Its rows are the full preset's rows for
+# the same seed (the same store, configurations and evaluation), so the two folders can be
+# compared with `d2bc seeds`.
+CORE = ("diffusion-2bc", "diffusion-2bc-fixed")
+PRESETS["quick-ablation-core"] = replace(
+    PRESETS["quick-ablation"], variants=tuple(v for v in ABLATION if v[0] in CORE)
+)
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)
