@@ -6,6 +6,7 @@ import argparse
 import json
 import shutil
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -400,7 +401,18 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     )  # fmt: skip
     monkeypatch.setitem(FREE.presets, "tiny-variants", tiny)
     out = tmp_path / "variants"
+    # A preset with fewer variants first (as quick-ablation-core before quick-ablation): the
+    # full preset into the same folder keeps its run, rollouts and probe pieces as they are.
+    monkeypatch.setitem(FREE.presets, "tiny-core", replace(tiny, variants=variants[:1]))
+    assert FREE.reproduce(tiny_args(out, "tiny-core")) == 0
+    core = out / "runs" / "diffusion-2bc-0"
+    files = [*core.rglob("*.safetensors"), *out.glob("*/parts/*.json")]
+    kept = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in files}
+    assert {p.parent.parent.name for p in kept if p.suffix == ".json"} == {"probe", "closed-loop"}
+    core_rows = read_csv(out / "rollouts.csv")
     assert FREE.reproduce(tiny_args(out, "tiny-variants")) == 0
+    assert all((p.read_bytes(), p.stat().st_mtime_ns) == was for p, was in kept.items())
+    assert [r for r in read_csv(out / "rollouts.csv") if r["run"] == core.name] == core_rows
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
         "diffusion-2bc-0", "diffusion-2bc-cosine-0", "diffusion-bc-ema-0"
     ]  # fmt: skip

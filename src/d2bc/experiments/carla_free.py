@@ -72,11 +72,11 @@ PRESETS["quick-ablation"] = DrivingPreset(
 )  # fmt: skip
 
 # The ablation's decisive cells, sized so that one seed is collected, trained and evaluated
-# in about 100 minutes on 2 cores: Diffusion-2BC with the paper's exponential alpha beside alpha
-# fixed 0.3, the variant that moved seed 0's distances. Its rows are the full preset's rows for
-# the same seed (the same store, configurations and evaluation), so the two folders can be
-# compared with `d2bc seeds`.
-CORE = ("diffusion-2bc", "diffusion-2bc-fixed")
+# in one sitting (about 2.5 h on 2 cores): Diffusion-BC, and Diffusion-2BC with the paper's
+# exponential alpha beside alpha fixed 0.3, the variant that moved seed 0's distances. Its
+# rows are the full preset's rows for the same seed (the same store, configurations and
+# evaluation): `quick-ablation` into the same folder reuses them and adds the other variants.
+CORE = ("diffusion-bc", "diffusion-2bc", "diffusion-2bc-fixed")
 PRESETS["quick-ablation-core"] = replace(
     PRESETS["quick-ablation"], variants=tuple(v for v in ABLATION if v[0] in CORE)
 )
