@@ -438,6 +438,11 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     assert all(name in page for name in names)
     # `d2bc seeds` compares the several-start distance and the probes' numbers at the peak.
     found = {(h.row, h.metric): h.value for h in FREE.headline(out)}
+    # ... also from the folder without its weights and store (results kept, or shared, alone)
+    light = tmp_path / "light"
+    shutil.copytree(out, light, ignore=shutil.ignore_patterns("*.safetensors", "*.zarr"))
+    assert not list(light.rglob("*.safetensors"))
+    assert {(h.row, h.metric): h.value for h in FREE.headline(light)} == pytest.approx(found)
     selection = json.loads((out / "selection.json").read_text())
     for name in names:
         assert found[(name, "Town01, several starts (m)")] == pytest.approx(np.mean(
