@@ -455,6 +455,18 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         assert found[(name, "Town01, T-stem commitment (open loop)")] == pytest.approx(
             float(stem["commitment"]), nan_ok=True
         )
+    # Seed 1 of the smaller preset beside seed 0 of the full one: `d2bc seeds` combines the
+    # variant both ran (two seeds) and keeps the others with their one seed.
+    seed1 = tmp_path / "core-s1"
+    assert FREE.reproduce(argparse.Namespace(**{**vars(tiny_args(seed1, "tiny-core")),
+                                                "seed": 1})) == 0  # fmt: skip
+    both = tmp_path / "both"
+    assert main(["seeds", "carla-free", str(out), str(seed1), "--out", str(both)]) == 0
+    per_row = Counter(r["row"] for r in read_csv(both / "seeds.csv")
+                      if r["metric"] == "Town01 peak distance (m)")  # fmt: skip
+    assert per_row == {"Diffusion-2BC": 2, "Diffusion-2BC (cosine)": 1,
+                       "Diffusion-BC (EMA 0.9)": 1}  # fmt: skip
+    assert "variants per folder" in (both / "seeds.md").read_text()
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,
                               samplers=False)  # fmt: skip

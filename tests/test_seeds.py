@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,3 +93,37 @@ def test_seeds_needs_two_folders_each_with_a_record(tmp_path, capsys):
                           ([first, str(tmp_path / "none")], "none/experiment.json: missing")):  # fmt: skip
         assert main(["seeds", "claw", *dirs, "--out", str(tmp_path / "out")]) == 2
         assert message in capsys.readouterr().err
+
+
+ABLATION = [["mse-bc", "mse_bc", []], ["diffusion-2bc", "diffusion_2bc", []],
+            ["diffusion-2bc-fixed", "diffusion_2bc", ["train.alpha.name=fixed"]]]  # fmt: skip
+
+
+def test_seeds_combine_parts_of_one_ablation_not_other_runs_of_one_name(tmp_path, capsys):
+    """quick-ablation-core beside quick-ablation: the variants both ran are combined, each row
+    with the seeds that ran it; a variant of one name but another configuration is not."""
+    from d2bc.report.seeds import check_folders
+
+    run = {"run_preset": "carla-free/quick"}
+    full = _record(tmp_path / "a", "carla-free", "quick-ablation", 0, variants=ABLATION, **run)
+    core = _record(tmp_path / "b", "carla-free", "quick-ablation-core", 1,
+                   variants=ABLATION[1:], **run)  # fmt: skip
+    found = check_folders("carla-free", [Path(full), Path(core)])
+    assert [(f.seed, f.preset) for f in found] == [
+        (0, "quick-ablation"),
+        (1, "quick-ablation-core"),
+    ]
+    other = [["diffusion-2bc", "diffusion_2bc", ["train.alpha.name=cosine"]]]
+    cases = [
+        ({"variants": other}, "variant 'diffusion-2bc' is ['diffusion-2bc', 'diffusion_2bc', "
+                              "['train.alpha.name=cosine']], but"),
+        ({"variants": ABLATION[:1]}, "no variant in common with"),
+        ({}, "settings.variants differs from"),
+        ({"variants": ABLATION, "horizon": 1000}, "settings.horizon differs from"),
+    ]  # fmt: skip
+    for k, (settings, message) in enumerate(cases):
+        bad = _record(tmp_path / f"c{k}", "carla-free", "quick-ablation", 2, **run, **settings)
+        assert main(["seeds", "carla-free", core, bad, "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+        assert not (tmp_path / "out").exists()

@@ -2,7 +2,9 @@
 
 One seed on one machine is not a result. `d2bc seeds EXPERIMENT DIR DIR ... --out OUT` checks
 every folder's experiment.json first (the same experiment, preset and settings; a different
-seed each), then asks the experiment for each folder's headline numbers
+seed each; presets of one ablation may differ in which variants they ran, as
+`quick-ablation-core` and `quick-ablation`, where every variant two folders share is the same
+one: each row then takes the seeds that ran it), then asks the experiment for each folder's headline numbers
 (`Experiment.headline`) and writes
 
     OUT/seeds.csv           one line per (row, metric, seed): the value, the folder it came from
@@ -88,12 +90,13 @@ def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
                     f"{file}: seed {folder.seed} again (also in {other.path}); each folder must "
                     "be another seed"
                 )
-            if folder.preset != other.preset:
+            if _same_variants(file, folder, other) and folder.preset != other.preset:
                 raise D2BCError(
                     f"{file}: preset {folder.preset!r}, but {other.path} has {other.preset!r}; "
                     "only seeds of one preset are combined"
                 )
-            field = _first_difference(folder.settings, other.settings, "settings")
+            field = _first_difference(_shared(folder.settings), _shared(other.settings),
+                                      "settings")  # fmt: skip
             if field:
                 raise D2BCError(
                     f"{file}: {field} differs from {other.path / 'experiment.json'}; only seeds "
@@ -101,6 +104,37 @@ def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
                 )
         folders.append(folder)
     return folders
+
+
+def _shared(settings: dict[str, Any]) -> dict[str, Any]:
+    """The settings every seed must share: all but which variants a preset ran."""
+    return {k: v for k, v in settings.items() if k != "variants"}
+
+
+def _variants(settings: dict[str, Any]) -> dict[str, Any]:
+    """A preset's variants by run slug ([slug, policy kind, overrides], `DrivingPreset`)."""
+    return {v[0]: v for v in settings.get("variants") or []}
+
+
+def _same_variants(file: Path, folder: SeedFolder, other: SeedFolder) -> bool:
+    """True where both folders ran the same variants; False where they ran parts of one
+    ablation (any preset name); refused where a shared slug names another variant, where
+    they share none, or where one ran the registered methods instead."""
+    mine, theirs = _variants(folder.settings), _variants(other.settings)
+    if mine == theirs:
+        return True
+    if not mine or not theirs:
+        raise D2BCError(f"{file}: settings.variants differs from {other.path / 'experiment.json'}"
+                        "; only seeds run with the same settings are combined")  # fmt: skip
+    shared = sorted(mine.keys() & theirs.keys())
+    if not shared:
+        raise D2BCError(f"{file}: no variant in common with {other.path} ({sorted(mine)} and "
+                        f"{sorted(theirs)}); nothing to combine")  # fmt: skip
+    for slug in shared:
+        if mine[slug] != theirs[slug]:
+            raise D2BCError(f"{file}: variant {slug!r} is {mine[slug]!r}, but {other.path} ran "
+                            f"{theirs[slug]!r} under that name; only the same runs are combined")  # fmt: skip
+    return False
 
 
 def _rows(experiment: Experiment, folders: Sequence[SeedFolder]) -> list[dict[str, Any]]:
@@ -189,9 +223,16 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
                       len(values), *_summary(values), paper])  # fmt: skip
     header = ["row", "metric", *(f"seed {s}" for s in seeds), "seeds", "mean",
               "sd (n - 1)", "min-max", "paper"]  # fmt: skip
-    settings = ", ".join(f"{k} {v}" for k, v in folders[0].settings.items())
+    settings = ", ".join(f"{k} {v}" for k, v in _shared(folders[0].settings).items())
+    variants = [_variants(f.settings) for f in folders]
+    if any(v != variants[0] for v in variants):  # parts of one ablation
+        settings += ("; variants per folder (each row takes the seeds that ran it): " + "; ".join(
+            f"seed {f.seed}: {', '.join(v)}" for f, v in zip(folders, variants, strict=True)))  # fmt: skip
+    elif variants[0]:
+        settings += f", variants {', '.join(variants[0])}"
     figure = out / "figures" / "seeds.png"
-    title = f"{experiment.name} ({folders[0].preset}): {len(seeds)} seeds"
+    presets = "/".join(dict.fromkeys(f.preset for f in folders))
+    title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
     plot_seeds(figure, rows, seeds, title)
     lines = [
         f"# {title}",
