@@ -2,10 +2,10 @@
 
 One seed on one machine is not a result. `d2bc seeds EXPERIMENT DIR DIR ... --out OUT` checks
 every folder's experiment.json first (the same experiment, preset and settings; a different
-seed each; presets of one ablation may differ in which variants they ran, as
-`quick-ablation-core` and `quick-ablation`, where every variant two folders share is the same
-one: each row then takes the seeds that ran it), then asks the experiment for each folder's headline numbers
-(`Experiment.headline`) and writes
+seed each; presets of one ablation, as `quick-ablation-core` and `quick-ablation`, may differ
+in which variants they ran, as long as every variant two folders share is the same one, and
+each row then takes the seeds that ran it), then asks the experiment for each folder's
+headline numbers (`Experiment.headline`) and writes
 
     OUT/seeds.csv           one line per (row, metric, seed): the value, the folder it came from
     OUT/seeds.md            per row and metric: each seed's value, the mean, the sample standard
