@@ -385,7 +385,7 @@ def test_a_preset_whose_schedule_cannot_run_a_compared_sampler_is_refused():
         driving.DrivingPreset("carla-free/quick", trainings=1, overrides=TINY)
 
 
-def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch):
+def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch, capsys):
     """The ablation's machinery at test size: variants of one method train side by side, keep
     their own names in every table and are probed in the evaluate stage."""
     variants = (
@@ -455,18 +455,32 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         assert found[(name, "Town01, T-stem commitment (open loop)")] == pytest.approx(
             float(stem["commitment"]), nan_ok=True
         )
-    # Seed 1 of the smaller preset beside seed 0 of the full one: `d2bc seeds` combines the
-    # variant both ran (two seeds) and keeps the others with their one seed.
-    seed1 = tmp_path / "core-s1"
+    # Seed 1 of the smaller preset beside seed 0 of the full one, and a second part of seed 1
+    # (`--variants`) in its own folder: `d2bc seeds` combines the variants two seeds ran and
+    # keeps the other with its one seed.
+    seed1, part = tmp_path / "core-s1", tmp_path / "ema-s1"
     assert FREE.reproduce(argparse.Namespace(**{**vars(tiny_args(seed1, "tiny-core")),
                                                 "seed": 1})) == 0  # fmt: skip
+    common = ["--preset", "tiny-variants", "--seed", "1", "--data-dir", DATA, "--no-progress"]
+    bad = [(["diffusion-bc"], "--variants 'diffusion-bc': not a variant of preset 'tiny-variants'"),
+           (["diffusion-bc-ema", "diffusion-bc-ema"], "--variants 'diffusion-bc-ema': twice")]  # fmt: skip
+    for names, message in bad:  # refused before any work: nothing written
+        assert main(["reproduce", "carla-free", *common, "--out", str(part),
+                     "--variants", *names]) == 2  # fmt: skip
+        assert message in capsys.readouterr().err and not part.exists()
+    assert main(["reproduce", "carla-free", *common, "--out", str(part),
+                 "--variants", "diffusion-bc-ema"]) == 0  # fmt: skip
+    assert [v[0] for v in json.loads((part / "experiment.json").read_text())["settings"][
+        "variants"]] == ["diffusion-bc-ema"]  # fmt: skip
+    assert sorted(p.name for p in (part / "runs").iterdir()) == ["diffusion-bc-ema-0"]
     both = tmp_path / "both"
-    assert main(["seeds", "carla-free", str(out), str(seed1), "--out", str(both)]) == 0
+    assert main(["seeds", "carla-free", str(out), str(seed1), str(part), "--out", str(both)]) == 0
     per_row = Counter(r["row"] for r in read_csv(both / "seeds.csv")
                       if r["metric"] == "Town01 peak distance (m)")  # fmt: skip
     assert per_row == {"Diffusion-2BC": 2, "Diffusion-2BC (cosine)": 1,
-                       "Diffusion-BC (EMA 0.9)": 1}  # fmt: skip
+                       "Diffusion-BC (EMA 0.9)": 2}  # fmt: skip
     assert "variants per folder" in (both / "seeds.md").read_text()
+    assert "2 seeds" in (both / "seeds.md").read_text().splitlines()[0]
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,
                               samplers=False)  # fmt: skip

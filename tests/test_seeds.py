@@ -117,7 +117,7 @@ def test_seeds_combine_parts_of_one_ablation_not_other_runs_of_one_name(tmp_path
     cases = [
         ({"variants": other}, "variant 'diffusion-2bc' is ['diffusion-2bc', 'diffusion_2bc', "
                               "['train.alpha.name=cosine']], but"),
-        ({"variants": ABLATION[:1]}, "no variant in common with"),
+        ({"variants": ABLATION[:1]}, "no variant in common with the other seeds"),
         ({}, "settings.variants differs from"),
         ({"variants": ABLATION, "horizon": 1000}, "settings.horizon differs from"),
     ]  # fmt: skip
@@ -127,3 +127,36 @@ def test_seeds_combine_parts_of_one_ablation_not_other_runs_of_one_name(tmp_path
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, err
         assert not (tmp_path / "out").exists()
+    # One seed in parts (`reproduce --variants`): folders of that seed with no variant in
+    # common are combined as that seed; a variant run twice for one seed is not.
+    part = _record(tmp_path / "p", "carla-free", "quick-ablation", 1, variants=ABLATION[:1], **run)
+    found = check_folders("carla-free", [Path(full), Path(core), Path(part)])
+    assert [f.seed for f in found] == [0, 1, 1]
+    twice = _record(tmp_path / "t", "carla-free", "quick-ablation", 1, variants=ABLATION[:2], **run)
+    assert main(["seeds", "carla-free", full, core, twice, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "seed 1 again (also in" in err and len(err.splitlines()) == 1, err
+
+
+def test_a_part_run_into_the_folder_of_another_part_records_both(tmp_path):
+    """`reproduce --variants` into a folder that holds other variants of the same seed and
+    settings: experiment.json lists every variant the folder's results hold."""
+    from d2bc.experiments.protocol import _with_earlier_variants
+
+    run = {"run_preset": "carla-free/quick", "horizon": 3000}
+    folder = Path(_record(tmp_path / "f", "carla-free", "quick-ablation-core", 1,
+                          variants=ABLATION[1:], **run))  # fmt: skip
+    new = {"experiment": "carla-free", "preset": "quick-ablation", "seed": 1,
+           "settings": {**run, "variants": ABLATION[:1]}}  # fmt: skip
+    merged = _with_earlier_variants(folder, new)
+    assert [v[0] for v in merged["settings"]["variants"]] == [
+        *(v[0] for v in ABLATION[1:]),
+        "mse-bc",
+    ]
+    assert {k: v for k, v in merged.items() if k != "settings"} == {
+        k: v for k, v in new.items() if k != "settings"
+    }
+    # another seed, other settings, or no variants: the new record as it is
+    for change in ({"seed": 2}, {"settings": {**new["settings"], "horizon": 1000}},
+                   {"settings": run}):  # fmt: skip
+        assert _with_earlier_variants(folder, {**new, **change}) == {**new, **change}

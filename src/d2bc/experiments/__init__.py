@@ -144,6 +144,11 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                 help="evaluate every policy at this precision instead of its saved "
                 "policy.inference_precision (results are kept apart by precision)",
             )
+        if stage == "reproduce":
+            p.add_argument("--variants", nargs="+", metavar="SLUG",
+                           help="train and evaluate only these of a variants preset's runs "
+                           "(e.g. --preset quick-ablation --variants mse-bc diffusion-bc-ema): "
+                           "an ablation in parts, combined per seed by `d2bc seeds`")  # fmt: skip
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         p.set_defaults(func=_run(stage))
     text = ("the junction probe: open-loop mode commitment of route-free driving checkpoints "

@@ -17,10 +17,11 @@ experiment's `headline` numbers (`d2bc.report.seeds`).
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
@@ -50,6 +51,7 @@ class Context:
     address: str | None = None  # --executor ray: the cluster (None: a local instance)
     workers: int | None = None  # --executor ray: actors (None: one per CPU)
     inference_precision: str | None = None  # evaluations: replaces each policy's saved one
+    variants: tuple[str, ...] | None = None  # reproduce --variants: a part of the preset's
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
@@ -63,6 +65,7 @@ class Context:
             getattr(args, "address", None),
             getattr(args, "workers", None),
             getattr(args, "inference_precision", None),
+            tuple(args.variants) if getattr(args, "variants", None) else None,
         )
 
 
@@ -95,7 +98,8 @@ class Experiment(ABC, Generic[P]):
             )
         check_executor(ctx.executor, ctx.address, ctx.workers)
         check_precision_override(ctx.inference_precision)
-        return exp
+        return exp if ctx.variants is None else choose_variants(self.name, ctx.preset, exp,
+                                                                ctx.variants)  # fmt: skip
 
     # ------------------------------------------------------------------ stages
     @abstractmethod
@@ -178,7 +182,7 @@ class Experiment(ABC, Generic[P]):
     def _reproduce(self, ctx: Context, exp: P) -> int:
         record: dict[str, Any] = {"experiment": self.name, "preset": ctx.preset,
                                   "seed": ctx.seed, "settings": asdict(exp)}  # type: ignore[call-overload]  # fmt: skip
-        atomic_write_json(ctx.out / "experiment.json", record)
+        atomic_write_json(ctx.out / "experiment.json", _with_earlier_variants(ctx.out, record))
         start = time.perf_counter()
         store = self.collect_stage(ctx, exp)
         runs = self.train_stage(ctx, exp, store)
@@ -191,3 +195,47 @@ class Experiment(ABC, Generic[P]):
         print(f"[{self.name}] results: " + ", ".join(map(str, self.results_files(ctx.out))))
         print(f"[{self.name}] report: {page}; figures: {ctx.out / 'figures'}")
         return 0
+
+
+def choose_variants(experiment: str, preset: str, exp: P, names: tuple[str, ...]) -> P:
+    """The preset with only the named variants (`reproduce --variants`), in its own order: an
+    ablation run in parts that each fit a sitting, into one folder or one folder per part
+    (`d2bc seeds` combines the parts of a seed)."""
+    offered = [v[0] for v in getattr(exp, "variants", ())]
+    if not offered:
+        raise D2BCError(f"--variants: preset {preset!r} of {experiment} trains no variants; the "
+                        "option picks some of a variants preset's (e.g. carla-free "
+                        "--preset quick-ablation)")  # fmt: skip
+    for name in names:
+        if name not in offered or names.count(name) > 1:
+            why = "twice" if name in offered else f"not a variant of preset {preset!r}"
+            raise D2BCError(f"--variants {name!r}: {why}; expected some of {offered}")
+    return replace(exp, variants=tuple(v for v in exp.variants if v[0] in names))  # type: ignore[attr-defined, type-var]
+
+
+def _with_earlier_variants(out: Path, record: dict[str, Any]) -> dict[str, Any]:
+    """The record of a reproduce into a folder that holds other variants of the same
+    experiment, seed and settings (an earlier part): it lists the earlier ones too, since
+    the folder's results hold them."""
+    file = out / "experiment.json"
+    if not file.is_file():
+        return record
+    try:
+        earlier = json.loads(file.read_text())
+    except ValueError:
+        return record
+    settings = record["settings"]
+    if not isinstance(earlier, dict) or not isinstance(earlier.get("settings"), dict):
+        return record
+    before = earlier["settings"]
+    same = {k: v for k, v in before.items() if k != "variants"} == {
+        k: v for k, v in json.loads(json.dumps(settings)).items() if k != "variants"
+    }
+    if not (same and settings.get("variants") and before.get("variants")
+            and (earlier.get("experiment"), earlier.get("seed")) == (record["experiment"],
+                                                                    record["seed"])):  # fmt: skip
+        return record
+    mine = [list(v) for v in json.loads(json.dumps(settings["variants"]))]
+    slugs = {v[0] for v in mine}
+    merged = [v for v in before["variants"] if v[0] not in slugs] + mine
+    return {**record, "settings": {**settings, "variants": merged}}

@@ -4,8 +4,9 @@ One seed on one machine is not a result. `d2bc seeds EXPERIMENT DIR DIR ... --ou
 every folder's experiment.json first (the same experiment, preset and settings; a different
 seed each; presets of one ablation, as `quick-ablation-core` and `quick-ablation`, may differ
 in which variants they ran, as long as every variant two folders share is the same one, and
-each row then takes the seeds that ran it), then asks the experiment for each folder's
-headline numbers (`Experiment.headline`) and writes
+each row then takes the seeds that ran it; one seed may come in parts, folders of that seed
+with no variant in common, as `reproduce --variants` writes them), then asks the experiment
+for each folder's headline numbers (`Experiment.headline`) and writes
 
     OUT/seeds.csv           one line per (row, metric, seed): the value, the folder it came from
     OUT/seeds.md            per row and metric: each seed's value, the mean, the sample standard
@@ -85,10 +86,10 @@ def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
                                 f"{'an' if kind is int else 'a'} {kind.__name__}")  # fmt: skip
         folder = SeedFolder(d, record["seed"], record["preset"], record["settings"])
         for other in folders:
-            if folder.seed == other.seed:
+            if folder.seed == other.seed and not _parts(folder, other):
                 raise D2BCError(
                     f"{file}: seed {folder.seed} again (also in {other.path}); each folder must "
-                    "be another seed"
+                    "be another seed, or another part of one seed's ablation (other variants)"
                 )
             if _same_variants(file, folder, other) and folder.preset != other.preset:
                 raise D2BCError(
@@ -103,7 +104,30 @@ def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
                     "run with the same settings are combined"
                 )
         folders.append(folder)
+    _check_some_variant_in_two_seeds(folders)
     return folders
+
+
+def _parts(folder: SeedFolder, other: SeedFolder) -> bool:
+    """Two folders of one seed that ran different variants of one ablation (`--variants`):
+    parts of that seed, combined as one."""
+    mine, theirs = _variants(folder.settings), _variants(other.settings)
+    return bool(mine) and bool(theirs) and not mine.keys() & theirs.keys()
+
+
+def _check_some_variant_in_two_seeds(folders: Sequence[SeedFolder]) -> None:
+    """Parts of an ablation are combined where some variant ran in more than one seed."""
+    seeds: dict[str, set[int]] = {}
+    for f in folders:
+        for slug in _variants(f.settings):
+            seeds.setdefault(slug, set()).add(f.seed)
+    if seeds and all(len(s) < 2 for s in seeds.values()):
+        last = folders[-1]
+        raise D2BCError(
+            f"{last.path / 'experiment.json'}: no variant in common with the other seeds' "
+            f"folders ({', '.join(f'seed {f.seed}: {sorted(_variants(f.settings))}' for f in folders)}"
+            "); nothing to combine"
+        )
 
 
 def _shared(settings: dict[str, Any]) -> dict[str, Any]:
@@ -118,19 +142,15 @@ def _variants(settings: dict[str, Any]) -> dict[str, Any]:
 
 def _same_variants(file: Path, folder: SeedFolder, other: SeedFolder) -> bool:
     """True where both folders ran the same variants; False where they ran parts of one
-    ablation (any preset name); refused where a shared slug names another variant, where
-    they share none, or where one ran the registered methods instead."""
+    ablation (any preset name); refused where a shared slug names another variant, or where
+    one ran the registered methods instead."""
     mine, theirs = _variants(folder.settings), _variants(other.settings)
     if mine == theirs:
         return True
     if not mine or not theirs:
         raise D2BCError(f"{file}: settings.variants differs from {other.path / 'experiment.json'}"
                         "; only seeds run with the same settings are combined")  # fmt: skip
-    shared = sorted(mine.keys() & theirs.keys())
-    if not shared:
-        raise D2BCError(f"{file}: no variant in common with {other.path} ({sorted(mine)} and "
-                        f"{sorted(theirs)}); nothing to combine")  # fmt: skip
-    for slug in shared:
+    for slug in sorted(mine.keys() & theirs.keys()):
         if mine[slug] != theirs[slug]:
             raise D2BCError(f"{file}: variant {slug!r} is {mine[slug]!r}, but {other.path} ran "
                             f"{theirs[slug]!r} under that name; only the same runs are combined")  # fmt: skip
@@ -143,6 +163,11 @@ def _rows(experiment: Experiment, folders: Sequence[SeedFolder]) -> list[dict[st
     rows, precisions = [], {}
     for folder in folders:
         for h in experiment.headline(folder.path):
+            if seen := next((r for r in rows if (r["row"], r["metric"], r["seed"])
+                             == (h.row, h.metric, folder.seed)), None):  # fmt: skip
+                raise D2BCError(f"{folder.path}: {h.row!r}, {h.metric!r} of seed {folder.seed} "
+                                f"again (also in {seen['folder']}); each part of a seed must "
+                                "run other variants")  # fmt: skip
             rows.append({"row": h.row, "metric": h.metric, "seed": folder.seed,
                          "value": h.value, "paper": h.paper, "precision": h.precision,
                          "folder": str(folder.path)})  # fmt: skip
@@ -210,7 +235,7 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
     rows = _rows(experiment, folders)
     if not rows:
         raise D2BCError(f"{folders[0].path}: no headline results to combine")
-    seeds = [f.seed for f in folders]
+    seeds = list(dict.fromkeys(f.seed for f in folders))  # a seed run in parts: once
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "seeds.csv", rows,
               ["row", "metric", "seed", "value", "paper", "precision", "folder"])  # fmt: skip
@@ -227,7 +252,8 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
     variants = [_variants(f.settings) for f in folders]
     if any(v != variants[0] for v in variants):  # parts of one ablation
         settings += ("; variants per folder (each row takes the seeds that ran it): " + "; ".join(
-            f"seed {f.seed}: {', '.join(v)}" for f, v in zip(folders, variants, strict=True)))  # fmt: skip
+            f"seed {f.seed} (`{f.path}`): {', '.join(v)}"
+            for f, v in zip(folders, variants, strict=True)))  # fmt: skip
     elif variants[0]:
         settings += f", variants {', '.join(variants[0])}"
     figure = out / "figures" / "seeds.png"
@@ -237,7 +263,8 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
     lines = [
         f"# {title}",
         "",
-        "Each seed is a whole `d2bc reproduce` (its own data, models and evaluation). Folders: "
+        "Each seed is a whole `d2bc reproduce` (its own data, models and evaluation), or one per "
+        "part of its variants. Folders: "
         + ", ".join(f"`{f.path}` (seed {f.seed})" for f in folders)
         + ".",
         "",
