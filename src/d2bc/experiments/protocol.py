@@ -216,26 +216,22 @@ def choose_variants(experiment: str, preset: str, exp: P, names: tuple[str, ...]
 def _with_earlier_variants(out: Path, record: dict[str, Any]) -> dict[str, Any]:
     """The record of a reproduce into a folder that holds other variants of the same
     experiment, seed and settings (an earlier part): it lists the earlier ones too, since
-    the folder's results hold them."""
-    file = out / "experiment.json"
-    if not file.is_file():
-        return record
+    the folder's results hold them. Anything else replaces the earlier record."""
     try:
-        earlier = json.loads(file.read_text())
-    except ValueError:
+        earlier = json.loads((out / "experiment.json").read_text())
+    except (OSError, ValueError):
         return record
-    settings = record["settings"]
-    if not isinstance(earlier, dict) or not isinstance(earlier.get("settings"), dict):
+    from d2bc.report.seeds import shared_settings
+
+    now = json.loads(json.dumps(record))  # tuples as lists, as the earlier record has them
+    before = earlier.get("settings") if isinstance(earlier, dict) else None
+    if not isinstance(before, dict):
         return record
-    before = earlier["settings"]
-    same = {k: v for k, v in before.items() if k != "variants"} == {
-        k: v for k, v in json.loads(json.dumps(settings)).items() if k != "variants"
-    }
-    if not (same and settings.get("variants") and before.get("variants")
-            and (earlier.get("experiment"), earlier.get("seed")) == (record["experiment"],
-                                                                    record["seed"])):  # fmt: skip
+    mine, theirs = now["settings"].get("variants"), before.get("variants")
+    same_run = all(earlier.get(k) == now[k] for k in ("experiment", "seed"))
+    if not (mine and theirs and same_run
+            and shared_settings(before) == shared_settings(now["settings"])):  # fmt: skip
         return record
-    mine = [list(v) for v in json.loads(json.dumps(settings["variants"]))]
     slugs = {v[0] for v in mine}
-    merged = [v for v in before["variants"] if v[0] not in slugs] + mine
-    return {**record, "settings": {**settings, "variants": merged}}
+    merged = [v for v in theirs if v[0] not in slugs] + mine
+    return {**record, "settings": {**record["settings"], "variants": merged}}

@@ -96,8 +96,8 @@ def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
                     f"{file}: preset {folder.preset!r}, but {other.path} has {other.preset!r}; "
                     "only seeds of one preset are combined"
                 )
-            field = _first_difference(_shared(folder.settings), _shared(other.settings),
-                                      "settings")  # fmt: skip
+            field = _first_difference(shared_settings(folder.settings),
+                                      shared_settings(other.settings), "settings")  # fmt: skip
             if field:
                 raise D2BCError(
                     f"{file}: {field} differs from {other.path / 'experiment.json'}; only seeds "
@@ -130,7 +130,7 @@ def _check_some_variant_in_two_seeds(folders: Sequence[SeedFolder]) -> None:
         )
 
 
-def _shared(settings: dict[str, Any]) -> dict[str, Any]:
+def shared_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """The settings every seed must share: all but which variants a preset ran."""
     return {k: v for k, v in settings.items() if k != "variants"}
 
@@ -248,7 +248,7 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
                       len(values), *_summary(values), paper])  # fmt: skip
     header = ["row", "metric", *(f"seed {s}" for s in seeds), "seeds", "mean",
               "sd (n - 1)", "min-max", "paper"]  # fmt: skip
-    settings = ", ".join(f"{k} {v}" for k, v in _shared(folders[0].settings).items())
+    settings = ", ".join(f"{k} {v}" for k, v in shared_settings(folders[0].settings).items())
     variants = [_variants(f.settings) for f in folders]
     if any(v != variants[0] for v in variants):  # parts of one ablation
         settings += ("; variants per folder (each row takes the seeds that ran it): " + "; ".join(
