@@ -385,6 +385,23 @@ def test_a_preset_whose_schedule_cannot_run_a_compared_sampler_is_refused():
         driving.DrivingPreset("carla-free/quick", trainings=1, overrides=TINY)
 
 
+def test_the_ablation_presets_are_parts_of_one_ablation():
+    """Each route-free variants preset trains valid configurations, and differs from the full
+    ablation only in its variants, so `d2bc seeds` and a shared folder take them as parts."""
+    full = FREE.presets["quick-ablation"]
+    names = {}
+    for preset in ("quick-ablation", "quick-ablation-core", "quick-flow"):
+        exp = FREE.presets[preset]
+        assert replace(exp, variants=full.variants) == full
+        plan = exp.plan(Path("store.zarr"), 0)  # validates every configuration
+        names[preset] = {t.label: FREE.table_names(exp)(t.config) for t in plan}
+    assert names["quick-flow"] == {"flow-bc #0": "Flow-BC", "flow-2bc #0": "Flow-2BC"}
+    assert set(names["quick-ablation-core"].values()) == {
+        "Diffusion-BC", "Diffusion-2BC", "Diffusion-2BC (fixed 0.3)"
+    }  # fmt: skip
+    assert len(set(names["quick-ablation"].values())) == len(full.variants)  # all apart
+
+
 def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch, capsys):
     """The ablation's machinery at test size: variants of one method train side by side, keep
     their own names in every table and are probed in the evaluate stage."""
@@ -392,6 +409,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         ("diffusion-2bc", "diffusion_2bc", ()),
         ("diffusion-2bc-cosine", "diffusion_2bc", ("train.alpha.name=cosine",)),
         ("diffusion-bc-ema", "diffusion_bc", ("train.ema_decay=0.9",)),
+        ("flow-2bc", "flow_2bc", ("policy.flow.steps=2",)),  # a flow policy, probed too
     )
     tiny = driving.DrivingPreset(
         "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=0,
@@ -414,9 +432,9 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     assert all((p.read_bytes(), p.stat().st_mtime_ns) == was for p, was in kept.items())
     assert [r for r in read_csv(out / "rollouts.csv") if r["run"] == core.name] == core_rows
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
-        "diffusion-2bc-0", "diffusion-2bc-cosine-0", "diffusion-bc-ema-0"
+        "diffusion-2bc-0", "diffusion-2bc-cosine-0", "diffusion-bc-ema-0", "flow-2bc-0"
     ]  # fmt: skip
-    names = {"Diffusion-2BC", "Diffusion-2BC (cosine)", "Diffusion-BC (EMA 0.9)"}
+    names = {"Diffusion-2BC", "Diffusion-2BC (cosine)", "Diffusion-BC (EMA 0.9)", "Flow-2BC"}
     rows = read_csv(out / "rollouts.csv")
     assert {r["method"] for r in rows} == names
     assert "overlay" not in {r["group"] for r in rows}  # overlay_rollouts=0: no Fig. 6
@@ -478,7 +496,7 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     per_row = Counter(r["row"] for r in read_csv(both / "seeds.csv")
                       if r["metric"] == "Town01 peak distance (m)")  # fmt: skip
     assert per_row == {"Diffusion-2BC": 2, "Diffusion-2BC (cosine)": 1,
-                       "Diffusion-BC (EMA 0.9)": 2}  # fmt: skip
+                       "Diffusion-BC (EMA 0.9)": 2, "Flow-2BC": 1}  # fmt: skip
     assert "variants per folder" in (both / "seeds.md").read_text()
     assert "2 seeds" in (both / "seeds.md").read_text().splitlines()[0]
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):

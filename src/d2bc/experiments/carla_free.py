@@ -3,7 +3,8 @@
 34 expert routes through Town01 junctions, no route channel; 5 rollouts per checkpoint from one
 fixed start; the 5 best Town01 checkpoints per method are then driven in Town02 unchanged.
 Beside it, each method's best Town01 checkpoint is driven from 10 seeded starts per town.
-d2bc reproduce carla-free --preset quick|paper --out DIR
+d2bc reproduce carla-free --preset quick|medium|paper --out DIR (and the ablation's presets:
+quick-ablation, quick-ablation-core, quick-flow)
 """
 
 from dataclasses import replace
@@ -80,5 +81,13 @@ CORE = ("diffusion-bc", "diffusion-2bc", "diffusion-2bc-fixed")
 PRESETS["quick-ablation-core"] = replace(
     PRESETS["quick-ablation"], variants=tuple(v for v in ABLATION if v[0] in CORE)
 )
+
+# Beyond the paper: Flow-BC and Flow-2BC (`policies.flow_bc`, 10 Euler steps) route-free,
+# evaluated as the ablation evaluates its variants. Its settings are the ablation's but for
+# the variants, so it is a part of it: into an ablation folder of the same seed it adds two
+# rows to that folder's tables, and `d2bc seeds` sets it beside the ablation's other parts.
+# Its runs are the route-free flow policies that `d2bc guide` and `d2bc sample-sweep` take.
+FLOW = (("flow-bc", "flow_bc", ()), ("flow-2bc", "flow_2bc", ()))
+PRESETS["quick-flow"] = replace(PRESETS["quick-ablation"], variants=FLOW)
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)
