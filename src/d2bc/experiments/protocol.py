@@ -51,7 +51,7 @@ class Context:
     address: str | None = None  # --executor ray: the cluster (None: a local instance)
     workers: int | None = None  # --executor ray: actors (None: one per CPU)
     inference_precision: str | None = None  # evaluations: replaces each policy's saved one
-    variants: tuple[str, ...] | None = None  # reproduce --variants: a part of the preset's
+    variants: tuple[str, ...] | None = None  # reproduce --variants: only these of its variants
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
