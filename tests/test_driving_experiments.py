@@ -575,13 +575,15 @@ def test_route_conditioned_seeds_give_table_5_per_seed(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def tiny_free_runs(tmp_path_factory):
-    """An MSE-BC and a Diffusion-BC run of one tiny epoch on two route-free demonstrations."""
+    """An MSE-BC, a Diffusion-BC and a Flow-BC run of one tiny epoch on two route-free
+    demonstrations."""
     from d2bc.experiments.protocol import Context
 
     tiny = driving.DrivingPreset(
         "carla-free/quick", trainings=1, demo_routes=2, episode_steps=20,
         overrides=(*TINY, "train.epochs=1"), terminations=("paper",), samplers=False,
-        variants=(("mse-bc", "mse_bc", ()), ("diffusion-bc", "diffusion_bc", ())),
+        variants=(("mse-bc", "mse_bc", ()), ("diffusion-bc", "diffusion_bc", ()),
+                  ("flow-bc", "flow_bc", ("policy.flow.steps=2",))),
     )  # fmt: skip
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(FREE.presets, "tiny-guide", tiny)
@@ -603,8 +605,8 @@ def test_guide_drives_route_free_checkpoints_on_the_route_protocols_routes(
     for r in rows:  # named by what they change from the quick preset: "MSE-BC (1 epochs)"
         r["method"] = r["method"].split(" (")[0]
     assert Counter((r["group"], r["method"]) for r in rows) == {
-        ("unguided", "MSE-BC"): 2, ("unguided", "Diffusion-BC"): 2,
-        ("guided", "MSE-BC"): 2, ("guided", "Diffusion-BC"): 2,
+        (group, method): 2 for group in ("unguided", "guided")
+        for method in ("MSE-BC", "Diffusion-BC", "Flow-BC")
     }  # fmt: skip
     assert {r["route"] for r in rows} == {"eval-0", "eval-1"}
     mse = {g: [r["distance_m"] for r in rows if r["method"] == "MSE-BC" and r["group"] == g]
@@ -620,7 +622,7 @@ def test_guide_drives_route_free_checkpoints_on_the_route_protocols_routes(
         guided = [float(g["distance_m"]) for g in rows
                   if g["group"] == "guided" and g["run"] == r["run"]]  # fmt: skip
         assert float(r["mean_distance_m"]) == pytest.approx(np.mean(guided), abs=0.06)
-    assert len(watched) == 2 * 2  # two checkpoints, two scopes
+    assert len(watched) == 3 * 2  # three checkpoints, two scopes
     # The rank rule is part of what the guided rows record: the other rule is refused here.
     capsys.readouterr()
     assert main([*command, "--out", str(out), "--ranks", "half-even"]) == 2
@@ -638,7 +640,8 @@ def test_sample_sweep_probes_driving_commitment_under_each_sampler(tiny_free_run
                  DATA, "--no-progress"]) == 0  # fmt: skip
     rows = read_csv(out / "sample_sweep.csv")
     assert [(r["method"], r["sampler"]) for r in rows] == [
-        ("MSE-BC", "(deterministic)"), ("Diffusion-BC", "ddpm"), ("Diffusion-BC", "ddim-2")
+        ("MSE-BC", "(deterministic)"), ("Diffusion-BC", "ddpm"), ("Diffusion-BC", "ddim-2"),
+        ("Flow-BC", "euler-2"),
     ]  # fmt: skip
     for row in rows:
         for scope in ("Town01_t_stems_ambiguous", "Town01_all_decisive"):
