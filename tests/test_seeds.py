@@ -42,6 +42,10 @@ def test_claw_seeds_mean_and_spread_come_from_each_folder(tmp_path, monkeypatch)
     assert row[2:] == [f"{cells[0]:.3f}", f"{cells[1]:.3f}", "2", f"{values.mean():.3f}",
                        f"{values.std(ddof=1):.3f}", f"{values.min():.3f}-{values.max():.3f}",
                        "4.02"]  # fmt: skip
+    glance = table_row(page, "distance to pixel centres (px)")  # metrics down, rows across
+    header = table_row(page, "metric")
+    mean, sd = values.mean(), values.std(ddof=1)
+    assert glance[header.index("MSE-BC, 100% data")] == f"{mean:.3f} ± {sd:.3f} (2)"
     assert (out / "figures" / "seeds.png").is_file()
     # Seeds evaluated at different inference precisions are not combined.
     ran_at = read_csv(a / "results.csv")[0]["inference_precision"]

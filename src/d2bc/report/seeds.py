@@ -9,7 +9,8 @@ with no variant in common, as `reproduce --variants` writes them), then asks the
 for each folder's headline numbers (`Experiment.headline`) and writes
 
     OUT/seeds.csv           one line per (row, metric, seed): the value, the folder it came from
-    OUT/seeds.md            per row and metric: each seed's value, the mean, the sample standard
+    OUT/seeds.md            at a glance, metrics down and rows across (mean ± sd, seeds); then
+                            per row and metric: each seed's value, the mean, the sample standard
                             deviation over seeds (n - 1) and the min-max, the paper's value beside
     OUT/figures/seeds.png   one panel per metric: each seed's value and the mean
 """
@@ -195,6 +196,32 @@ def _summary(values: np.ndarray) -> tuple[str, str, str]:
     return mean, f"{values.std(ddof=1):.3f}", f"{values.min():.3f}-{values.max():.3f}"
 
 
+def _number(value: float) -> str:
+    return f"{value:.1f}" if abs(value) >= 100 else f"{value:.3f}"
+
+
+def glance_table(rows: Sequence[dict]) -> str:
+    """Metrics down, rows across: each cell the mean over the seeds that ran it, the sample
+    standard deviation and their number, so that a many-row ablation reads at a glance."""
+    keys = _keys(rows)
+    labels = list(dict.fromkeys(label for label, _ in keys))
+    body = []
+    for metric in dict.fromkeys(metric for _, metric in keys):
+        line = [metric]
+        for label in labels:
+            values = np.array([r["value"] for r in rows if (r["row"], r["metric"]) == (label, metric)],
+                              dtype=float)  # fmt: skip
+            if len(values) == 0:
+                line.append("")
+            elif len(values) == 1:
+                line.append(f"{_number(values[0])} (1)")
+            else:
+                line.append(f"{_number(values.mean())} ± {_number(values.std(ddof=1))} "
+                            f"({len(values)})")  # fmt: skip
+        body.append(line)
+    return markdown_table(["metric", *labels], body)
+
+
 PANELS_PER_LINE = 4  # the figure wraps its metric panels, so a long headline stays readable
 
 
@@ -269,6 +296,13 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
         + ".",
         "",
         f"Settings, the same in every folder: {settings}.",
+        "",
+        "At a glance: the mean over the seeds that ran each cell ± the sample standard deviation "
+        "(n - 1), with the number of seeds in brackets.",
+        "",
+        glance_table(rows),
+        "",
+        "Per seed:",
         "",
         markdown_table(header, table),
         "",
