@@ -41,6 +41,7 @@ from d2bc.experiments.carla_route import EXPERIMENT as ROUTE
 from d2bc.hardware import precision_name
 from d2bc.policies import build_policy, save_policy
 from d2bc.report.tables import read_csv
+from d2bc.runs import RunDir
 from test_driving import DATA
 from test_seeds import table_row
 
@@ -631,6 +632,31 @@ def test_guide_drives_route_free_checkpoints_on_the_route_protocols_routes(
     assert main(["guide", "carla-route", *tiny_free_runs, "--out", str(tmp_path / "x"),
                  "--data-dir", DATA]) == 2  # fmt: skip
     assert "guide drives route-free policies (carla-free)" in capsys.readouterr().err
+
+
+def test_closed_loop_passes_carry_their_runs_training_coverage(tiny_free_runs, tmp_path):
+    """Each watched pass gets how its run's demonstrations took that approach's exits (the
+    store's data/coverage.csv), in the town the run was trained in; blank elsewhere, and
+    where the run's store is gone."""
+    run = Path(tiny_free_runs[1])
+    coverage = read_csv(run.parent.parent / "data" / "coverage.csv")
+    epoch, path = RunDir(run).checkpoints()[-1]
+    ckpt = Checkpoint("Diffusion-BC", run.name, epoch, path)
+    who = {"method": "Diffusion-BC", "run": run.name, "epoch": epoch}
+    passes = [{**who, "town": town, "approach": c["approach"]}
+              for town in ("Town01", "Town02") for c in coverage]  # fmt: skip
+    joined = driving.with_training_coverage(passes, [ckpt], DATA)
+    for p, c in zip(joined[: len(coverage)], coverage, strict=True):  # counts, not blanks
+        assert [str(p[k]) for k in driving.DEMOS] == [c[k] for k in driving.DEMOS] != [""] * 3
+    assert all(p[k] == "" for p in joined[len(coverage) :] for k in driving.DEMOS)  # Town02
+    moved = tmp_path / run.name
+    shutil.copytree(run, moved)
+    manifest = json.loads((moved / "config.json").read_text())
+    manifest["data"]["store"] = str(tmp_path / "gone.zarr")
+    (moved / "config.json").write_text(json.dumps(manifest))
+    gone = Checkpoint("Diffusion-BC", run.name, epoch, moved / "checkpoints" / path.name)
+    assert all(p[k] == "" for p in driving.with_training_coverage(passes, [gone], DATA)
+               for k in driving.DEMOS)  # fmt: skip
 
 
 def test_sample_sweep_probes_driving_commitment_under_each_sampler(tiny_free_runs, tmp_path):

@@ -199,6 +199,20 @@ def test_closed_loop_probe_follows_the_car_through_its_own_junction_pass(town01)
     assert sum(g["passes"] for g in grouped) == len(rows)
     (right_stem,) = [g for g in grouped if g["t_stem"] and g["outcome"] == "right"]
     assert right_stem["passes"] == 1 and right_stem["executed_right"] == 1.0
+    # T-stem passes by how the training data took the stem: passes whose coverage is not
+    # known (blank) are left out, the others counted by where they went
+    from d2bc.evaluate.closed_loop import coverage_rows
+
+    one_way = {"demos_left": 2, "demos_right": 0, "demos_straight": 0}
+    unknown = {k: "" for k in one_way}
+    (row,) = coverage_rows([{**who, **r, **one_way} for r in rows] +
+                           [{**who, **r, **unknown} for r in rows])  # fmt: skip
+    assert row["demonstrated"] == "left only" and row["passes"] == len(stems) == 3
+    assert (row["left"], row["right"]) == (1 + (at_stem[2]["outcome"] == "left"),
+                                           1 + (at_stem[2]["outcome"] == "right"))  # fmt: skip
+    both = coverage_rows([{**who, **r, "demos_left": 1, "demos_right": 1, "demos_straight": 0}
+                          for r in stems])  # fmt: skip
+    assert [r["demonstrated"] for r in both] == ["both ways"]
 
 
 def test_sides_read_steering_beyond_every_mode_as_the_outer_exit():

@@ -395,3 +395,30 @@ def outcome_rows(rows: list[dict]) -> list[dict]:
             row[name] = round(float(np.mean([float(r[name]) for r in mine])), 3)
         out.append(row)
     return out
+
+
+# How a policy's training demonstrations took a T-stem (the pass rows' demos_* columns).
+DEMONSTRATED = ("both ways", "left only", "right only", "neither")
+
+
+def coverage_rows(rows: list[dict]) -> list[dict]:
+    """T-stem passes grouped by checkpoint, town and how its training demonstrations took that
+    stem (`DEMONSTRATED`; passes where that is not known are left out): how many passes went
+    left, went right, were lost, or ended inside the pass."""
+    keys = ("method", "run", "epoch", "town")
+    groups: dict[tuple, list[str]] = {}
+    for r in rows:
+        if str(r["t_stem"]) not in ("True", "true", "1") or r.get("demos_left", "") == "":
+            continue
+        left, right = int(r["demos_left"]) > 0, int(r["demos_right"]) > 0
+        demonstrated = DEMONSTRATED[0 if left and right else 1 if left else 2 if right else 3]
+        groups.setdefault((*(r[k] for k in keys), demonstrated), []).append(r["outcome"])
+    out = []
+    for (*who, demonstrated), outcomes in sorted(
+        groups.items(), key=lambda g: (*map(str, g[0][:4]), DEMONSTRATED.index(g[0][4]))
+    ):
+        out.append({**dict(zip(keys, who, strict=True)), "demonstrated": demonstrated,
+                    "passes": len(outcomes), "left": outcomes.count("left"),
+                    "right": outcomes.count("right"), "lost": outcomes.count("lost"),
+                    "ended": sum(o.startswith("ended") for o in outcomes)})  # fmt: skip
+    return out

@@ -19,6 +19,7 @@ DIR/report.md, DIR/figures/          the tables beside the paper's and all figur
 from __future__ import annotations
 
 import itertools
+import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -30,6 +31,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from d2bc.config import DataConfig, RunConfig, TrainConfig
+from d2bc.data.store import EpisodeStore
 from d2bc.envs.driving.bev import PALETTES, BEVConfig
 from d2bc.envs.driving.demonstrations import (
     DESIGN,
@@ -39,6 +41,7 @@ from d2bc.envs.driving.demonstrations import (
     demonstration_config,
     route_free_routes,
     store_coverage,
+    store_town,
     training_route,
 )
 from d2bc.envs.driving.env import (
@@ -782,6 +785,7 @@ def watch_junctions(
         pooled_rows += piece["pooled_rows"]
         title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
         profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
+    pass_rows = with_training_coverage(pass_rows, [c for c, _ in todo], ctx.data_dir)
     write_csv(out / "closed_loop_pooled.csv", pooled_rows)  # the pieces are the record
     write_csv(out / "closed_loop_passes.csv", pass_rows)
     settings = {**protocol, "samples per frame": config.samples,
@@ -791,9 +795,46 @@ def watch_junctions(
     report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles, bins,
                                "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
     page = out / "closed_loop.md"
-    text = report_probe.closed_loop_page(pooled_rows, closed_loop.outcome_rows(pass_rows), settings)
+    text = report_probe.closed_loop_page(pooled_rows, closed_loop.outcome_rows(pass_rows), settings,
+                                         closed_loop.coverage_rows(pass_rows))  # fmt: skip
     atomic_write_bytes(page, text.encode())
     return page
+
+
+DEMOS = ("demos_left", "demos_right", "demos_straight")  # `junction_coverage`'s columns
+
+
+def with_training_coverage(
+    pass_rows: list[dict], checkpoints: list[Checkpoint], data_dir: str | None
+) -> list[dict]:
+    """Each pass with how many of its checkpoint's training demonstrations took each exit of
+    that approach (DIR/data/coverage.csv's counts): does a policy fail where its data is thin?
+    Blank in a town it was not trained in, or where its run's store is gone or changed."""
+    found: dict[str, dict | None] = {}
+    for ckpt in checkpoints:
+        if ckpt.run not in found:
+            found[ckpt.run] = _store_of(ckpt)
+    coverage: dict[tuple[str, str], dict] = {}
+    for run, store in found.items():
+        if store is not None:
+            rows, _ = store_coverage(store, data_dir)
+            coverage[(run, store_town(store))] = {r["approach"]: r for r in rows}
+    out = []
+    for r in pass_rows:
+        demos = coverage.get((r["run"], r["town"]), {}).get(r["approach"])
+        out.append({**r, **{k: demos[k] if demos else "" for k in DEMOS}})
+    return out
+
+
+def _store_of(ckpt: Checkpoint) -> EpisodeStore | None:
+    """The store a checkpoint's run was trained on, if it is still there unchanged."""
+    manifest = ckpt.path.parent.parent / "config.json"  # runs/<run>/checkpoints/epoch_NNNN
+    try:
+        data = json.loads(manifest.read_text()).get("data") or {}
+        store = EpisodeStore.open(data["store"])
+    except (OSError, ValueError, KeyError, TypeError, D2BCError):
+        return None
+    return store if store.fingerprint() == data.get("fingerprint") else None
 
 
 class _Evaluator:

@@ -73,10 +73,14 @@ def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
 
 
 def closed_loop_page(
-    pooled_rows: Sequence[dict], outcome_rows: Sequence[dict], settings: dict
+    pooled_rows: Sequence[dict],
+    outcome_rows: Sequence[dict],
+    settings: dict,
+    coverage_rows: Sequence[dict] = (),
 ) -> str:
     """Markdown: per checkpoint and town, the passes and what the policy did on them; then
-    the passes by where they went (`closed_loop.outcome_rows`)."""
+    the passes by where they went (`closed_loop.outcome_rows`) and the T-stem passes by how
+    the training demonstrations took the stem (`closed_loop.coverage_rows`)."""
     header = ["method", "run", "epoch", "town", "scope", "mean distance m", "passes",
               "at approaches", "ended in window", "frames", "samples: between", "samples: split (95% CI)",
               "executed: between", "executed: beyond", "switches per pass (95% CI)",
@@ -136,12 +140,28 @@ def closed_loop_page(
         "",
         markdown_table(by_outcome_header, by_outcome),
         "",
+        *(_coverage_lines(coverage_rows) if coverage_rows else []),
         "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()),
         "",
         "![closed-loop T-stem profiles](figures/closed_loop_t_stems.png)",
         "",
     ]
     return "\n".join(lines)
+
+
+def _coverage_lines(rows: Sequence[dict]) -> list[str]:
+    header = ["method", "run", "epoch", "town", "stem demonstrated", "T-stem passes", "left",
+              "right", "lost", "ended in the pass"]  # fmt: skip
+    body = [[r["method"], r["run"], r["epoch"], r["town"], r["demonstrated"], r["passes"],
+             r["left"], r["right"], r["lost"], r["ended"]] for r in rows]  # fmt: skip
+    return [
+        "T-stem passes by how the policy's training demonstrations took that stem (both ways, "
+        "one way, or neither: `data/coverage.csv` of the store its run trained on; only in the "
+        "town it was trained in):",
+        "",
+        markdown_table(header, body),
+        "",
+    ]
 
 
 def plot_profiles(
