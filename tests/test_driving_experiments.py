@@ -442,6 +442,10 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     assert (out / "runs" / "diffusion-bc-ema-0" / "policy" / "ema.safetensors").is_file()
     pooled = read_csv(out / "probe" / "probe_pooled.csv")
     assert {r["method"] for r in pooled} == names
+    # each approach with its run's training coverage, in the town the runs were trained in
+    approaches = read_csv(out / "probe" / "probe_approaches.csv")
+    assert {r["town"] == "Town01" for r in approaches} == {True, False}
+    assert all((r["demos_left"] != "") == (r["town"] == "Town01") for r in approaches)
     assert {r["town"] for r in pooled} == {"Town01", "Town02"}
     # the closed-loop probe watched each variant's several-start rollouts, in both towns
     watched = read_csv(out / "closed-loop" / "closed_loop_pooled.csv")

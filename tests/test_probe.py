@@ -112,6 +112,20 @@ def test_probe_validated_on_a_mixture_of_experts_and_on_their_mean(frames01):
     stems = np.array([a.t_stem for a in frames01.approaches])[frames01.approach]
     assert frames01.ambiguous.any() and stems[frames01.ambiguous].all()
     assert frames01.along_m[frames01.ambiguous].max() <= 0.5
+    # The T-stems apart by how a policy's training data took them (blank: not known, left out)
+    from d2bc.evaluate.probe import coverage_rows
+
+    who = {"method": "mixture", "run": "r", "epoch": 1, "town": "Town01"}
+    at_stems = [r for r in mixture if r["t_stem"]]
+    names = sorted({r["approach"] for r in at_stems})
+    demos = {n: {"demos_left": k % 2, "demos_right": 1, "demos_straight": 0}
+             for k, n in enumerate(names)}  # fmt: skip
+    tagged = [{**who, **r, **demos.get(r["approach"], dict.fromkeys(demos[names[0]], ""))}
+              for r in mixture]  # fmt: skip
+    found = {(g["demonstrated"], g["frame_set"]): g for g in coverage_rows(tagged, CONFIG)}
+    assert {k[0] for k in found} == {"both ways", "right only"}
+    assert sum(found[(d, "decisive")]["approaches"] for d in ("both ways", "right only")) == 12
+    assert all(g["commitment"] == 1.0 for g in found.values())
 
 
 def test_probe_is_deterministic_and_refuses_a_wrong_steerer(frames01):

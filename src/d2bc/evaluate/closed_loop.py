@@ -51,7 +51,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from d2bc.envs.driving.expert import PIDExpert
-from d2bc.envs.driving.junctions import Approach, extend, junction_approaches
+from d2bc.envs.driving.junctions import (
+    DEMONSTRATED,
+    Approach,
+    extend,
+    junction_approaches,
+    stem_demonstrated,
+)
 from d2bc.envs.driving.routes import route_from_nodes
 from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
@@ -397,22 +403,16 @@ def outcome_rows(rows: list[dict]) -> list[dict]:
     return out
 
 
-# How a policy's training demonstrations took a T-stem (the pass rows' demos_* columns).
-DEMONSTRATED = ("both ways", "left only", "right only", "neither")
-
-
 def coverage_rows(rows: list[dict]) -> list[dict]:
     """T-stem passes grouped by checkpoint, town and how its training demonstrations took that
-    stem (`DEMONSTRATED`; passes where that is not known are left out): how many passes went
-    left, went right, were lost, or ended inside the pass."""
+    stem (`junctions.stem_demonstrated`; passes where that is not known are left out): how
+    many passes went left, went right, were lost, or ended inside the pass."""
     keys = ("method", "run", "epoch", "town")
     groups: dict[tuple, list[str]] = {}
     for r in rows:
-        if str(r["t_stem"]) not in ("True", "true", "1") or r.get("demos_left", "") == "":
-            continue
-        left, right = int(r["demos_left"]) > 0, int(r["demos_right"]) > 0
-        demonstrated = DEMONSTRATED[0 if left and right else 1 if left else 2 if right else 3]
-        groups.setdefault((*(r[k] for k in keys), demonstrated), []).append(r["outcome"])
+        demonstrated = stem_demonstrated(r)
+        if str(r["t_stem"]) in ("True", "true", "1") and demonstrated:
+            groups.setdefault((*(r[k] for k in keys), demonstrated), []).append(r["outcome"])
     out = []
     for (*who, demonstrated), outcomes in sorted(
         groups.items(), key=lambda g: (*map(str, g[0][:4]), DEMONSTRATED.index(g[0][4]))

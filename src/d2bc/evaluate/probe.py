@@ -41,7 +41,13 @@ import numpy as np
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, load_town, palette_of
 from d2bc.envs.driving.expert import PIDExpert
-from d2bc.envs.driving.junctions import Approach, extend, junction_approaches
+from d2bc.envs.driving.junctions import (
+    DEMONSTRATED,
+    Approach,
+    extend,
+    junction_approaches,
+    stem_demonstrated,
+)
 from d2bc.envs.driving.routes import route_from_nodes
 from d2bc.errors import D2BCError
 from d2bc.evaluate.stats import bootstrap_ci
@@ -328,6 +334,26 @@ def pooled(
     out = {"approaches": len(chosen), "frames": sum(r["frames"] for r in chosen)}
     out.update({c: round(float(np.mean([r[c] for r in chosen])), 4) for c in CATEGORIES})
     out.update(commitment=round(float(committed.mean()), 4), ci_low=lo, ci_high=hi)
+    return out
+
+
+def coverage_rows(rows: list[dict], config: ProbeConfig) -> list[dict]:
+    """T-stem approaches pooled (`pooled`) per checkpoint, town and frame set, apart by how the
+    checkpoint's training demonstrations took each stem (`junctions.stem_demonstrated`; rows
+    where that is not known are left out): are a policy's modes there only where its data
+    showed them?"""
+    keys = ("method", "run", "epoch", "town")
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r["t_stem"] and (demonstrated := stem_demonstrated(r)):
+            groups.setdefault((*(r[k] for k in keys), demonstrated), []).append(r)
+    out = []
+    for key in sorted(groups, key=lambda k: (*map(str, k[:4]), DEMONSTRATED.index(k[4]))):
+        for frame_set in ("ambiguous", "decisive"):
+            found = pooled(groups[key], config, True, frame_set)
+            if found["approaches"]:
+                out.append({**dict(zip(keys, key, strict=False)), "demonstrated": key[4],
+                            "frame_set": frame_set, **found})  # fmt: skip
     return out
 
 

@@ -71,6 +71,7 @@ from d2bc.evaluate.probe import (
     probe,
     record_frames,
 )
+from d2bc.evaluate.probe import coverage_rows as probe_coverage_rows
 from d2bc.evaluate.rollouts import Rollout, rollout
 from d2bc.evaluate.samplers import DEFAULT_SAMPLERS, plan, sweep_rows
 from d2bc.evaluate.sweep import (
@@ -573,6 +574,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             profile_rows += piece["profile_rows"]
             title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
             profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
+        approach_rows = with_training_coverage(approach_rows, checkpoints, ctx.data_dir)
         write_csv(out / "probe_approaches.csv", approach_rows)  # the pieces are the record
         write_csv(out / "probe_pooled.csv", pooled_rows)
         write_csv(out / "probe_profile.csv", profile_rows)
@@ -582,7 +584,10 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                     "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
         report_probe.plot_profiles(out / "figures" / "probe_t_stems.png", profiles, bins)
         page = out / "probe.md"
-        atomic_write_bytes(page, report_probe.probe_page(pooled_rows, settings).encode())
+        by_coverage = probe_coverage_rows(approach_rows, config)
+        atomic_write_bytes(
+            page, report_probe.probe_page(pooled_rows, settings, by_coverage).encode()
+        )
         return page
 
     @staticmethod

@@ -37,8 +37,11 @@ SHARE_COLOURS = {
 }
 
 
-def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
-    """Markdown: the pooled table (all approaches, then T-stems) and how it was measured."""
+def probe_page(
+    pooled_rows: Sequence[dict], settings: dict, coverage_rows: Sequence[dict] = ()
+) -> str:
+    """Markdown: the pooled table (all approaches, then T-stems), the T-stems apart by how the
+    training data took them (`probe.coverage_rows`), and how it was measured."""
     header = ["method", "run", "epoch", "town", "frames of", "scope", "approaches", "frames", "left",
               "right", "straight", "averaging", "outside", "commitment (95% CI)", "s"]  # fmt: skip
     rows = [
@@ -64,6 +67,7 @@ def probe_page(pooled_rows: Sequence[dict], settings: dict) -> str:
         "",
         markdown_table(header, rows),
         "",
+        *(_probe_coverage_lines(coverage_rows) if coverage_rows else []),
         "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()),
         "",
         "![T-stem profiles](figures/probe_t_stems.png)",
@@ -147,6 +151,22 @@ def closed_loop_page(
         "",
     ]
     return "\n".join(lines)
+
+
+def _probe_coverage_lines(rows: Sequence[dict]) -> list[str]:
+    header = ["method", "run", "epoch", "town", "frames of", "stem demonstrated", "T-stems",
+              "left", "right", "averaging", "commitment (95% CI)"]  # fmt: skip
+    body = [[r["method"], r["run"], r["epoch"], r["town"], r["frame_set"], r["demonstrated"],
+             r["approaches"], r["left"], r["right"], r["averaging"],
+             f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})"] for r in rows]  # fmt: skip
+    return [
+        "The T-stems apart by how the policy's training demonstrations took each (both ways, "
+        "one way, or neither: `data/coverage.csv` of the store its run trained on; only in the "
+        "town it was trained in):",
+        "",
+        markdown_table(header, body),
+        "",
+    ]
 
 
 def _coverage_lines(rows: Sequence[dict]) -> list[str]:

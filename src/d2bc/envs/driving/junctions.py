@@ -237,6 +237,19 @@ def _coverage_row(name, junction, kinds, t_stem, counts: Counter | None) -> dict
     return row
 
 
+# How a store's demonstrations took a T-stem (a row with `_coverage_row`'s counts).
+DEMONSTRATED = ("both ways", "left only", "right only", "neither")
+
+
+def stem_demonstrated(row: dict) -> str | None:
+    """Which of `DEMONSTRATED` a row's demos_left / demos_right counts say; None where they
+    are blank (not known: another town, a store gone)."""
+    if row.get("demos_left", "") == "" or row.get("demos_right", "") == "":
+        return None
+    left, right = int(row["demos_left"]) > 0, int(row["demos_right"]) > 0
+    return DEMONSTRATED[0 if left and right else 1 if left else 2 if right else 3]
+
+
 def coverage_summary(rows: list[dict], starts_in_junction: int) -> dict:
     """The few numbers a reader checks first: how many multi-exit approaches were crossed at
     all, with every exit shown, and how many demonstrations start inside a junction."""
