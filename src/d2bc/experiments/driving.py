@@ -810,22 +810,22 @@ DEMOS = ("demos_left", "demos_right", "demos_straight")  # `junction_coverage`'s
 
 
 def with_training_coverage(
-    pass_rows: list[dict], checkpoints: list[Checkpoint], data_dir: str | None
+    rows: list[dict], checkpoints: list[Checkpoint], data_dir: str | None
 ) -> list[dict]:
-    """Each pass with how many of its checkpoint's training demonstrations took each exit of
-    that approach (DIR/data/coverage.csv's counts): does a policy fail where its data is thin?
-    Blank in a town it was not trained in, or where its run's store is gone or changed."""
-    found: dict[str, dict | None] = {}
-    for ckpt in checkpoints:
-        if ckpt.run not in found:
-            found[ckpt.run] = _store_of(ckpt)
+    """Each row (a probed approach, a watched pass) with how many of its checkpoint's training
+    demonstrations took each exit of that approach (DIR/data/coverage.csv's counts): does a
+    policy fail where its data is thin? Blank in a town it was not trained in, or where its
+    run's store is gone or changed."""
+    by_store: dict[Path, dict] = {}
     coverage: dict[tuple[str, str], dict] = {}
-    for run, store in found.items():
-        if store is not None:
-            rows, _ = store_coverage(store, data_dir)
-            coverage[(run, store_town(store))] = {r["approach"]: r for r in rows}
+    for ckpt in {c.run: c for c in checkpoints}.values():  # one per run: its store
+        if (store := _store_of(ckpt)) is None:
+            continue
+        if store.path not in by_store:
+            by_store[store.path] = {r["approach"]: r for r in store_coverage(store, data_dir)[0]}
+        coverage[(ckpt.run, store_town(store))] = by_store[store.path]
     out = []
-    for r in pass_rows:
+    for r in rows:
         demos = coverage.get((r["run"], r["town"]), {}).get(r["approach"])
         out.append({**r, **{k: demos[k] if demos else "" for k in DEMOS}})
     return out
