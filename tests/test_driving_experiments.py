@@ -503,6 +503,9 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     assert per_row == {"Diffusion-2BC": 2, "Diffusion-2BC (cosine)": 1,
                        "Diffusion-BC (EMA 0.9)": 2, "Flow-2BC": 1}  # fmt: skip
     assert "variants per folder" in (both / "seeds.md").read_text()
+    data = Counter(r["seed"] for r in read_csv(both / "seeds.csv")
+                   if r["metric"] == "T-stems shown both ways")  # fmt: skip
+    assert data == {"0": 1, "1": 1}  # each seed's data once, though seed 1 came in two parts
     assert "2 seeds" in (both / "seeds.md").read_text().splitlines()[0]
     with pytest.raises(D2BCError, match="closed_loop_probe: watches the several-start"):
         driving.DrivingPreset("carla-free/quick", trainings=1, closed_loop_probe=True,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from d2bc.cli import main
+from d2bc.errors import D2BCError
 from d2bc.report.tables import read_csv
 from test_claw import run_tiny
 
@@ -164,3 +165,23 @@ def test_a_part_run_into_the_folder_of_another_part_records_both(tmp_path):
     for change in ({"seed": 2}, {"settings": {**new["settings"], "horizon": 1000}},
                    {"settings": run}):  # fmt: skip
         assert _with_earlier_variants(folder, {**new, **change}) == {**new, **change}
+
+
+def test_a_number_two_parts_of_one_seed_both_give_must_agree(tmp_path):
+    """Parts of one seed share its data: a number both give (the data's coverage) is taken
+    once where it agrees and refused where it does not."""
+    from d2bc.report.seeds import Headline, SeedFolder, _rows
+
+    class Stub:
+        name, headline_note = "stub", ""
+
+        def __init__(self, values):
+            self.values = values
+
+        def headline(self, out):
+            return [Headline("data", "T-stems shown both ways", self.values[out.name])]
+
+    parts = [SeedFolder(tmp_path / n, 1, "p", {}) for n in ("a", "b")]
+    assert len(_rows(Stub({"a": 2.0, "b": 2.0}), parts)) == 1
+    with pytest.raises(D2BCError, match="'data', 'T-stems shown both ways' of seed 1 again"):
+        _rows(Stub({"a": 2.0, "b": 3.0}), parts)

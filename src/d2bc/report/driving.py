@@ -18,6 +18,7 @@ import numpy as np
 from d2bc.compat import precision_ran_at, rollout_value
 from d2bc.envs.driving.bev import TownRaster
 from d2bc.envs.driving.env import load_town
+from d2bc.envs.driving.junctions import coverage_summary
 from d2bc.errors import D2BCError
 from d2bc.evaluate.checkpoints import checkpoint_table, csv_rows
 from d2bc.evaluate.stats import bootstrap_ci
@@ -391,7 +392,27 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
                     found.append(Headline(method, f"{town}, several starts (m)",
                                           float(several["distance_mean"])))  # fmt: skip
             found += junction_headlines(out, method, (str(peak["run"]), int(peak["epoch"])))
+    found += data_headlines(out)
     return [replace(h, precision=ran_at) for h in found]
+
+
+DATA_ROW = "demonstrations (the seed's data)"
+
+
+def data_headlines(out: Path) -> list[Headline]:
+    """What the folder's demonstrations cover (DIR/data/coverage.csv, where it is kept): each
+    seed collects its own data, so the spread over seeds is partly the data's."""
+    file = out / "data" / "coverage.csv"
+    if not file.is_file():
+        return []
+    rows = [{**r, "t_stem": r["t_stem"] == "True", "demos": int(r["demos"]),
+             "exits_demonstrated": int(r["exits_demonstrated"])} for r in read_csv(file)]  # fmt: skip
+    summary = coverage_summary(rows, starts_in_junction=0)
+    return [
+        Headline(DATA_ROW, "T-stems shown both ways", float(summary["t_stems_both_ways"])),
+        Headline(DATA_ROW, "approaches with every exit shown",
+                 float(summary["approaches_every_exit"])),
+    ]  # fmt: skip
 
 
 def _rows_if_written(path: Path, columns: dict[str, type]) -> list[dict]:

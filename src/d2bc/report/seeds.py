@@ -166,6 +166,8 @@ def _rows(experiment: Experiment, folders: Sequence[SeedFolder]) -> list[dict[st
         for h in experiment.headline(folder.path):
             if seen := next((r for r in rows if (r["row"], r["metric"], r["seed"])
                              == (h.row, h.metric, folder.seed)), None):  # fmt: skip
+                if seen["value"] == h.value:  # parts of one seed: its data, read twice
+                    continue
                 raise D2BCError(f"{folder.path}: {h.row!r}, {h.metric!r} of seed {folder.seed} "
                                 f"again (also in {seen['folder']}); each part of a seed must "
                                 "run other variants")  # fmt: skip
