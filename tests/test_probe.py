@@ -11,6 +11,7 @@ from conftest import driving_data_or_skip
 from d2bc.envs.driving.demonstrations import route_free_routes
 from d2bc.envs.driving.env import load_town
 from d2bc.envs.driving.junctions import (
+    by_stem_coverage,
     junction_approaches,
     junction_coverage,
     starts_in_junction,
@@ -90,6 +91,20 @@ def test_classify_bands_and_averaging_by_hand():
         False,
         True,
     ]
+
+
+def test_t_stems_group_by_checkpoint_then_by_how_the_data_took_them():
+    def row(run, t_stem, left, right):
+        return {"run": run, "t_stem": t_stem, "demos_left": left, "demos_right": right}
+
+    rows = [row("b", True, 1, 1), row("a", "True", 0, 0), row("a", True, 2, 0),
+            row("a", "False", 3, 3), row("a", True, "", ""), row("b", "1", 0, 4),
+            row("b", True, 5, 2)]  # fmt: skip
+    got = [(who, demonstrated, len(rows)) for who, demonstrated, rows in
+           by_stem_coverage(rows, ("run",))]  # fmt: skip
+    # not a T-stem (CSV "False") and unknown coverage (blank counts) are left out
+    assert got == [(("a",), "left only", 1), (("a",), "neither", 1), (("b",), "both ways", 2),
+                   (("b",), "right only", 1)]  # fmt: skip
 
 
 def test_probe_validated_on_a_mixture_of_experts_and_on_their_mean(frames01):

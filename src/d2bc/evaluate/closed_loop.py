@@ -52,11 +52,10 @@ import numpy as np
 
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.junctions import (
-    DEMONSTRATED,
     Approach,
+    by_stem_coverage,
     extend,
     junction_approaches,
-    stem_demonstrated,
 )
 from d2bc.envs.driving.routes import route_from_nodes
 from d2bc.envs.driving.town import Town
@@ -408,15 +407,9 @@ def coverage_rows(rows: list[dict]) -> list[dict]:
     stem (`junctions.stem_demonstrated`; passes where that is not known are left out): how
     many passes went left, went right, were lost, or ended inside the pass."""
     keys = ("method", "run", "epoch", "town")
-    groups: dict[tuple, list[str]] = {}
-    for r in rows:
-        demonstrated = stem_demonstrated(r)
-        if str(r["t_stem"]) in ("True", "true", "1") and demonstrated:
-            groups.setdefault((*(r[k] for k in keys), demonstrated), []).append(r["outcome"])
     out = []
-    for (*who, demonstrated), outcomes in sorted(
-        groups.items(), key=lambda g: (*map(str, g[0][:4]), DEMONSTRATED.index(g[0][4]))
-    ):
+    for who, demonstrated, passes in by_stem_coverage(rows, keys):
+        outcomes = [p["outcome"] for p in passes]
         out.append({**dict(zip(keys, who, strict=True)), "demonstrated": demonstrated,
                     "passes": len(outcomes), "left": outcomes.count("left"),
                     "right": outcomes.count("right"), "lost": outcomes.count("lost"),

@@ -42,11 +42,10 @@ from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, load_town, palette_of
 from d2bc.envs.driving.expert import PIDExpert
 from d2bc.envs.driving.junctions import (
-    DEMONSTRATED,
     Approach,
+    by_stem_coverage,
     extend,
     junction_approaches,
-    stem_demonstrated,
 )
 from d2bc.envs.driving.routes import route_from_nodes
 from d2bc.errors import D2BCError
@@ -343,16 +342,12 @@ def coverage_rows(rows: list[dict], config: ProbeConfig) -> list[dict]:
     where that is not known are left out): are a policy's modes there only where its data
     showed them?"""
     keys = ("method", "run", "epoch", "town")
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        if r["t_stem"] and (demonstrated := stem_demonstrated(r)):
-            groups.setdefault((*(r[k] for k in keys), demonstrated), []).append(r)
     out = []
-    for key in sorted(groups, key=lambda k: (*map(str, k[:4]), DEMONSTRATED.index(k[4]))):
+    for who, demonstrated, approaches in by_stem_coverage(rows, keys):
         for frame_set in ("ambiguous", "decisive"):
-            found = pooled(groups[key], config, True, frame_set)
+            found = pooled(approaches, config, True, frame_set)
             if found["approaches"]:
-                out.append({**dict(zip(keys, key, strict=False)), "demonstrated": key[4],
+                out.append({**dict(zip(keys, who, strict=True)), "demonstrated": demonstrated,
                             "frame_set": frame_set, **found})  # fmt: skip
     return out
 
