@@ -185,3 +185,17 @@ def test_a_number_two_parts_of_one_seed_both_give_must_agree(tmp_path):
     assert len(_rows(Stub({"a": 2.0, "b": 2.0}), parts)) == 1
     with pytest.raises(D2BCError, match="'data', 'T-stems shown both ways' of seed 1 again"):
         _rows(Stub({"a": 2.0, "b": 3.0}), parts)
+
+
+def test_the_glance_table_gives_a_spread_its_means_decimals():
+    from d2bc.report.seeds import glance_table
+
+    def cell(row, metric, values):
+        return [{"row": row, "metric": metric, "value": v} for v in values]
+
+    rows = [*cell("A", "distance (m)", [491.923, 232.304]), *cell("A", "share", [0.985, 0.105]),
+            *cell("B", "distance (m)", [107.798]), *cell("B", "passes", [27.0, 27.0])]  # fmt: skip
+    lines = {line.split(" | ")[0].strip("| "): line for line in glance_table(rows).splitlines()}
+    assert "| 362.1 ± 183.6 (2) | 107.8 (1) |" in lines["distance (m)"]
+    assert "| 0.545 ± 0.622 (2) |  |" in lines["share"]
+    assert "|  | 27.0 ± 0.0 (2) |" in lines["passes"]

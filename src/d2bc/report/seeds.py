@@ -198,8 +198,9 @@ def _summary(values: np.ndarray) -> tuple[str, str, str]:
     return mean, f"{values.std(ddof=1):.3f}", f"{values.min():.3f}-{values.max():.3f}"
 
 
-def _number(value: float) -> str:
-    return f"{value:.1f}" if abs(value) >= 100 else f"{value:.3f}"
+def _number(value: float, like: float | None = None) -> str:
+    """One decimal from 10 up, three below; `like` gives a spread its mean's decimals."""
+    return f"{value:.1f}" if abs(value if like is None else like) >= 10 else f"{value:.3f}"
 
 
 def glance_table(rows: Sequence[dict]) -> str:
@@ -218,7 +219,8 @@ def glance_table(rows: Sequence[dict]) -> str:
             elif len(values) == 1:
                 line.append(f"{_number(values[0])} (1)")
             else:
-                line.append(f"{_number(values.mean())} ± {_number(values.std(ddof=1))} "
+                mean = values.mean()
+                line.append(f"{_number(mean)} ± {_number(values.std(ddof=1), mean)} "
                             f"({len(values)})")  # fmt: skip
         body.append(line)
     return markdown_table(["metric", *labels], body)
