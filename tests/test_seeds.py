@@ -23,7 +23,7 @@ def table_row(page: str, *cells: str) -> list[str]:
     raise AssertionError(f"no row {cells} in\n{page}")
 
 
-def test_claw_seeds_mean_and_spread_come_from_each_folder(tmp_path, monkeypatch):
+def test_claw_seeds_mean_and_spread_come_from_each_folder(tmp_path, monkeypatch, capsys):
     a, b, out = tmp_path / "s0", tmp_path / "s1", tmp_path / "both"
     run_tiny(a, monkeypatch, seed=0)
     run_tiny(b, monkeypatch, seed=1)
@@ -48,6 +48,19 @@ def test_claw_seeds_mean_and_spread_come_from_each_folder(tmp_path, monkeypatch)
     mean, sd = values.mean(), values.std(ddof=1)
     assert glance[header.index("MSE-BC, 100% data")] == f"{mean:.3f} ± {sd:.3f} (2)"
     assert (out / "figures" / "seeds.png").is_file()
+    # --against sets the other rows beside one row, seed by seed; an unknown row is refused
+    # before anything is written, naming the rows there are.
+    paired = tmp_path / "paired"
+    assert main(["seeds", "claw", str(a), str(b), "--out", str(paired),
+                 "--against", "MSE-BC, 100% data"]) == 0  # fmt: skip
+    page = (paired / "seeds.md").read_text()
+    assert "Against MSE-BC, 100% data, seed by seed" in page
+    assert main(["seeds", "claw", str(a), str(b), "--out", str(tmp_path / "no"),
+                 "--against", "MSE-BC"]) == 2  # fmt: skip
+    assert (
+        "not a row of these folders; expected one of 'MSE-BC, 100% data'" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "no").exists()
     # Seeds evaluated at different inference precisions are not combined.
     ran_at = read_csv(a / "results.csv")[0]["inference_precision"]
     other = "fp32" if ran_at == "bf16" else "bf16"
@@ -199,3 +212,20 @@ def test_the_glance_table_gives_a_spread_its_means_decimals():
     assert "| 362.1 ± 183.6 (2) | 107.8 (1) |" in lines["distance (m)"]
     assert "| 0.545 ± 0.622 (2) |  |" in lines["share"]
     assert "|  | 27.0 ± 0.0 (2) |" in lines["passes"]
+
+
+def test_the_paired_table_takes_each_seeds_difference_and_bolds_one_sign():
+    from d2bc.report.seeds import paired_table
+
+    def cells(row, metric, by_seed):
+        return [{"row": row, "metric": metric, "seed": s, "value": v} for s, v in by_seed.items()]
+
+    rows = [*cells("ref", "m (m)", {0: 100.0, 1: 200.0}), *cells("ref", "share", {0: 0.5, 1: 0.5}),
+            *cells("A", "m (m)", {0: 150.0, 1: 260.0}), *cells("A", "share", {0: 0.25, 1: 0.75}),
+            *cells("B", "m (m)", {1: 150.0}), *cells("data", "stems", {0: 9.0, 1: 2.0})]  # fmt: skip
+    lines = {
+        line.split(" | ")[0].strip("| "): line for line in paired_table(rows, "ref").splitlines()
+    }
+    assert lines["metric"] == "| metric | A | B |"  # "data" has no metric of "ref": left out
+    assert lines["m (m)"] == "| m (m) | **+50.0 / +60.0** | -50.0 |"  # one seed: never bold
+    assert lines["share"] == "| share | -0.250 / +0.250 |  |"

@@ -208,4 +208,7 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("experiment", help=f"one of: {', '.join(names) or '(none yet)'}")
     p.add_argument("dirs", nargs="+", metavar="DIR", help="output folders of `d2bc reproduce`")
     p.add_argument("--out", required=True, help="folder for seeds.md, seeds.csv and the figure")
+    p.add_argument("--against", metavar="ROW",
+                   help="also set every other row beside this one, seed by seed (its value "
+                   "minus ROW's of the same seed), e.g. --against Diffusion-2BC")  # fmt: skip
     p.set_defaults(func=_run("seeds"))

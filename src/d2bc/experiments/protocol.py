@@ -153,7 +153,8 @@ class Experiment(ABC, Generic[P]):
         from d2bc.report.seeds import write_seeds
 
         with one_writer(Path(args.out)):
-            print(f"seeds: {write_seeds(self, [Path(d) for d in args.dirs], Path(args.out))}")
+            dirs = [Path(d) for d in args.dirs]
+            print(f"seeds: {write_seeds(self, dirs, Path(args.out), args.against)}")
         return 0
 
     def probe(self, args: argparse.Namespace) -> int:

@@ -13,6 +13,11 @@ for each folder's headline numbers (`Experiment.headline`) and writes
                             per row and metric: each seed's value, the mean, the sample standard
                             deviation over seeds (n - 1) and the min-max, the paper's value beside
     OUT/figures/seeds.png   one panel per metric: each seed's value and the mean
+
+With `--against ROW` the page also sets every other row beside ROW seed by seed: its value
+minus ROW's of the same seed. The seeds of a driving experiment share nothing but the seed
+(each collects its own data), so a difference within one seed is what an ablation varies
+and its sign across seeds says whether the factor moves the metric the same way each time.
 """
 
 from __future__ import annotations
@@ -226,6 +231,35 @@ def glance_table(rows: Sequence[dict]) -> str:
     return markdown_table(["metric", *labels], body)
 
 
+def _signed(value: float, like: float) -> str:
+    return f"{value:+.1f}" if abs(like) >= 10 else f"{value:+.3f}"
+
+
+def paired_table(rows: Sequence[dict], against: str) -> str:
+    """Metrics of `against` down, the other rows across: each cell every seed's value minus
+    `against`'s of the same seed (the seeds that ran both), in bold where two or more seeds
+    agree in sign."""
+    value = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
+    seeds = list(dict.fromkeys(r["seed"] for r in rows))
+    keys = _keys(rows)
+    metrics = [m for label, m in keys if label == against]
+    columns: dict[str, list[str]] = {}
+    for label in dict.fromkeys(label for label, _ in keys if label != against):
+        cells = []
+        for metric in metrics:
+            pairs = [(value[label, metric, s], value[against, metric, s]) for s in seeds
+                     if (label, metric, s) in value and (against, metric, s) in value]  # fmt: skip
+            deltas = [a - b for a, b in pairs]
+            cell = " / ".join(_signed(d, b) for d, (_, b) in zip(deltas, pairs, strict=True))
+            if len(deltas) > 1 and (all(d > 0 for d in deltas) or all(d < 0 for d in deltas)):
+                cell = f"**{cell}**"
+            cells.append(cell)
+        if any(cells):
+            columns[label] = cells
+    body = [[m, *(columns[label][i] for label in columns)] for i, m in enumerate(metrics)]
+    return markdown_table(["metric", *columns], body)
+
+
 PANELS_PER_LINE = 4  # the figure wraps its metric panels, so a long headline stays readable
 
 
@@ -260,12 +294,19 @@ def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: st
     save_figure(fig, path)
 
 
-def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path:
-    """Check the folders, read their headlines, write OUT/seeds.{csv,md} and the figure."""
+def write_seeds(
+    experiment: Experiment, dirs: Sequence[Path], out: Path, against: str | None = None
+) -> Path:
+    """Check the folders, read their headlines, write OUT/seeds.{csv,md} and the figure;
+    with `against`, the other rows' seed-by-seed differences from that row too."""
     folders = check_folders(experiment.name, dirs)
     rows = _rows(experiment, folders)
     if not rows:
         raise D2BCError(f"{folders[0].path}: no headline results to combine")
+    labels = list(dict.fromkeys(r["row"] for r in rows))
+    if against is not None and against not in labels:
+        raise D2BCError(f"--against {against!r}: not a row of these folders; expected one of "
+                        + ", ".join(repr(label) for label in labels))  # fmt: skip
     seeds = list(dict.fromkeys(f.seed for f in folders))  # a seed run in parts: once
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "seeds.csv", rows,
@@ -291,6 +332,11 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
     presets = "/".join(dict.fromkeys(f.preset for f in folders))
     title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
     plot_seeds(figure, rows, seeds, title)
+    paired = []
+    if against:
+        paired = [f"Against {against}, seed by seed: each seed's value minus {against}'s of the "
+                  "same seed (seeds in the order of the table below), in bold where every seed "
+                  "that ran both moves the same way.", "", paired_table(rows, against), ""]  # fmt: skip
     lines = [
         f"# {title}",
         "",
@@ -306,6 +352,7 @@ def write_seeds(experiment: Experiment, dirs: Sequence[Path], out: Path) -> Path
         "",
         glance_table(rows),
         "",
+        *paired,
         "Per seed:",
         "",
         markdown_table(header, table),
