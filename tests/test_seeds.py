@@ -229,3 +229,16 @@ def test_the_paired_table_takes_each_seeds_difference_and_bolds_one_sign():
     assert lines["metric"] == "| metric | A | B |"  # "data" has no metric of "ref": left out
     assert lines["m (m)"] == "| m (m) | **+50.0 / +60.0** | -50.0 |"  # one seed: never bold
     assert lines["share"] == "| share | -0.250 / +0.250 |  |"
+
+
+def test_the_figure_legend_names_a_seed_that_only_a_later_row_has(tmp_path, monkeypatch):
+    from d2bc.report import seeds as module
+
+    figures = []
+    monkeypatch.setattr(module, "save_figure", lambda fig, path: figures.append(fig))
+    rows = [{"row": "A", "metric": "m", "seed": 0, "value": 1.0},
+            {"row": "B", "metric": "m", "seed": 0, "value": 2.0},
+            {"row": "B", "metric": "m", "seed": 1, "value": 3.0}]  # fmt: skip
+    module.plot_seeds(tmp_path / "s.png", rows, [0, 1], "t")
+    legend = figures[0].axes[0].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["seed 0", "seed 1", "mean"]

@@ -280,16 +280,19 @@ def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: st
             cells = [r for r in rows if (r["row"], r["metric"]) == (label, metric)]
             for r in cells:
                 ax.plot(r["value"], y, "o", color=f"C{seeds.index(r['seed']) % 10}", ms=5,
-                        alpha=0.8, label=f"seed {r['seed']}" if y == 0 else None)  # fmt: skip
+                        alpha=0.8)  # fmt: skip
             if cells:
-                ax.plot(np.mean([r["value"] for r in cells]), y, "k|", ms=14, mew=2,
-                        label="mean" if y == 0 else None)  # fmt: skip
+                ax.plot(np.mean([r["value"] for r in cells]), y, "k|", ms=14, mew=2)
         ax.set_yticks(range(len(labels)), labels if i % columns == 0 else [""] * len(labels),
                       fontsize=7)  # fmt: skip
         ax.invert_yaxis()
         ax.set_title(metric, fontsize=8)
         ax.grid(alpha=0.3, axis="x")
-    axes[0].legend(fontsize=7, loc="best")
+    # The legend names every seed, whichever rows and panels it has values in.
+    handles = [plt.Line2D([], [], ls="", marker="o", ms=5, alpha=0.8, color=f"C{k % 10}",
+                          label=f"seed {seed}") for k, seed in enumerate(seeds)]  # fmt: skip
+    handles.append(plt.Line2D([], [], ls="", marker="|", ms=14, mew=2, color="k", label="mean"))
+    axes[0].legend(handles=handles, fontsize=7, loc="best")
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
 
