@@ -36,7 +36,7 @@ def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys)
     presets = {
         "claw": "['paper', 'quick', 'quick-90', 'quick-flow']",
         "carracing": "['paper', 'quick']",
-        "carla-free": "['medium', 'paper', 'quick', 'quick-ablation', 'quick-ablation-core', 'quick-flow']",
+        "carla-free": "['medium', 'paper', 'quick', 'quick-ablation', 'quick-ablation-core', 'quick-authors-palette', 'quick-flow']",
     }.get(experiment, "['medium', 'paper', 'quick']")
     assert f"{experiment} preset 'huge' is unknown: expected one of {presets}" in (
         capsys.readouterr().err

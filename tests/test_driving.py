@@ -146,6 +146,31 @@ def test_bev_colours_and_heading_up_orientation(town01):
     assert rows.max() <= ego_row + 4  # and starts at the ego: nothing drawn behind it
 
 
+def test_the_two_palettes_draw_one_raster_in_their_sources_grey_levels(town01):
+    """Policies see the luma: the paper's colours give road 29, lane boundaries 105 and route
+    226; the authors' palette gives road 76, lane lines 105, broken markings 89 and route 226,
+    pixel for pixel on the same labels; another palette is another environment id."""
+    from d2bc.data.frames import to_grayscale
+    from d2bc.envs.driving.env import env_id, palette_of
+
+    town, raster = town01
+    route = straight_route(town)
+    grey = {}
+    for palette in ("paper", "authors"):
+        renderer = BEVRenderer(raster, BEVConfig(palette=palette))
+        image = renderer.render(*route.xy[0], route.yaw[0], route.xy)
+        grey[palette] = to_grayscale(image[None])[0].astype(int).reshape(-1)
+    assert set(grey["paper"]) == {0, 29, 105, 226}
+    assert set(grey["authors"]) == {0, 76, 89, 105, 226}
+    pairs = set(zip(grey["paper"], grey["authors"], strict=True))
+    assert pairs == {(0, 0), (29, 76), (105, 105), (105, 89), (226, 226)}
+    ids = {p: env_id("Town01", False, p) for p in ("paper", "authors")}
+    assert ids["paper"] == "d2bc/BEVDriving-Town01-RouteFree-v0"
+    assert ids["authors"] == "d2bc/BEVDriving-Town01-RouteFree-authors-v0"
+    assert {palette_of(i) for i in ids.values()} == {"paper", "authors"}
+    assert palette_of(ids["authors"]) == "authors" and palette_of(None) == "paper"
+
+
 def test_scaled_bev_keeps_the_field_of_view():
     cfg = BEVConfig().scaled(64)
     assert cfg.size / cfg.ppm == pytest.approx(192 / 5.0)

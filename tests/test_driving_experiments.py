@@ -401,6 +401,10 @@ def test_the_ablation_presets_are_parts_of_one_ablation():
         "Diffusion-BC", "Diffusion-2BC", "Diffusion-2BC (fixed 0.3)"
     }  # fmt: skip
     assert len(set(names["quick-ablation"].values())) == len(full.variants)  # all apart
+    # The palette preset is the decisive cells in the authors' grey levels, nothing else.
+    palette = FREE.presets["quick-authors-palette"]
+    assert palette.bev_palette == "authors"
+    assert replace(palette, bev_palette="paper") == FREE.presets["quick-ablation-core"]
 
 
 def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch, capsys):

@@ -90,4 +90,10 @@ PRESETS["quick-ablation-core"] = replace(
 FLOW = (("flow-bc", "flow_bc", ()), ("flow-2bc", "flow_2bc", ()))
 PRESETS["quick-flow"] = replace(PRESETS["quick-ablation"], variants=FLOW)
 
+# The BEV grey levels of the authors' public code (`envs.driving.bev.PALETTES`, docs/fidelity.md)
+# on the ablation's decisive cells: the same seeded demonstration routes and trainings as
+# `quick-ablation-core` of the same seed, rendered in the other palette, so that seed by seed
+# the two folders differ in the palette alone (d2bc seeds keeps them apart: another setting).
+PRESETS["quick-authors-palette"] = replace(PRESETS["quick-ablation-core"], bev_palette="authors")
+
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)
