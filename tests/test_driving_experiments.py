@@ -16,6 +16,7 @@ import torch
 from conftest import tiny_policy_config
 from d2bc.cli import main
 from d2bc.data.store import EpisodeStore
+from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.demonstrations import (
     MANOEUVRES,
     collect_driving,
@@ -405,6 +406,35 @@ def test_the_ablation_presets_are_parts_of_one_ablation():
     palette = FREE.presets["quick-authors-palette"]
     assert palette.bev_palette == "authors"
     assert replace(palette, bev_palette="paper") == FREE.presets["quick-ablation-core"]
+
+
+def test_the_authors_palette_runs_from_collection_to_rollouts(tmp_path, monkeypatch):
+    """`bev_palette = "authors"`: the store is rendered in the authors' grey levels and named
+    apart, and its policy is driven in the palette it was trained on."""
+    tiny = driving.DrivingPreset(
+        "carla-free/quick", trainings=1, horizon=15, rollouts=1, top_k=1, overlay_rollouts=0,
+        demo_routes=2, episode_steps=20, overrides=(*TINY, "train.epochs=1"),
+        terminations=("paper",), samplers=False, variants=(("mse-bc", "mse_bc", ()),),
+        multi_start=None, bev_palette="authors",
+    )  # fmt: skip
+    monkeypatch.setitem(FREE.presets, "tiny-authors", tiny)
+    driven = []  # the palette of every rollout's BEV
+
+    def bev(palette="paper"):
+        driven.append(palette)
+        return BEVConfig(palette=palette)
+
+    monkeypatch.setattr(driving, "BEVConfig", bev)
+    out = tmp_path / "authors"
+    assert FREE.reproduce(tiny_args(out, "tiny-authors")) == 0
+    assert driven and set(driven) == {"authors"}
+    store = EpisodeStore.open(out / "data" / "train.zarr")
+    assert store.spec.env_id == "d2bc/BEVDriving-Town01-RouteFree-authors-v0"
+    greys = {tuple(c) for c in store.read("obs").reshape(-1, 3)}
+    assert {(76, 76, 76), (105, 105, 105)} <= greys <= {(g, g, g) for g in (0, 76, 89, 105, 226)}
+    rows = read_csv(out / "rollouts.csv")
+    assert {r["town"] for r in rows} == {"Town01", "Town02"} and rows  # driven in both towns
+    assert json.loads((out / "experiment.json").read_text())["settings"]["bev_palette"] == "authors"
 
 
 def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch, capsys):
