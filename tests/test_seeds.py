@@ -227,7 +227,7 @@ def test_the_paired_table_takes_each_seeds_difference_and_bolds_one_sign():
         line.split(" | ")[0].strip("| "): line for line in paired_table(rows, "ref").splitlines()
     }
     assert lines["metric"] == "| metric | A | B |"  # "data" has no metric of "ref": left out
-    assert lines["m (m)"] == "| m (m) | **+50.0 / +60.0** | -50.0 |"  # one seed: never bold
+    assert lines["m (m)"] == "| m (m) | **+50.0 / +60.0** | seed 1 -50.0 |"  # one: not bold
     assert lines["share"] == "| share | -0.250 / +0.250 |  |"
 
 

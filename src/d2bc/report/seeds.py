@@ -237,8 +237,8 @@ def _signed(value: float, like: float) -> str:
 
 def paired_table(rows: Sequence[dict], against: str) -> str:
     """Metrics of `against` down, the other rows across: each cell every seed's value minus
-    `against`'s of the same seed (the seeds that ran both), in bold where two or more seeds
-    agree in sign."""
+    `against`'s of the same seed (the seeds that ran both, named where not every seed did),
+    in bold where two or more seeds agree in sign."""
     value = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
     seeds = list(dict.fromkeys(r["seed"] for r in rows))
     keys = _keys(rows)
@@ -247,11 +247,14 @@ def paired_table(rows: Sequence[dict], against: str) -> str:
     for label in dict.fromkeys(label for label, _ in keys if label != against):
         cells = []
         for metric in metrics:
-            pairs = [(value[label, metric, s], value[against, metric, s]) for s in seeds
-                     if (label, metric, s) in value and (against, metric, s) in value]  # fmt: skip
-            deltas = [a - b for a, b in pairs]
-            cell = " / ".join(_signed(d, b) for d, (_, b) in zip(deltas, pairs, strict=True))
-            if len(deltas) > 1 and (all(d > 0 for d in deltas) or all(d < 0 for d in deltas)):
+            both = [s for s in seeds if {(label, metric, s), (against, metric, s)} <= value.keys()]
+            deltas = {s: value[label, metric, s] - value[against, metric, s] for s in both}
+            texts = [_signed(deltas[s], value[against, metric, s]) for s in both]
+            if len(both) < len(seeds):  # not every seed: say whose
+                texts = [f"seed {s} {t}" for s, t in zip(both, texts, strict=True)]
+            cell = " / ".join(texts)
+            moved = list(deltas.values())
+            if len(moved) > 1 and (all(d > 0 for d in moved) or all(d < 0 for d in moved)):
                 cell = f"**{cell}**"
             cells.append(cell)
         if any(cells):
