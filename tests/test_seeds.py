@@ -200,14 +200,17 @@ def test_a_number_two_parts_of_one_seed_both_give_must_agree(tmp_path):
         _rows(Stub({"a": 2.0, "b": 3.0}), parts)
 
 
+def cells(row: str, metric: str, by_seed: dict[int, float]) -> list[dict]:
+    """Headline rows as `d2bc seeds` reads them: one per seed."""
+    return [{"row": row, "metric": metric, "seed": s, "value": v} for s, v in by_seed.items()]
+
+
 def test_the_glance_table_gives_a_spread_its_means_decimals():
     from d2bc.report.seeds import glance_table
 
-    def cell(row, metric, values):
-        return [{"row": row, "metric": metric, "value": v} for v in values]
-
-    rows = [*cell("A", "distance (m)", [491.923, 232.304]), *cell("A", "share", [0.985, 0.105]),
-            *cell("B", "distance (m)", [107.798]), *cell("B", "passes", [27.0, 27.0])]  # fmt: skip
+    rows = [*cells("A", "distance (m)", {0: 491.923, 1: 232.304}),
+            *cells("A", "share", {0: 0.985, 1: 0.105}), *cells("B", "distance (m)", {1: 107.798}),
+            *cells("B", "passes", {0: 27.0, 1: 27.0})]  # fmt: skip
     lines = {line.split(" | ")[0].strip("| "): line for line in glance_table(rows).splitlines()}
     assert "| 362.1 ± 183.6 (2) | 107.8 (1) |" in lines["distance (m)"]
     assert "| 0.545 ± 0.622 (2) |  |" in lines["share"]
@@ -216,9 +219,6 @@ def test_the_glance_table_gives_a_spread_its_means_decimals():
 
 def test_the_paired_table_takes_each_seeds_difference_and_bolds_one_sign():
     from d2bc.report.seeds import paired_table
-
-    def cells(row, metric, by_seed):
-        return [{"row": row, "metric": metric, "seed": s, "value": v} for s, v in by_seed.items()]
 
     rows = [*cells("ref", "m (m)", {0: 100.0, 1: 200.0}), *cells("ref", "share", {0: 0.5, 1: 0.5}),
             *cells("A", "m (m)", {0: 150.0, 1: 260.0}), *cells("A", "share", {0: 0.25, 1: 0.75}),

@@ -203,9 +203,14 @@ def _summary(values: np.ndarray) -> tuple[str, str, str]:
     return mean, f"{values.std(ddof=1):.3f}", f"{values.min():.3f}-{values.max():.3f}"
 
 
+def _decimals(like: float) -> int:
+    """One decimal from 10 up, three below."""
+    return 1 if abs(like) >= 10 else 3
+
+
 def _number(value: float, like: float | None = None) -> str:
-    """One decimal from 10 up, three below; `like` gives a spread its mean's decimals."""
-    return f"{value:.1f}" if abs(value if like is None else like) >= 10 else f"{value:.3f}"
+    """`value` at `_decimals`; `like` gives a spread or a difference its reference's decimals."""
+    return f"{value:.{_decimals(value if like is None else like)}f}"
 
 
 def glance_table(rows: Sequence[dict]) -> str:
@@ -231,10 +236,6 @@ def glance_table(rows: Sequence[dict]) -> str:
     return markdown_table(["metric", *labels], body)
 
 
-def _signed(value: float, like: float) -> str:
-    return f"{value:+.1f}" if abs(like) >= 10 else f"{value:+.3f}"
-
-
 def paired_table(rows: Sequence[dict], against: str) -> str:
     """Metrics of `against` down, the other rows across: each cell every seed's value minus
     `against`'s of the same seed (the seeds that ran both, named where not every seed did),
@@ -249,7 +250,7 @@ def paired_table(rows: Sequence[dict], against: str) -> str:
         for metric in metrics:
             both = [s for s in seeds if {(label, metric, s), (against, metric, s)} <= value.keys()]
             deltas = {s: value[label, metric, s] - value[against, metric, s] for s in both}
-            texts = [_signed(deltas[s], value[against, metric, s]) for s in both]
+            texts = [f"{deltas[s]:+.{_decimals(value[against, metric, s])}f}" for s in both]
             if len(both) < len(seeds):  # not every seed: say whose
                 texts = [f"seed {s} {t}" for s, t in zip(both, texts, strict=True)]
             cell = " / ".join(texts)
