@@ -167,8 +167,8 @@ def test_the_two_palettes_draw_one_raster_in_their_sources_grey_levels(town01):
     ids = {p: env_id("Town01", False, p) for p in ("paper", "authors")}
     assert ids["paper"] == "d2bc/BEVDriving-Town01-RouteFree-v0"
     assert ids["authors"] == "d2bc/BEVDriving-Town01-RouteFree-authors-v0"
-    assert {palette_of(i) for i in ids.values()} == {"paper", "authors"}
-    assert palette_of(ids["authors"]) == "authors" and palette_of(None) == "paper"
+    assert {p: palette_of(i) for p, i in ids.items()} == {"paper": "paper", "authors": "authors"}
+    assert palette_of(None) == "paper"
 
 
 def test_scaled_bev_keeps_the_field_of_view():

@@ -100,7 +100,7 @@ def test_t_stems_group_by_checkpoint_then_by_how_the_data_took_them():
     rows = [row("b", True, 1, 1), row("a", "True", 0, 0), row("a", True, 2, 0),
             row("a", "False", 3, 3), row("a", True, "", ""), row("b", "1", 0, 4),
             row("b", True, 5, 2)]  # fmt: skip
-    got = [(who, demonstrated, len(rows)) for who, demonstrated, rows in
+    got = [(who, demonstrated, len(group)) for who, demonstrated, group in
            by_stem_coverage(rows, ("run",))]  # fmt: skip
     # not a T-stem (CSV "False") and unknown coverage (blank counts) are left out
     assert got == [(("a",), "left only", 1), (("a",), "neither", 1), (("b",), "both ways", 2),

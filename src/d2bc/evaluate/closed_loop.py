@@ -55,6 +55,7 @@ from d2bc.envs.driving.junctions import (
     Approach,
     by_stem_coverage,
     extend,
+    is_t_stem,
     junction_approaches,
 )
 from d2bc.envs.driving.routes import route_from_nodes
@@ -388,8 +389,7 @@ def outcome_rows(rows: list[dict]) -> list[dict]:
     keys = ("method", "run", "epoch", "town")
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        stem = str(r["t_stem"]) in ("True", "true", "1")
-        group = (*(r[k] for k in keys), stem, r.get("label", ""), r["outcome"])
+        group = (*(r[k] for k in keys), is_t_stem(r), r.get("label", ""), r["outcome"])
         groups.setdefault(group, []).append(r)
     out = []
     for (*who, t_stem, label, outcome), mine in groups.items():

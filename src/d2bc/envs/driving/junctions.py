@@ -250,13 +250,18 @@ def stem_demonstrated(row: dict) -> str | None:
     return DEMONSTRATED[0 if left and right else 1 if left else 2 if right else 3]
 
 
+def is_t_stem(row: dict) -> bool:
+    """A row's `t_stem`, a bool or its CSV text."""
+    return str(row["t_stem"]) in ("True", "true", "1")
+
+
 def by_stem_coverage(rows: list[dict], keys: tuple[str, ...]) -> list[tuple[tuple, str, list]]:
-    """T-stem rows grouped by `keys` and `stem_demonstrated`, as (key values, demonstrated,
-    rows) in key then `DEMONSTRATED` order; rows whose coverage is not known are left out.
-    `t_stem` may be a bool or its CSV text."""
+    """T-stem rows (`is_t_stem`) grouped by `keys` and `stem_demonstrated`, as (key values,
+    demonstrated, rows) in key then `DEMONSTRATED` order; rows whose coverage is not known are
+    left out."""
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        if str(r["t_stem"]) in ("True", "true", "1") and (demonstrated := stem_demonstrated(r)):
+        if is_t_stem(r) and (demonstrated := stem_demonstrated(r)):
             groups.setdefault((tuple(r[k] for k in keys), demonstrated), []).append(r)
     order = sorted(groups, key=lambda g: (*map(str, g[0]), DEMONSTRATED.index(g[1])))
     return [(who, demonstrated, groups[who, demonstrated]) for who, demonstrated in order]
