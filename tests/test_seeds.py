@@ -242,3 +242,52 @@ def test_the_figure_legend_names_a_seed_that_only_a_later_row_has(tmp_path, monk
     module.plot_seeds(tmp_path / "s.png", rows, [0, 1], "t")
     legend = figures[0].axes[0].get_legend()
     assert [t.get_text() for t in legend.get_texts()] == ["seed 0", "seed 1", "mean"]
+
+
+def test_seeds_by_a_setting_set_each_row_beside_itself_at_the_first_value(tmp_path, capsys):
+    """`--by bev_palette`: seeds of two presets that differ in that one setting; each row is
+    named with its value and set beside the same row at the first folder's value, per seed."""
+    from d2bc.report.seeds import Headline, check_folders, write_seeds
+
+    run = {"run_preset": "carla-free/quick", "variants": ABLATION[1:]}
+    paper = [_record(tmp_path / f"p{s}", "carla-free", "quick-ablation-core", s,
+                     bev_palette="paper", **run) for s in (0, 1)]  # fmt: skip
+    authors = [_record(tmp_path / f"a{s}", "carla-free", "quick-authors-palette", s,
+                       bev_palette="authors", **run) for s in (0, 1)]  # fmt: skip
+    dirs = [*paper, *authors]
+    found = check_folders("carla-free", [Path(d) for d in dirs], by="bev_palette")
+    assert [(f.seed, f.arm) for f in found] == [
+        (0, "bev_palette paper"), (1, "bev_palette paper"),
+        (0, "bev_palette authors"), (1, "bev_palette authors"),
+    ]  # fmt: skip
+    other = _record(tmp_path / "h", "carla-free", "quick-authors-palette", 1,
+                    bev_palette="authors", **run, horizon=1000)  # fmt: skip
+    for args, message in (
+        ([paper[0], authors[1]], "preset 'quick-authors-palette', but"),  # without --by
+        ([*dirs, "--by", "palette"], "--by 'palette' is not one of its settings; expected one of"),
+        ([*paper, "--by", "bev_palette"], "every folder has bev_palette paper"),
+        ([paper[0], other, "--by", "bev_palette"], "settings.horizon differs from"),
+    ):
+        assert main(["seeds", "carla-free", *args, "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+        assert not (tmp_path / "out").exists()
+
+    distance = {"p0": 100.0, "p1": 200.0, "a0": 150.0, "a1": 180.0}
+
+    class Stub:
+        name, headline_note = "carla-free", ""
+
+        def headline(self, out):
+            share = 0.5 if out.name.startswith("p") else 0.75
+            return [Headline("Diffusion-BC", "distance (m)", distance[out.name]),
+                    Headline("Diffusion-BC", "share", share)]  # fmt: skip
+
+    page = write_seeds(Stub(), [Path(d) for d in dirs], tmp_path / "out", by="bev_palette")
+    text = page.read_text()
+    assert "By bev_palette, seed by seed: each row at bev_palette authors minus" in text
+    assert table_row(text, "distance (m)", "+50.0 / -20.0") == ["distance (m)", "+50.0 / -20.0"]
+    assert table_row(text, "share", "**+0.250 / +0.250**") == ["share", "**+0.250 / +0.250**"]
+    header = table_row(text, "metric", "Diffusion-BC, bev_palette paper")  # the glance table
+    assert header[1:] == ["Diffusion-BC, bev_palette paper", "Diffusion-BC, bev_palette authors"]
+    assert "Settings, the same in every folder but `bev_palette`:" in text

@@ -211,4 +211,8 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--against", metavar="ROW",
                    help="also set every other row beside this one, seed by seed (its value "
                    "minus ROW's of the same seed), e.g. --against Diffusion-2BC")  # fmt: skip
+    p.add_argument("--by", metavar="SETTING",
+                   help="let the folders differ in this one setting of experiment.json, e.g. "
+                   "--by bev_palette: each row is named with its value and set beside the same "
+                   "row at the first folder's value, seed by seed")  # fmt: skip
     p.set_defaults(func=_run("seeds"))

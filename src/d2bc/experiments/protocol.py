@@ -154,7 +154,7 @@ class Experiment(ABC, Generic[P]):
 
         with one_writer(Path(args.out)):
             dirs = [Path(d) for d in args.dirs]
-            print(f"seeds: {write_seeds(self, dirs, Path(args.out), args.against)}")
+            print(f"seeds: {write_seeds(self, dirs, Path(args.out), args.against, args.by)}")
         return 0
 
     def probe(self, args: argparse.Namespace) -> int:

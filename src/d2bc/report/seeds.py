@@ -18,10 +18,17 @@ With `--against ROW` the page also sets every other row beside ROW seed by seed:
 minus ROW's of the same seed. The seeds of a driving experiment share nothing but the seed
 (each collects its own data), so a difference within one seed is what an ablation varies
 and its sign across seeds says whether the factor moves the metric the same way each time.
+
+With `--by SETTING` the folders may differ in that one setting of experiment.json (and so in
+the preset's name), e.g. `--by bev_palette` for `quick-ablation-core` beside
+`quick-authors-palette`: each row is named with its folder's value ("Diffusion-BC,
+bev_palette authors"), and every row is set beside the same row at the first folder's value,
+seed by seed, the way `--against` sets rows beside one row.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +68,7 @@ class SeedFolder:
     seed: int
     preset: str
     settings: dict[str, Any]
+    arm: str = ""  # with `--by SETTING`: "SETTING VALUE", the setting this folder differs in
 
 
 def _first_difference(a: Any, b: Any, prefix: str) -> str | None:
@@ -74,8 +82,13 @@ def _first_difference(a: Any, b: Any, prefix: str) -> str | None:
     return None if a == b else prefix
 
 
-def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
-    """The folders' records, once they are known to be seeds of one preset (before any work)."""
+def _arm(by: str, value: Any) -> str:
+    return f"{by} {value if isinstance(value, str) else json.dumps(value)}"
+
+
+def check_folders(experiment: str, dirs: Sequence[Path], by: str | None = None) -> list[SeedFolder]:
+    """The folders' records, once they are known to be seeds of one preset (before any work);
+    with `by`, seeds of presets that differ in that one setting."""
     if len(dirs) < 2:
         raise D2BCError(f"seeds {experiment}: give at least two output folders, one per seed "
                         f"(got {len(dirs)})")  # fmt: skip
@@ -90,26 +103,34 @@ def check_folders(experiment: str, dirs: Sequence[Path]) -> list[SeedFolder]:
             if not isinstance(record.get(key), kind) or isinstance(record.get(key), bool):
                 raise D2BCError(f"{file}: field {key!r} is {record.get(key)!r}, expected "
                                 f"{'an' if kind is int else 'a'} {kind.__name__}")  # fmt: skip
-        folder = SeedFolder(d, record["seed"], record["preset"], record["settings"])
+        if by is not None and by not in record["settings"]:
+            raise D2BCError(f"{file}: --by {by!r} is not one of its settings; expected one of "
+                            + ", ".join(sorted(record["settings"])))  # fmt: skip
+        arm = "" if by is None else _arm(by, record["settings"][by])
+        folder = SeedFolder(d, record["seed"], record["preset"], record["settings"], arm)
         for other in folders:
-            if folder.seed == other.seed and not _parts(folder, other):
+            same_arm = folder.arm == other.arm  # with `by`: another value has its own rows
+            if same_arm and folder.seed == other.seed and not _parts(folder, other):
                 raise D2BCError(
                     f"{file}: seed {folder.seed} again (also in {other.path}); each folder must "
                     "be another seed, or another part of one seed's ablation (other variants)"
                 )
-            if _same_variants(file, folder, other) and folder.preset != other.preset:
+            if _same_variants(file, folder, other) and folder.preset != other.preset and same_arm:
                 raise D2BCError(
                     f"{file}: preset {folder.preset!r}, but {other.path} has {other.preset!r}; "
                     "only seeds of one preset are combined"
                 )
-            field = _first_difference(shared_settings(folder.settings),
-                                      shared_settings(other.settings), "settings")  # fmt: skip
+            field = _first_difference(shared_settings(folder.settings, by),
+                                      shared_settings(other.settings, by), "settings")  # fmt: skip
             if field:
                 raise D2BCError(
                     f"{file}: {field} differs from {other.path / 'experiment.json'}; only seeds "
                     "run with the same settings are combined"
                 )
         folders.append(folder)
+    if by is not None and len({f.arm for f in folders}) < 2:
+        raise D2BCError(f"--by {by!r}: every folder has {folders[0].arm}; give folders that "
+                        "differ in it")  # fmt: skip
     _check_some_variant_in_two_seeds(folders)
     return folders
 
@@ -122,11 +143,12 @@ def _parts(folder: SeedFolder, other: SeedFolder) -> bool:
 
 
 def _check_some_variant_in_two_seeds(folders: Sequence[SeedFolder]) -> None:
-    """Parts of an ablation are combined where some variant ran in more than one seed."""
-    seeds: dict[str, set[int]] = {}
+    """Parts of an ablation are combined where some variant ran in more than one seed (or,
+    with `--by`, at more than one value of the setting)."""
+    seeds: dict[str, set[tuple[int, str]]] = {}
     for f in folders:
         for slug in _variants(f.settings):
-            seeds.setdefault(slug, set()).add(f.seed)
+            seeds.setdefault(slug, set()).add((f.seed, f.arm))
     if seeds and all(len(s) < 2 for s in seeds.values()):
         last = folders[-1]
         raise D2BCError(
@@ -136,9 +158,9 @@ def _check_some_variant_in_two_seeds(folders: Sequence[SeedFolder]) -> None:
         )
 
 
-def shared_settings(settings: dict[str, Any]) -> dict[str, Any]:
-    """The settings every seed must share: all but which variants a preset ran."""
-    return {k: v for k, v in settings.items() if k != "variants"}
+def shared_settings(settings: dict[str, Any], by: str | None = None) -> dict[str, Any]:
+    """The settings every seed must share: all but which variants a preset ran (and `by`)."""
+    return {k: v for k, v in settings.items() if k not in ("variants", by)}
 
 
 def _variants(settings: dict[str, Any]) -> dict[str, Any]:
@@ -169,16 +191,17 @@ def _rows(experiment: Experiment, folders: Sequence[SeedFolder]) -> list[dict[st
     rows, precisions = [], {}
     for folder in folders:
         for h in experiment.headline(folder.path):
-            if seen := next((r for r in rows if (r["row"], r["metric"], r["seed"])
-                             == (h.row, h.metric, folder.seed)), None):  # fmt: skip
+            if seen := next((r for r in rows if (r["plain"], r["metric"], r["seed"], r["arm"])
+                             == (h.row, h.metric, folder.seed, folder.arm)), None):  # fmt: skip
                 if seen["value"] == h.value:  # parts of one seed: its data, read twice
                     continue
                 raise D2BCError(f"{folder.path}: {h.row!r}, {h.metric!r} of seed {folder.seed} "
                                 f"again (also in {seen['folder']}); each part of a seed must "
                                 "run other variants")  # fmt: skip
-            rows.append({"row": h.row, "metric": h.metric, "seed": folder.seed,
-                         "value": h.value, "paper": h.paper, "precision": h.precision,
-                         "folder": str(folder.path)})  # fmt: skip
+            rows.append({"row": f"{h.row}, {folder.arm}" if folder.arm else h.row,
+                         "metric": h.metric, "seed": folder.seed, "value": h.value,
+                         "paper": h.paper, "precision": h.precision, "folder": str(folder.path),
+                         "plain": h.row, "arm": folder.arm})  # fmt: skip
         found = sorted({r["precision"] for r in rows if r["folder"] == str(folder.path)} - {""})
         precisions[folder.path] = found
         for other, theirs in precisions.items():
@@ -240,17 +263,31 @@ def paired_table(rows: Sequence[dict], against: str) -> str:
     """Metrics of `against` down, the other rows across: each cell every seed's value minus
     `against`'s of the same seed (the seeds that ran both, named where not every seed did),
     in bold where two or more seeds agree in sign."""
+    labels = dict.fromkeys(r["row"] for r in rows)
+    return _delta_table(rows, [(label, label, against) for label in labels if label != against])
+
+
+def by_table(rows: Sequence[dict], base: str, arm: str) -> str:
+    """`paired_table` for `--by`: each row at `arm` set beside the same row at `base`."""
+    plain = dict.fromkeys(r["plain"] for r in rows)
+    return _delta_table(rows, [(p, f"{p}, {arm}", f"{p}, {base}") for p in plain])
+
+
+def _delta_table(rows: Sequence[dict], pairs: Sequence[tuple[str, str, str]]) -> str:
+    """One column per (title, row, reference row): the reference's metrics down, each cell the
+    row's value minus the reference's, seed by seed; columns with no such cell left out."""
     value = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
     seeds = list(dict.fromkeys(r["seed"] for r in rows))
-    keys = _keys(rows)
-    metrics = [m for label, m in keys if label == against]
+    references = {reference for _, _, reference in pairs}
+    metrics = list(dict.fromkeys(m for label, m in _keys(rows) if label in references))
     columns: dict[str, list[str]] = {}
-    for label in dict.fromkeys(label for label, _ in keys if label != against):
+    for title, label, reference in pairs:
         cells = []
         for metric in metrics:
-            both = [s for s in seeds if {(label, metric, s), (against, metric, s)} <= value.keys()]
-            deltas = {s: value[label, metric, s] - value[against, metric, s] for s in both}
-            texts = [f"{deltas[s]:+.{_decimals(value[against, metric, s])}f}" for s in both]
+            both = [s for s in seeds
+                    if {(label, metric, s), (reference, metric, s)} <= value.keys()]  # fmt: skip
+            deltas = {s: value[label, metric, s] - value[reference, metric, s] for s in both}
+            texts = [f"{deltas[s]:+.{_decimals(value[reference, metric, s])}f}" for s in both]
             if len(both) < len(seeds):  # not every seed: say whose
                 texts = [f"seed {s} {t}" for s, t in zip(both, texts, strict=True)]
             cell = " / ".join(texts)
@@ -259,8 +296,8 @@ def paired_table(rows: Sequence[dict], against: str) -> str:
                 cell = f"**{cell}**"
             cells.append(cell)
         if any(cells):
-            columns[label] = cells
-    body = [[m, *(columns[label][i] for label in columns)] for i, m in enumerate(metrics)]
+            columns[title] = cells
+    body = [[m, *(columns[title][i] for title in columns)] for i, m in enumerate(metrics)]
     return markdown_table(["metric", *columns], body)
 
 
@@ -302,11 +339,16 @@ def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: st
 
 
 def write_seeds(
-    experiment: Experiment, dirs: Sequence[Path], out: Path, against: str | None = None
+    experiment: Experiment,
+    dirs: Sequence[Path],
+    out: Path,
+    against: str | None = None,
+    by: str | None = None,
 ) -> Path:
     """Check the folders, read their headlines, write OUT/seeds.{csv,md} and the figure;
-    with `against`, the other rows' seed-by-seed differences from that row too."""
-    folders = check_folders(experiment.name, dirs)
+    with `against`, the other rows' seed-by-seed differences from that row too; with `by`,
+    each row's differences from itself at the first folder's value of that setting."""
+    folders = check_folders(experiment.name, dirs, by)
     rows = _rows(experiment, folders)
     if not rows:
         raise D2BCError(f"{folders[0].path}: no headline results to combine")
@@ -327,7 +369,7 @@ def write_seeds(
                       len(values), *_summary(values), paper])  # fmt: skip
     header = ["row", "metric", *(f"seed {s}" for s in seeds), "seeds", "mean",
               "sd (n - 1)", "min-max", "paper"]  # fmt: skip
-    settings = ", ".join(f"{k} {v}" for k, v in shared_settings(folders[0].settings).items())
+    settings = ", ".join(f"{k} {v}" for k, v in shared_settings(folders[0].settings, by).items())
     variants = [_variants(f.settings) for f in folders]
     if any(v != variants[0] for v in variants):  # parts of one ablation
         settings += ("; variants per folder (each row takes the seeds that ran it): " + "; ".join(
@@ -335,6 +377,7 @@ def write_seeds(
             for f, v in zip(folders, variants, strict=True)))  # fmt: skip
     elif variants[0]:
         settings += f", variants {', '.join(variants[0])}"
+    arms = list(dict.fromkeys(f.arm for f in folders))
     figure = out / "figures" / "seeds.png"
     presets = "/".join(dict.fromkeys(f.preset for f in folders))
     title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
@@ -344,15 +387,19 @@ def write_seeds(
         paired = [f"Against {against}, seed by seed: each seed's value minus {against}'s of the "
                   "same seed (seeds in the order of the table below), in bold where every seed "
                   "that ran both moves the same way.", "", paired_table(rows, against), ""]  # fmt: skip
+    for arm in arms[1:]:
+        paired += [f"By {by}, seed by seed: each row at {arm} minus the same row at "
+                   f"{arms[0]}, within each seed, in bold where every seed that ran both moves "
+                   "the same way.", "", by_table(rows, arms[0], arm), ""]  # fmt: skip
     lines = [
         f"# {title}",
         "",
         "Each seed is a whole `d2bc reproduce` (its own data, models and evaluation), or one per "
         "part of its variants. Folders: "
-        + ", ".join(f"`{f.path}` (seed {f.seed})" for f in folders)
+        + ", ".join(f"`{f.path}` (seed {f.seed}{f', {f.arm}' if f.arm else ''})" for f in folders)
         + ".",
         "",
-        f"Settings, the same in every folder: {settings}.",
+        f"Settings, the same in every folder{f' but `{by}`' if by else ''}: {settings}.",
         "",
         "At a glance: the mean over the seeds that ran each cell ± the sample standard deviation "
         "(n - 1), with the number of seeds in brackets.",
