@@ -265,6 +265,7 @@ def test_seeds_by_a_setting_set_each_row_beside_itself_at_the_first_value(tmp_pa
     for args, message in (
         ([paper[0], authors[1]], "preset 'quick-authors-palette', but"),  # without --by
         ([*dirs, "--by", "palette"], "--by 'palette' is not one of its settings; expected one of"),
+        ([*dirs, "--by", "variants"], "--by 'variants' is not one of its settings"),  # parts
         ([*paper, "--by", "bev_palette"], "every folder has bev_palette paper"),
         ([paper[0], other, "--by", "bev_palette"], "settings.horizon differs from"),
     ):

@@ -103,9 +103,9 @@ def check_folders(experiment: str, dirs: Sequence[Path], by: str | None = None) 
             if not isinstance(record.get(key), kind) or isinstance(record.get(key), bool):
                 raise D2BCError(f"{file}: field {key!r} is {record.get(key)!r}, expected "
                                 f"{'an' if kind is int else 'a'} {kind.__name__}")  # fmt: skip
-        if by is not None and by not in record["settings"]:
+        if by is not None and (by not in record["settings"] or by == "variants"):
             raise D2BCError(f"{file}: --by {by!r} is not one of its settings; expected one of "
-                            + ", ".join(sorted(record["settings"])))  # fmt: skip
+                            + ", ".join(sorted(set(record["settings"]) - {"variants"})))  # fmt: skip
         arm = "" if by is None else _arm(by, record["settings"][by])
         folder = SeedFolder(d, record["seed"], record["preset"], record["settings"], arm)
         for other in folders:
