@@ -150,7 +150,12 @@ def test_tiny_end_to_end_run_writes_results(tmp_path, monkeypatch):
     assert {float(r["data_fraction"]) for r in rows} == {1.0, 0.9}
     assert all(float(r["mean_distance"]) >= 0 for r in rows)
     assert (tmp_path / "claw" / "figures" / "samples_mse-bc-100.png").is_file()
-    assert "| MSE-BC | 100% |" in (tmp_path / "claw" / "results.md").read_text()
+    page = (tmp_path / "claw" / "results.md").read_text()
+    assert "| MSE-BC | 100% |" in page
+    assert (
+        "## Training" in page
+        and "| Diffusion-2BC (fixed 0.3), 90% data | diffusion-2bc-fixed-90 |" in page
+    )
     store = EpisodeStore.open(tmp_path / "claw" / "data" / "train.zarr")
     assert store.num_episodes == 200
     # Rerunning the finished experiment reuses every stage's output and reports the same.

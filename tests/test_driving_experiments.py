@@ -512,6 +512,13 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         assert found[(name, "Town01, T-stem commitment (open loop)")] == pytest.approx(
             float(stem["commitment"]), nan_ok=True
         )
+        # the peak run's last training epoch, its diffusion or flow loss as the run logged it
+        last = json.loads((out / "runs" / run / "metrics.jsonl").read_text().splitlines()[-1])
+        term = "fm" if name == "Flow-2BC" else "dbc"
+        assert found[(name, "generative loss, last training epoch")] == last[term]
+    # the report's Training section: each run's loss terms and the figure of them
+    assert "## Training" in page and (out / "figures" / "training.png").is_file()
+    assert all(f"| {name} | {run} | 1 |" in page for name, [(run, _)] in selection.items())
     # Seed 1 of the smaller preset beside seed 0 of the full one, and a second part of seed 1
     # (`--variants`) in its own folder: `d2bc seeds` combines the variants two seeds ran and
     # keeps the other with its one seed.

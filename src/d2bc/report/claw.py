@@ -14,6 +14,7 @@ import numpy as np
 from d2bc.envs.claw.generator import MASK_SIZE, ClawScene
 from d2bc.report import paper_values
 from d2bc.report.tables import markdown_table, write_page
+from d2bc.report.training import training_section
 
 
 def plot_samples(
@@ -74,7 +75,9 @@ def write_report(
         )  # fmt: skip
     header = ["method", "data", "to pixel centres (px)", "to the region (px)", "paper",
               "mode coverage", "inside rate"]  # fmt: skip
-    lines += [markdown_table(header, table), "", "## Samples", ""]
+    lines += [markdown_table(header, table), ""]
+    runs = {row["run"]: f"{row['method']}, {float(row['data_fraction']):.0%} data" for row in rows}
+    lines += [*training_section(out, runs, "Claw: training, per run"), "## Samples", ""]
     for row in rows:
         actions = np.load(out / "samples" / f"{row['run']}.npz")["actions"]
         scores = [r for r in per_scene if r["run"] == row["run"]]

@@ -28,6 +28,7 @@ from d2bc.report import paper_values
 from d2bc.report.figures import save_figure
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import markdown_table, read_csv, write_csv, write_page
+from d2bc.report.training import last_generative_loss, training_section
 from d2bc.runs import RunDir
 
 METHOD_ORDER = method_order()
@@ -392,6 +393,8 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
                     found.append(Headline(method, f"{town}, several starts (m)",
                                           float(several["distance_mean"])))  # fmt: skip
             found += junction_headlines(out, method, (str(peak["run"]), int(peak["epoch"])))
+            if (loss := last_generative_loss(out, str(peak["run"]))) is not None:
+                found.append(Headline(method, "generative loss, last training epoch", loss))
     found += data_headlines(out)
     return [replace(h, precision=ran_at) for h in found]
 
@@ -492,6 +495,9 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
         "",
         *main_table_section(sweep_rows, table, route_conditioned),
         *analysis_sections(log.rows, table, sweep_rows),
+        *training_section(
+            out, {r["run"]: r["method"] for r in log.rows}, f"{name}: training, per run"
+        ),
         "## Compute",
         "",
         compute_table(out),

@@ -1,0 +1,35 @@
+"""The Training section: each run's loss terms per epoch, read from RUN/metrics.jsonl."""
+
+from __future__ import annotations
+
+import json
+
+from d2bc.report.training import last_generative_loss, run_curves, training_section
+
+
+def _metrics(folder, rows):
+    folder.mkdir(parents=True)
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_the_training_table_sums_the_generative_weight_and_reads_each_term(tmp_path):
+    runs = {"d2bc-0": "Diffusion-2BC", "mse-0": "MSE-BC", "flow-0": "Flow-BC", "gone-0": "X"}
+    alphas = [1.0, 0.5, 0.25]  # the generative loss weighs 0, 0.5 and 0.75 of each epoch
+    _metrics(tmp_path / "runs" / "d2bc-0", [
+        {"epoch": e + 1, "loss": 1.0, "mse": 0.1 / (e + 1), "dbc": 2.0 / (e + 1), "alpha": a,
+         "epoch_seconds": 10.0} for e, a in enumerate(alphas)])  # fmt: skip
+    _metrics(tmp_path / "runs" / "mse-0", [{"epoch": 1, "loss": 0.2, "mse": 0.2}])
+    _metrics(tmp_path / "runs" / "flow-0", [{"epoch": 1, "loss": 0.7, "fm": 0.7, "alpha": 0.0}])
+    assert list(run_curves(tmp_path, runs)) == ["d2bc-0", "mse-0", "flow-0"]  # gone-0: no file
+    lines = training_section(tmp_path, runs, "t")
+    rows = "\n".join(lines).splitlines()
+    table = {line.split(" | ")[1]: line for line in rows if line.startswith("| ")}
+    assert table["d2bc-0"] == ("| Diffusion-2BC | d2bc-0 | 3 | 1.25 | 2.0000 | 1.0000 (2) | "
+                               "0.6667 | 0.0333 | 30 |")  # fmt: skip
+    assert table["mse-0"] == "| MSE-BC | mse-0 | 1 |  |  |  |  | 0.2000 | 0 |"
+    assert table["flow-0"].startswith("| Flow-BC | flow-0 | 1 | 1.00 | 0.7000 |")
+    assert (tmp_path / "figures" / "training.png").is_file()
+    assert last_generative_loss(tmp_path, "d2bc-0") == 2.0 / 3
+    assert last_generative_loss(tmp_path, "mse-0") is None
+    assert last_generative_loss(tmp_path, "gone-0") is None
+    assert training_section(tmp_path / "none", runs, "t") == []  # no metrics kept: no section
