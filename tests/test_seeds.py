@@ -286,6 +286,14 @@ def test_seeds_by_a_setting_set_each_row_beside_itself_at_the_first_value(tmp_pa
 
     page = write_seeds(Stub(), [Path(d) for d in dirs], tmp_path / "out", by="bev_palette")
     text = page.read_text()
+    assert "![training]" not in text  # no folder kept its runs' metrics: no training figure
+    for folder in (paper[0], authors[1]):
+        run = Path(folder) / "runs" / "diffusion-bc-0"
+        run.mkdir(parents=True)
+        (run / "metrics.jsonl").write_text('{"epoch": 1, "loss": 0.5, "dbc": 0.5}\n')
+    page = write_seeds(Stub(), [Path(d) for d in dirs], tmp_path / "again", by="bev_palette")
+    assert "![training](figures/training.png)" in page.read_text()
+    assert (tmp_path / "again" / "figures" / "training.png").is_file()
     assert "By bev_palette, seed by seed: each row at bev_palette authors minus" in text
     assert table_row(text, "distance (m)", "+50.0 / -20.0") == ["distance (m)", "+50.0 / -20.0"]
     assert table_row(text, "share", "**+0.250 / +0.250**") == ["share", "**+0.250 / +0.250**"]

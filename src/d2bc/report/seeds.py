@@ -13,6 +13,8 @@ for each folder's headline numbers (`Experiment.headline`) and writes
                             per row and metric: each seed's value, the mean, the sample standard
                             deviation over seeds (n - 1) and the min-max, the paper's value beside
     OUT/figures/seeds.png   one panel per metric: each seed's value and the mean
+    OUT/figures/training.png  one panel per seed: each run's training loss per epoch (where
+                            the folders keep runs/RUN/metrics.jsonl)
 
 With `--against ROW` the page also sets every other row beside ROW seed by seed: its value
 minus ROW's of the same seed. The seeds of a driving experiment share nothing but the seed
@@ -40,6 +42,7 @@ from d2bc.errors import D2BCError
 from d2bc.files import read_json
 from d2bc.report.figures import save_figure
 from d2bc.report.tables import markdown_table, write_csv, write_page
+from d2bc.report.training import plot_training_seeds, run_curves
 
 
 @dataclass(frozen=True)
@@ -338,6 +341,23 @@ def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: st
     save_figure(fig, path)
 
 
+def _training_figure(out: Path, folders: Sequence[SeedFolder], title: str) -> list[str]:
+    """OUT/figures/training.png from every folder's runs/RUN/metrics.jsonl (kept copies keep
+    them), and its Markdown; nothing where no folder has them."""
+    curves: dict[str, dict[str, list[dict]]] = {}
+    for f in folders:  # a seed's parts share its panel
+        panel = f"seed {f.seed}, {f.arm}" if f.arm else f"seed {f.seed}"
+        runs = {p.name: "" for p in sorted((f.path / "runs").glob("*/"))}
+        curves.setdefault(panel, {}).update(run_curves(f.path, runs))
+    curves = {panel: by_run for panel, by_run in curves.items() if by_run}
+    if not curves:
+        return []
+    plot_training_seeds(out / "figures" / "training.png", curves, f"{title}: training")
+    return ["Training, one panel per seed (each folder's `runs/RUN/metrics.jsonl`): every run's "
+            "generative loss per epoch, or the MSE of a deterministic run.", "",
+            "![training](figures/training.png)", ""]  # fmt: skip
+
+
 def write_seeds(
     experiment: Experiment,
     dirs: Sequence[Path],
@@ -382,6 +402,7 @@ def write_seeds(
     presets = "/".join(dict.fromkeys(f.preset for f in folders))
     title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
     plot_seeds(figure, rows, seeds, title)
+    training = _training_figure(out, folders, title)
     paired = []
     if against:
         paired = [f"Against {against}, seed by seed: each seed's value minus {against}'s of the "
@@ -415,5 +436,6 @@ def write_seeds(
         "",
         f"![seeds](figures/{figure.name})",
         "",
+        *training,
     ]
     return write_page(out / "seeds.md", lines)

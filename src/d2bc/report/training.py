@@ -97,6 +97,40 @@ def plot_training(
     save_figure(fig, path)
 
 
+def plot_training_seeds(path: Path, curves: Mapping[str, Mapping[str, list[dict]]], title: str):
+    """`d2bc seeds`' view of training: one panel per seed (an ablation is read within a seed),
+    one line per run, the same run name in the same colour in every panel: the generative
+    loss, or the MSE of a deterministic run (dashed)."""
+    import matplotlib.pyplot as plt
+
+    panels = list(curves)
+    runs = list(dict.fromkeys(run for by_run in curves.values() for run in by_run))
+    columns = min(len(panels), 3)
+    lines = -(-len(panels) // columns)
+    fig, grid = plt.subplots(lines, columns, squeeze=False, sharey=True,
+                             figsize=(4.6 * columns, 3.4 * lines))  # fmt: skip
+    axes = grid.ravel()
+    for ax in axes[len(panels) :]:
+        ax.set_visible(False)
+    for ax, panel in zip(axes, panels, strict=False):
+        for run, rows in curves[panel].items():
+            generative = generative_loss(rows[-1]) is not None
+            value = generative_loss if generative else (lambda r: r.get("mse"))
+            points = [(int(r["epoch"]), float(v)) for r in rows if (v := value(r)) is not None]
+            if points:
+                ax.plot(*zip(*points, strict=True), "o-" if generative else "o--", ms=3,
+                        color=f"C{runs.index(run) % 10}",
+                        label=run if generative else f"{run} (MSE)")  # fmt: skip
+        ax.set_title(panel, fontsize=9)
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch", fontsize=8)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0].set_ylabel("training loss (generative; MSE dashed)", fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    save_figure(fig, path)
+
+
 def training_section(out: Path, runs: Mapping[str, str], title: str) -> list[str]:
     """The report's "Training" section (Markdown lines), with OUT/figures/training.png; empty
     where no run of `runs` (run -> method) kept its metrics."""
