@@ -33,3 +33,9 @@ def test_the_training_table_sums_the_generative_weight_and_reads_each_term(tmp_p
     assert last_generative_loss(tmp_path, "mse-0") is None
     assert last_generative_loss(tmp_path, "gone-0") is None
     assert training_section(tmp_path / "none", runs, "t") == []  # no metrics kept: no section
+
+
+def test_a_folder_of_deterministic_runs_draws_without_a_legend_warning(tmp_path, recwarn):
+    _metrics(tmp_path / "runs" / "mse-0", [{"epoch": 1, "loss": 0.2, "mse": 0.2}])
+    assert training_section(tmp_path, {"mse-0": "MSE-BC"}, "t")
+    assert not [w for w in recwarn if "legend" in str(w.message)]

@@ -92,7 +92,9 @@ def plot_training(
         ax.set_xlabel("epoch")
         ax.grid(alpha=0.3)
     axes[0].set_yscale("log")
-    axes[0].legend(fontsize=6, loc="best")
+    labelled = next((ax for ax in axes if ax.get_legend_handles_labels()[0]), None)
+    if labelled is not None:  # the first panel with a line (an MSE-BC-only folder has no loss)
+        labelled.legend(fontsize=6, loc="best")
     fig.suptitle(title, fontsize=10)
     save_figure(fig, path)
 
@@ -125,7 +127,8 @@ def plot_training_seeds(path: Path, curves: Mapping[str, Mapping[str, list[dict]
         ax.set_yscale("log")
         ax.set_xlabel("epoch", fontsize=8)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
     axes[0].set_ylabel("training loss (generative; MSE dashed)", fontsize=8)
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
