@@ -347,7 +347,7 @@ def _training_figure(out: Path, folders: Sequence[SeedFolder], title: str) -> li
     curves: dict[str, dict[str, list[dict]]] = {}
     for f in folders:  # a seed's parts share its panel
         panel = f"seed {f.seed}, {f.arm}" if f.arm else f"seed {f.seed}"
-        runs = {p.name: "" for p in sorted((f.path / "runs").glob("*/"))}
+        runs = [p.name for p in sorted((f.path / "runs").glob("*/"))]
         curves.setdefault(panel, {}).update(run_curves(f.path, runs))
     curves = {panel: by_run for panel, by_run in curves.items() if by_run}
     if not curves:

@@ -12,7 +12,7 @@ show that, its curve does.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from d2bc.report.figures import save_figure
@@ -29,9 +29,9 @@ def generative_loss(row: Mapping) -> float | None:
     return next((float(row[k]) for k in GENERATIVE_TERMS if k in row), None)
 
 
-def run_curves(out: Path, runs: Mapping[str, str]) -> dict[str, list[dict]]:
-    """run -> its per-epoch rows, for each of `runs` (run -> method) whose folder under OUT/runs
-    holds metrics.jsonl (a kept copy may hold only that)."""
+def run_curves(out: Path, runs: Iterable[str]) -> dict[str, list[dict]]:
+    """run -> its per-epoch rows, for each run name of `runs` whose folder under OUT/runs holds
+    metrics.jsonl (a kept copy may hold only that)."""
     found = {}
     for run in runs:
         folder = RunDir(out / "runs" / run)
@@ -42,7 +42,7 @@ def run_curves(out: Path, runs: Mapping[str, str]) -> dict[str, list[dict]]:
 
 def last_generative_loss(out: Path, run: str) -> float | None:
     """The generative loss of a run's last recorded epoch (None: no metrics, or none logged)."""
-    curves = run_curves(out, {run: ""})
+    curves = run_curves(out, [run])
     return generative_loss(curves[run][-1]) if run in curves else None
 
 
