@@ -56,6 +56,7 @@ def test_paper_presets_hold_spec_values():
         ),
         ("train.epochs=-3", "train.epochs = -3 is invalid"),
         ("train.alpha.name=exponentail", "alpha.name = 'exponentail' is invalid"),
+        ("train.alpha.update=batch", "train.alpha.update = 'batch' is invalid: expected one of"),
         ("train.lr_schedule=step", "train.lr_schedule = 'step' is invalid"),
         ("policy.diffusion.ddim_steps=50", "diffusion.ddim_steps = 50 is invalid"),
         ("train.nonsense=1", "unknown field 'nonsense'"),

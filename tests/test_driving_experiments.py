@@ -402,6 +402,9 @@ def test_the_ablation_presets_are_parts_of_one_ablation():
         "Diffusion-BC", "Diffusion-2BC", "Diffusion-2BC (fixed 0.3)"
     }  # fmt: skip
     assert len(set(names["quick-ablation"].values())) == len(full.variants)  # all apart
+    assert names["quick-ablation"]["diffusion-2bc-per-step #0"] == (
+        "Diffusion-2BC (exponential per step)"
+    )
     # The palette preset is the decisive cells in the authors' grey levels, nothing else.
     palette = FREE.presets["quick-authors-palette"]
     assert palette.bev_palette == "authors"

@@ -14,6 +14,7 @@ from d2bc.cli import main
 from d2bc.config import DataConfig, RunConfig, TrainConfig
 from d2bc.errors import D2BCError
 from d2bc.policies import AlphaSchedule, load_policy
+from d2bc.policies.alpha import alpha_label
 from d2bc.runs import RunDir
 from d2bc.train import Trainer, train
 
@@ -99,6 +100,32 @@ def test_checkpoints_metrics_and_manifest(tmp_path, store_path):
     assert manifest["run"]["policy"]["action_names"] == ["a0"]
     policy = load_policy(RunDir(run).checkpoints()[0][1])
     assert policy.act(torch.zeros(1, 2, 16, 16, dtype=torch.uint8)).shape == (1, 1, 1)
+
+
+def test_alpha_per_step_moves_within_each_epoch(tmp_path, store_path):
+    """`train.alpha.update = "step"` walks the same curve at every optimiser step: 1.0 at the
+    first step only, then down within each epoch; the metrics record each epoch's mean. Per
+    epoch (the paper's default), every step of an epoch has the one value."""
+    seen, rows = {}, {}
+    for update in ("epoch", "step"):
+        cfg = tiny_run(store_path, epochs=2)
+        cfg.train.alpha.update = update
+        trainer = Trainer(cfg, tmp_path / update, progress=False)
+        loss, log = trainer.loss_fn, seen.setdefault(update, [])
+        trainer.loss_fn = lambda batch, alpha, loss=loss, log=log: (
+            log.append(alpha) or loss(batch, alpha)
+        )
+        trainer.fit()
+        lines = (tmp_path / update / "metrics.jsonl").read_text().splitlines()
+        rows[update] = [json.loads(x)["alpha"] for x in lines]
+    steps = len(seen["step"]) // 2
+    by_epoch = {u: [a[:steps], a[steps:]] for u, a in seen.items()}
+    for update, epochs in by_epoch.items():
+        assert rows[update] == pytest.approx([sum(e) / steps for e in epochs])
+    assert by_epoch["epoch"] == [[1.0] * steps, [AlphaSchedule("exponential")(1, 2)] * steps]
+    expected = [AlphaSchedule("exponential")(s / steps, 2) for s in range(2 * steps)]
+    assert seen["step"] == pytest.approx(expected) and seen["step"][1] < 1.0
+    assert alpha_label(AlphaSchedule("exponential", update="step")) == "exponential per step"
 
 
 def test_validation_split_logs_val_loss(tmp_path, store_path):

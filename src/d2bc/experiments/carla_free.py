@@ -52,7 +52,10 @@ PRESETS = {
 # equals Diffusion-BC's 8 epochs: 11 epochs), and both diffusion methods with an exponential
 # moving average of their weights (decay 0.999, this project's choice: a 1,000-step horizon
 # over the quick run's ~4,000 steps). One model per variant and seed: run --seed 0 and
-# --seed 1 into two folders and compare them with `d2bc seeds`.
+# --seed 1 into two folders and compare them with `d2bc seeds`. One diagnostic beyond the
+# paper: the exponential schedule updated at every step instead of every epoch
+# (`AlphaSchedule.update`), which asks whether the epoch the 8-epoch run spends at alpha 1.0,
+# 1/8 of its training against 1/700 of the paper's, is what starves its denoiser.
 MATCHED = matched_epochs(AlphaSchedule("exponential"), QUICK_FREE_EPOCHS)
 ABLATION = (
     ("mse-bc", "mse_bc", ()),
@@ -64,6 +67,7 @@ ABLATION = (
      (f"train.epochs={MATCHED}", f"train.alpha.decay_epochs={QUICK_FREE_EPOCHS}")),
     ("diffusion-bc-ema", "diffusion_bc", ("train.ema_decay=0.999",)),
     ("diffusion-2bc-ema", "diffusion_2bc", ("train.ema_decay=0.999",)),
+    ("diffusion-2bc-per-step", "diffusion_2bc", ("train.alpha.update=step",)),
 )  # fmt: skip
 # Fig. 6's overlay rollouts are left out (about a sixth of the rollouts): the ablation asks for
 # distances, both termination variants, the several-start protocol and both probes.

@@ -1,4 +1,5 @@
-"""Schedules for Diffusion-2BC's loss weight alpha, set once per epoch (paper Eq. 6, Table S3)."""
+"""Schedules for Diffusion-2BC's loss weight alpha, set once per epoch (paper Eq. 6, Table S3)
+or, as a diagnostic beyond the paper, once per optimiser step."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import dataclass, field
 from d2bc.typed import check
 
 ALPHA_SCHEDULES = ("fixed", "exponential", "cosine", "linear")
+ALPHA_UPDATES = ("epoch", "step")
 
 
 @dataclass
@@ -26,6 +28,12 @@ class AlphaSchedule:
     # this holds `end` afterwards, e.g. to match Diffusion-BC's diffusion budget
     # (`matched_epochs`).
     decay_epochs: int | None = field(default=None, metadata={"absent": None})
+    # How often alpha moves along the curve: once per epoch (the paper's Algorithm 1, line 2)
+    # or at every optimiser step. Per epoch, a short run holds alpha = start for a whole epoch
+    # (1/8 of an 8-epoch run, 1/700 of the paper's); per step it holds it for one step, the
+    # paper's curve over the same share of training (a diagnostic of short training, not the
+    # paper's method).
+    update: str = field(default="epoch", metadata={"absent": "epoch"})
 
     def validate(self) -> None:
         check(self.name in ALPHA_SCHEDULES, "train.alpha.name", self.name,
@@ -38,8 +46,12 @@ class AlphaSchedule:
               "both > 0 for the exponential schedule")  # fmt: skip
         check(self.decay_epochs is None or self.decay_epochs >= 1, "train.alpha.decay_epochs",
               self.decay_epochs, ">= 1 or null")  # fmt: skip
+        check(self.update in ALPHA_UPDATES, "train.alpha.update", self.update,
+              f"one of {ALPHA_UPDATES}")  # fmt: skip
 
-    def __call__(self, epoch: int, total_epochs: int) -> float:
+    def __call__(self, epoch: float, total_epochs: int) -> float:
+        """alpha at `epoch` epochs into training (0-based; a fraction within an epoch when
+        `update` is "step")."""
         if self.name == "fixed":
             return self.value
         total = self.decay_epochs or total_epochs
@@ -54,6 +66,8 @@ class AlphaSchedule:
 def alpha_label(alpha: AlphaSchedule) -> str:
     """How tables name a schedule: "fixed 0.3", "exponential", "exponential, 11 epochs"..."""
     label = "fixed " + format(alpha.value, "g") if alpha.name == "fixed" else alpha.name
+    if alpha.update == "step" and alpha.name != "fixed":
+        label += " per step"
     return label if alpha.decay_epochs is None else f"{label} over {alpha.decay_epochs} epochs"
 
 

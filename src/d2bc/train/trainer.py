@@ -301,15 +301,29 @@ class Trainer:
             shape_chw=tuple(self.config.policy.obs_shape),
         )
 
-    def _alpha(self, epoch: int) -> float:
+    def _alpha(self, epoch: int, step: int = 0) -> float:
         """The loss weight of an alpha-using policy (Diffusion-2BC) for 1-based `epoch`
-        (alpha_e with e = epoch - 1); 0 for the others."""
+        (alpha_e with e = epoch - 1; with `train.alpha.update = "step"`, e = epoch - 1 +
+        step / steps per epoch); 0 for the others."""
         cfg = self.config.train
-        return cfg.alpha(epoch - 1, cfg.epochs) if self.policy.uses_alpha else 0.0
+        if not self.policy.uses_alpha:
+            return 0.0
+        within = step / self._steps_per_epoch() if cfg.alpha.update == "step" else 0.0
+        return cfg.alpha(epoch - 1 + within, cfg.epochs)
+
+    def _steps_per_epoch(self) -> int:
+        return -(-len(self.train_set) // self.config.train.batch_size)
+
+    def _epoch_alpha(self, epoch: int) -> float:
+        """alpha over `epoch`: its one value, or the mean of its steps' values."""
+        if self.config.train.alpha.update != "step":
+            return self._alpha(epoch)
+        steps = self._steps_per_epoch()
+        return sum(self._alpha(epoch, s) for s in range(steps)) / steps
 
     def _train_epoch(self, epoch: int) -> dict[str, Any]:
         cfg = self.config.train
-        alpha = self._alpha(epoch)
+        alpha = self._epoch_alpha(epoch)
         seed = cfg.seed * 1_000_003 + epoch
         world = self.world
         torch.manual_seed(seed + world.rank * 7_919)  # each rank its own noise; rank 0 = 1 process
@@ -334,10 +348,11 @@ class Trainer:
         batches = self.train_set.batches(cfg.batch_size, order, part=(world.rank, world.size))
         if self.device.type == "cuda":
             batches = _to_device(batches, self.device)
-        last = -(-len(self.train_set) // cfg.batch_size) - 1
+        last = self._steps_per_epoch() - 1
+        per_step = cfg.alpha.update == "step"
         for step, batch in enumerate(batches):
             with self._autocast():
-                terms = self.loss_fn(batch, alpha)
+                terms = self.loss_fn(batch, self._alpha(epoch, step) if per_step else alpha)
             loss = terms["loss"]
             nonfinite |= ~torch.isfinite(loss.detach())
             if step % sync_every == 0 or step == last:
@@ -403,7 +418,7 @@ class Trainer:
         """Loss on held-out episodes, eval mode, fixed noise per epoch (comparable across epochs)."""
         assert self.val_set is not None
         cfg = self.config.train
-        alpha = self._alpha(epoch)
+        alpha = self._epoch_alpha(epoch)
         devices = [self.device] if self.device.type == "cuda" else []
         total, count = 0.0, 0
         with torch.random.fork_rng(devices=devices), evaluation_mode(self.policy):
