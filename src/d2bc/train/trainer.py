@@ -349,10 +349,9 @@ class Trainer:
         if self.device.type == "cuda":
             batches = _to_device(batches, self.device)
         last = self._steps_per_epoch() - 1
-        per_step = cfg.alpha.update == "step"
         for step, batch in enumerate(batches):
             with self._autocast():
-                terms = self.loss_fn(batch, self._alpha(epoch, step) if per_step else alpha)
+                terms = self.loss_fn(batch, self._alpha(epoch, step))
             loss = terms["loss"]
             nonfinite |= ~torch.isfinite(loss.detach())
             if step % sync_every == 0 or step == last:
