@@ -50,7 +50,7 @@ def counts(values: dict[str, dict[str, float]]) -> list[str]:
         n = round(v[PASSES])
         lost, left, right = (round(v[SHARE.format(k)] * n) for k in ("lost", "left", "right"))
         per_seed.append([str(x) for x in (n, lost, left, right, n - lost - left - right)])
-    return [" / ".join(col) for col in zip(*per_seed)]
+    return [" / ".join(col) for col in zip(*per_seed, strict=True)]
 
 
 def main(path: str) -> None:
