@@ -34,9 +34,7 @@ SHARE = "T-stem passes {} (closed loop share)"
 
 
 def cell(values: dict[str, dict[str, float]], metric: str, fmt: str) -> str:
-    return " / ".join(
-        format(values[s][metric], fmt) if metric in values[s] else "-" for s in SEEDS
-    )
+    return " / ".join(format(values[s][metric], fmt) if metric in values[s] else "-" for s in SEEDS)
 
 
 def counts(values: dict[str, dict[str, float]]) -> list[str]:
@@ -63,7 +61,9 @@ def main(path: str) -> None:
     names += sorted(n for n in values if n not in ROWS and not n.startswith("demonstrations"))
     for name in names:
         v = values[name]
-        loss = "- / -" if name == "MSE-BC" else cell(v, "generative loss, last training epoch", ".3f")
+        loss = (
+            "- / -" if name == "MSE-BC" else cell(v, "generative loss, last training epoch", ".3f")
+        )
         cells = [
             cell(v, "Town01, several starts (m)", ".1f"),
             cell(v, "Town02, several starts (m)", ".1f"),
