@@ -145,6 +145,11 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                 "policy.inference_precision (results are kept apart by precision)",
             )
         if stage == "reproduce":
+            p.add_argument("--train-precision", choices=("auto", "fp32", "bf16"),
+                           help="train every run at this precision instead of the preset's "
+                           "train.precision (driving presets: auto, which is bf16 on CPUs "
+                           "with fast bf16 and fp32 elsewhere; fp32 gives every machine "
+                           "the same arithmetic)")  # fmt: skip
             p.add_argument("--variants", nargs="+", metavar="SLUG",
                            help="train and evaluate only these of a variants preset's runs "
                            "(e.g. --preset quick-ablation --variants mse-bc diffusion-bc-ema): "

@@ -401,7 +401,9 @@ class ClawExperiment(Experiment[ClawPreset]):
         return collect_stage(ctx.out, exp, ctx.seed, ctx.progress)[0]
 
     def train_stage(self, ctx: Context, exp: ClawPreset, store: Path) -> list[Path]:
-        return train_all(self.name, ctx.out, trainings(exp, store, ctx.seed), ctx.progress)
+        return train_all(
+            self.name, ctx.out, trainings(exp, store, ctx.seed), ctx.progress, ctx.train_precision
+        )
 
     def evaluate_stage(self, ctx: Context, exp: ClawPreset, runs: list[Path]) -> str:
         scenes_path = ctx.out / SCENES

@@ -34,11 +34,18 @@ class Training:
     config: RunConfig
 
 
-def train_all(name: str, out: Path, trainings: Iterable[Training], progress: bool) -> list[Path]:
-    """Train each run into out/runs/<run>; finished runs are kept and interrupted ones resumed."""
+def train_all(
+    name: str, out: Path, trainings: Iterable[Training], progress: bool,
+    precision: str | None = None,
+) -> list[Path]:  # fmt: skip
+    """Train each run into out/runs/<run>; finished runs are kept and interrupted ones resumed.
+    `precision` (`reproduce --train-precision`) replaces each run's `train.precision`; it is
+    part of the run's configuration, so a run trained at another one is never reused."""
     runs = []
     for training in trainings:
         run_dir = out / "runs" / training.run
+        if precision is not None:
+            training.config.train.precision = precision
         train_or_reuse(name, run_dir, training.config, training.label, progress)
         runs.append(run_dir)
     return runs

@@ -341,7 +341,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         return name
 
     def train_stage(self, ctx: Context, exp: DrivingPreset, store: Path) -> list[Path]:
-        return train_all(self.name, ctx.out, exp.plan(store, ctx.seed), ctx.progress)
+        return train_all(
+            self.name, ctx.out, exp.plan(store, ctx.seed), ctx.progress, ctx.train_precision
+        )
 
     # ------------------------------------------------------------------ stages
     def collect_stage(self, ctx: Context, exp: DrivingPreset) -> Path:

@@ -52,6 +52,10 @@ class Context:
     workers: int | None = None  # --executor ray: actors (None: one per CPU)
     inference_precision: str | None = None  # evaluations: replaces each policy's saved one
     variants: tuple[str, ...] | None = None  # reproduce --variants: only these of its variants
+    # reproduce --train-precision: every run it trains at this train.precision instead of the
+    # preset's (`auto` follows the CPU: bf16 where it has fast bf16, so one preset trains in
+    # fp32 on one machine and bf16 on another; fp32 pins it).
+    train_precision: str | None = None
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
@@ -66,6 +70,7 @@ class Context:
             getattr(args, "workers", None),
             getattr(args, "inference_precision", None),
             tuple(args.variants) if getattr(args, "variants", None) else None,
+            getattr(args, "train_precision", None),
         )
 
 
@@ -98,6 +103,7 @@ class Experiment(ABC, Generic[P]):
             )
         check_executor(ctx.executor, ctx.address, ctx.workers)
         check_precision_override(ctx.inference_precision)
+        check_precision_override(ctx.train_precision, "--train-precision")
         return exp if ctx.variants is None else choose_variants(self.name, ctx.preset, exp,
                                                                 ctx.variants)  # fmt: skip
 
@@ -108,7 +114,7 @@ class Experiment(ABC, Generic[P]):
 
     def train_stage(self, ctx: Context, exp: P, store: Path) -> list[Path]:
         plan = method_trainings(exp.run_config, store, exp.trainings, ctx.seed)  # type: ignore[attr-defined]
-        return train_all(self.name, ctx.out, plan, ctx.progress)
+        return train_all(self.name, ctx.out, plan, ctx.progress, ctx.train_precision)
 
     @abstractmethod
     def evaluate_stage(self, ctx: Context, exp: P, runs: list[Path]) -> str:

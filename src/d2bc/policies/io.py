@@ -129,12 +129,11 @@ def _check_normalizer(value: Any, source: Path) -> None:
         )
 
 
-def check_precision_override(value: str | None) -> None:
-    """An evaluation's `--inference-precision`: None (the policy's own) or one of PRECISIONS."""
+def check_precision_override(value: str | None, option: str = "--inference-precision") -> None:
+    """A command's precision override (`--inference-precision`, `--train-precision`): None
+    (the saved or preset one) or one of PRECISIONS."""
     if value is not None and value not in PRECISIONS:
-        raise D2BCError(
-            f"--inference-precision {value!r} is invalid: expected one of {list(PRECISIONS)}"
-        )
+        raise D2BCError(f"{option} {value!r} is invalid: expected one of {list(PRECISIONS)}")
 
 
 def with_sampler(

@@ -394,6 +394,8 @@ class Trainer:
             "lr": lr,
             "samples_per_s": count / elapsed if elapsed > 0 else math.inf,
             "epoch_seconds": elapsed,
+            # What train.precision resolved to here (`auto` follows the CPU).
+            "train_precision": "fp32" if self.autocast_dtype is None else "bf16",
         }
 
     def _non_finite(self, epoch: int, step: int, terms: dict[str, torch.Tensor]) -> None:
