@@ -318,6 +318,30 @@ def test_a_finished_run_is_reused_only_with_its_own_configuration(tmp_path, stor
         train_or_reuse("t", tmp_path / "run", cfg, "MSE-BC", progress=False)
 
 
+def test_train_precision_override_is_part_of_the_run_and_recorded(tmp_path, store_path):
+    """`reproduce --train-precision` (through `train_all`): every run trains at it, its
+    metrics say what it resolved to, and a run trained at another precision is not reused."""
+    from d2bc.experiments.common import Training, train_all
+
+    def plan():
+        return [Training("mse-bc-0", "MSE-BC #0", tiny_run(store_path, kind="mse_bc", epochs=1))]
+
+    (run,) = train_all("t", tmp_path, plan(), progress=False, precision="fp32")
+    assert RunDir(run).config().train.precision == "fp32"
+    assert [r["train_precision"] for r in RunDir(run).metrics()] == ["fp32"]
+    assert json.loads((run / "config.json").read_text())["hardware"]["autocast"] == "fp32"
+    train_all("t", tmp_path, plan(), progress=False, precision="fp32")  # reused
+    with pytest.raises(D2BCError, match=r"train\.precision: 'fp32' there, 'bf16' now"):
+        train_all("t", tmp_path, plan(), progress=False, precision="bf16")
+
+
+def test_reproduce_refuses_a_bad_train_precision_before_work(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["reproduce", "claw", "--out", str(tmp_path / "o"), "--train-precision", "fp16"])
+    assert "--train-precision: invalid choice: 'fp16'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def _forget_inference_precision(run_dir) -> None:
     """Make a run look saved before `policy.inference_precision` existed."""
     for path in [run_dir / "config.json", *run_dir.glob("**/config.json")]:
