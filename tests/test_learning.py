@@ -3,7 +3,9 @@ keep both modes."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
+from dataclasses import replace
 
 import pytest
 import torch
@@ -24,18 +26,36 @@ def toy_batch(n: int, g: torch.Generator) -> tuple[dict[str, torch.Tensor], torc
     return {"obs": obs, "action": (sign * magnitude)[:, None]}, cls
 
 
+@contextlib.contextmanager
+def one_thread():
+    """The toy's arithmetic on one thread, as in `make test`'s workers, so that a run of this
+    file alone trains the same models (the thread count changes float reductions)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+# 1,000 steps: at 700 the margins were thin enough that an AVX-512 CPU left Diffusion-2BC's
+# in-mode share at 79.0-79.5%, under the 80% bar; at 1,000 its smallest share there is 91.5%.
 @functools.cache
-def train_toy(kind: str, steps: int = 700, alpha: float = 0.3):
+def train_toy(kind: str, steps: int = 1000, alpha: float = 0.3):
     torch.manual_seed(0)
-    policy = build_policy(tiny_policy_config(kind, num_steps=20))
+    # fp32 at inference too: the test is of what was learnt, not of bf16 encoders (`auto`).
+    policy = build_policy(
+        replace(tiny_policy_config(kind, num_steps=20), inference_precision="fp32")
+    )
     opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
     g = torch.Generator().manual_seed(0)
-    for _ in range(steps):
-        batch, _ = toy_batch(64, g)
-        loss = policy.loss(batch, alpha)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    with one_thread():
+        for _ in range(steps):
+            batch, _ = toy_batch(64, g)
+            loss = policy.loss(batch, alpha)["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
     return policy
 
 
@@ -47,7 +67,8 @@ def eval_obs():
 
 def test_mse_bc_predicts_near_the_mean(eval_obs):
     obs, _ = eval_obs
-    actions = train_toy("mse_bc").act(obs, 1)
+    with one_thread():
+        actions = train_toy("mse_bc").act(obs, 1)
     assert actions.abs().max() < 0.25
 
 
@@ -68,7 +89,8 @@ def test_generative_policies_cover_both_modes(kind, sampler, eval_obs):
     if sampler:  # the cached policy, sampled another way (restored after)
         policy.config.flow = FlowConfig(steps=sampler[1], solver=sampler[0])
     try:
-        actions = policy.act(obs, 200, torch.Generator().manual_seed(0))[..., 0]
+        with one_thread():
+            actions = policy.act(obs, 200, torch.Generator().manual_seed(0))[..., 0]
     finally:
         policy.config.flow = own
     for i in range(len(obs)):
