@@ -39,6 +39,7 @@ from d2bc.evaluate.sweep import Checkpoint, RolloutLog, sweep, top_checkpoints
 from d2bc.experiments import driving
 from d2bc.experiments.carla_free import EXPERIMENT as FREE
 from d2bc.experiments.carla_route import EXPERIMENT as ROUTE
+from d2bc.experiments.common import training_seed
 from d2bc.hardware import precision_name
 from d2bc.policies import build_policy, save_policy
 from d2bc.report.tables import read_csv
@@ -409,6 +410,29 @@ def test_the_ablation_presets_are_parts_of_one_ablation():
     palette = FREE.presets["quick-authors-palette"]
     assert palette.bev_palette == "authors"
     assert replace(palette, bev_palette="paper") == FREE.presets["quick-ablation-core"]
+
+
+def test_no_two_seeds_of_a_preset_train_the_same_model():
+    """Model k of seed s trains with seed s * trainings + k: the route-conditioned data does not
+    depend on the seed, so `seed + k` made seed 1's model 0 seed 0's model 1. Seed 0 and every
+    one-training preset keep the seeds they always had."""
+
+    def seeds(exp, seed):
+        return [(t.run, t.config.train.seed) for t in exp.plan(Path("store.zarr"), seed)]
+
+    route = ROUTE.presets["quick"]  # two trainings, the registered methods
+    ablation = replace(FREE.presets["quick-ablation-core"], trainings=2)  # two, variants
+    for exp in (route, ablation):
+        plans = {seed: seeds(exp, seed) for seed in range(3)}
+        assert {s for _, s in plans[0]} == {0, 1}
+        assert {s for _, s in plans[1]} == {2, 3}
+        assert {s for _, s in plans[2]} == {4, 5}
+        for seed, plan in plans.items():  # run -k ends every slug, and fixes its seed
+            assert all(s == seed * 2 + int(run.rsplit("-", 1)[1]) for run, s in plan)
+    one = FREE.presets["quick"]
+    assert {s for _, s in seeds(one, 3)} == {3}
+    with pytest.raises(ValueError, match=r"model index 2 is outside 0\.\.1"):
+        training_seed(0, 2, 2)
 
 
 def test_the_authors_palette_runs_from_collection_to_rollouts(tmp_path, monkeypatch):

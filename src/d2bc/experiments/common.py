@@ -51,17 +51,30 @@ def train_all(
     return runs
 
 
+def training_seed(seed: int, trainings: int, k: int) -> int:
+    """`train.seed` of model k of `trainings` in an experiment run with `seed`.
+
+    Seed s owns the block s * trainings ... s * trainings + trainings - 1, so no two seeds of
+    one preset train the same model where the data does not depend on the seed (the
+    route-conditioned expert drives one route). `seed + k` gave seed 1's model 0 the weights
+    of seed 0's model 1. With one training per method the result is `seed` itself."""
+    if not 0 <= k < trainings:
+        raise ValueError(f"model index {k} is outside 0..{trainings - 1}")
+    return seed * trainings + k
+
+
 def method_trainings(
     make_config: Callable[[], RunConfig], store: Path, trainings: int, seed: int
 ) -> list[Training]:
-    """Every compared method (`compared_kinds`) `trainings` times (seeds seed, seed + 1, ...) as <slug>-<k>."""
+    """Every compared method (`compared_kinds`) `trainings` times as <slug>-<k>, model k with
+    `train.seed = training_seed(seed, trainings, k)`."""
     plan = []
     for k in range(trainings):
         for kind in compared_kinds():
             config = make_config()
             config.policy.kind = kind
             config.data.store = str(store)
-            config.train.seed = seed + k
+            config.train.seed = training_seed(seed, trainings, k)
             label = f"{method_name(kind)} #{k}"
             plan.append(Training(f"{method_slug(kind)}-{k}", label, config.validate()))
     return plan

@@ -83,7 +83,7 @@ from d2bc.evaluate.sweep import (
     top_checkpoints,
 )
 from d2bc.experiments import run_preset
-from d2bc.experiments.common import Training, method_trainings, train_all
+from d2bc.experiments.common import Training, method_trainings, train_all, training_seed
 from d2bc.experiments.protocol import Context, Experiment
 from d2bc.files import atomic_write_bytes, atomic_write_json, one_writer, sha256_json
 from d2bc.hardware import describe, precision_name, resolve_device
@@ -144,7 +144,7 @@ class DrivingPreset:
     """Experiment-level settings; the model and optimiser live in the run preset."""
 
     run_preset: str
-    trainings: int  # independently trained models per method (seeds seed, seed + 1, ...)
+    trainings: int  # independently trained models per method (seeds: `training_seed`)
     horizon: int = 3000
     rollouts: int = 10  # route-conditioned: random routes per model; route-free: per start
     top_k: int = 5  # route-free: Town01 checkpoints transferred to Town02, per method
@@ -233,7 +233,7 @@ class DrivingPreset:
                 config = self.run_config().with_overrides(list(overrides))
                 config.policy.kind = kind
                 config.data.store = str(store)
-                config.train.seed = seed + k
+                config.train.seed = training_seed(seed, self.trainings, k)
                 config.validate()
                 plan.append(Training(f"{slug}-{k}", f"{slug} #{k}", config))
         return plan
