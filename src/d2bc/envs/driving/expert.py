@@ -18,17 +18,20 @@ from d2bc.envs.driving.vehicle import VehicleState
 
 @dataclass(frozen=True)
 class ExpertConfig:
+    # SPEC 4 (the authors' code): speeds, look-aheads, PID gains, dt.
     target_speed: float = 6.0
     turn_speed_factor: float = 0.75
     lookahead: float = 5.0
     turn_lookahead: float = 7.5  # just before a turn
     in_turn_lookahead: float = 5.0  # inside a turn
-    aim_offset: float = 0.0  # metres ahead of the vehicle centre from which the target is aimed
-    turn_window_m: float = 12.0  # a turn is "coming" when the route turns within this distance
-    turn_angle_deg: float = 20.0
     longitudinal: tuple[float, float, float] = (0.5, 0.025, 0.1)
     lateral: tuple[float, float, float] = (0.75, 0.05, 0.0)
     dt: float = 0.1
+    # This project's choices: SPEC says "just before a turn" without saying when a turn is
+    # coming, nor where the target is aimed from.
+    aim_offset: float = 0.0  # metres ahead of the vehicle centre from which the target is aimed
+    turn_window_m: float = 12.0  # a turn is "coming" when the route turns within this distance
+    turn_angle_deg: float = 20.0  # ... by more than this heading change
 
 
 class PID:
