@@ -300,3 +300,42 @@ def test_seeds_by_a_setting_set_each_row_beside_itself_at_the_first_value(tmp_pa
     header = table_row(text, "metric", "Diffusion-BC, bev_palette paper")  # the glance table
     assert header[1:] == ["Diffusion-BC, bev_palette paper", "Diffusion-BC, bev_palette authors"]
     assert "Settings, the same in every folder but `bev_palette`:" in text
+
+
+def test_a_page_over_seeds_that_share_a_trained_model_says_so(tmp_path, capsys):
+    """Two seeds with a run of the same loss at every epoch (timings aside) hold one model
+    twice; the page names the pair. Runs of one seed (an EMA beside its base run) and runs
+    that differ in one epoch are not such a pair."""
+    from d2bc.report.seeds import Headline, write_seeds
+
+    def epochs(losses, seconds):
+        return "".join(json.dumps({"epoch": e + 1, "loss": x, "mse": x, "lr": 3e-4,
+                                   "epoch_seconds": seconds, "samples_per_s": 100 / seconds})
+                       + "\n" for e, x in enumerate(losses))  # fmt: skip
+
+    dirs = [Path(_record(tmp_path / f"s{s}", "carla-route", "quick", s)) for s in (0, 1)]
+    curves = {  # (seed, run) -> losses
+        (0, "mse-bc-0"): [0.5, 0.3], (0, "mse-bc-1"): [0.4, 0.2], (0, "mse-bc-ema-1"): [0.4, 0.2],
+        (1, "mse-bc-0"): [0.4, 0.2], (1, "mse-bc-1"): [0.4, 0.21],
+    }  # fmt: skip
+    for (seed, run), losses in curves.items():
+        folder = dirs[seed] / "runs" / run
+        folder.mkdir(parents=True)
+        (folder / "metrics.jsonl").write_text(epochs(losses, seconds=10.0 + seed))
+
+    class Stub:
+        name, headline_note = "carla-route", ""
+
+        def headline(self, out):
+            return [Headline("MSE-BC", "distance (m)", 100.0 + int(out.name[1:]))]
+
+    text = write_seeds(Stub(), dirs, tmp_path / "out").read_text()
+    shared = [line for line in text.splitlines() if "share trained models" in line]
+    assert len(shared) == 1
+    assert "seed 0's `mse-bc-1` and seed 1's `mse-bc-0` (2 epochs)" in shared[0]
+    assert "mse-bc-ema-1" not in shared[0] and "seed 1's `mse-bc-1`" not in shared[0]
+    assert "warning: seeds share trained models" in capsys.readouterr().out
+    for seed, run in ((0, "mse-bc-1"), (0, "mse-bc-ema-1")):  # now every model is its own
+        (dirs[seed] / "runs" / run / "metrics.jsonl").write_text(epochs([0.45, 0.25], 10.0))
+    again = write_seeds(Stub(), dirs, tmp_path / "again").read_text()
+    assert "share trained models" not in again

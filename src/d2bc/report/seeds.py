@@ -16,6 +16,9 @@ for each folder's headline numbers (`Experiment.headline`) and writes
     OUT/figures/training.png  one panel per seed: each run's training loss per epoch (where
                             the folders keep runs/RUN/metrics.jsonl)
 
+Where two seeds hold a run with the same loss at every epoch, one model trained twice, the
+page says so (`shared_models`): a spread over those seeds is not a spread over models.
+
 With `--against ROW` the page also sets every other row beside ROW seed by seed: its value
 minus ROW's of the same seed. The seeds of a driving experiment share nothing but the seed
 (each collects its own data), so a difference within one seed is what an ablation varies
@@ -42,7 +45,7 @@ from d2bc.errors import D2BCError
 from d2bc.files import read_json
 from d2bc.report.figures import save_figure
 from d2bc.report.tables import markdown_table, write_csv, write_page
-from d2bc.report.training import plot_training_seeds, run_curves
+from d2bc.report.training import TIMING_FIELDS, plot_training_seeds, run_curves
 
 
 @dataclass(frozen=True)
@@ -358,6 +361,27 @@ def _training_figure(out: Path, folders: Sequence[SeedFolder], title: str) -> li
             "![training](figures/training.png)", ""]  # fmt: skip
 
 
+def shared_models(folders: Sequence[SeedFolder]) -> list[str]:
+    """Runs of two different seeds with the same loss at every epoch (timings aside): one
+    model trained twice, so those seeds are not independent in it. A page that pools them
+    says so. (Before `experiments.common.training_seed`, seed 1's model 0 of a
+    route-conditioned preset was seed 0's model 1.)"""
+    first: dict[str, tuple[SeedFolder, str]] = {}
+    found = []
+    for f in folders:
+        runs = [p.name for p in sorted((f.path / "runs").glob("*/"))]
+        for run, epochs in run_curves(f.path, runs).items():
+            key = json.dumps([{k: v for k, v in e.items() if k not in TIMING_FIELDS}
+                              for e in epochs], sort_keys=True)  # fmt: skip
+            if key not in first:
+                first[key] = (f, run)
+            elif first[key][0].seed != f.seed:
+                g, other = first[key]
+                found.append(f"seed {g.seed}'s `{other}` and seed {f.seed}'s `{run}` "
+                             f"({len(epochs)} epochs)")  # fmt: skip
+    return found
+
+
 def write_seeds(
     experiment: Experiment,
     dirs: Sequence[Path],
@@ -403,6 +427,12 @@ def write_seeds(
     title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
     plot_seeds(figure, rows, seeds, title)
     training = _training_figure(out, folders, title)
+    shared = shared_models(folders)
+    if shared:
+        print(f"seeds {experiment.name}: warning: seeds share trained models: {'; '.join(shared)}")
+        shared = ["**These seeds share trained models**: the same loss at every epoch in "
+                  + "; ".join(shared) + ". A spread over these seeds understates the models' "
+                  "own spread.", ""]  # fmt: skip
     paired = []
     if against:
         paired = [f"Against {against}, seed by seed: each seed's value minus {against}'s of the "
@@ -422,6 +452,7 @@ def write_seeds(
         "",
         f"Settings, the same in every folder{f' but `{by}`' if by else ''}: {settings}.",
         "",
+        *shared,
         "At a glance: the mean over the seeds that ran each cell ± the sample standard deviation "
         "(n - 1), with the number of seeds in brackets.",
         "",

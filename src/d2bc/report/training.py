@@ -22,6 +22,8 @@ from d2bc.runs import RunDir
 # The generative loss each policy logs under its own name (`generative_term` of DiffusionBC
 # and FlowBC); MSE-BC logs none.
 GENERATIVE_TERMS = ("dbc", "fm")
+# What differs between two trainings of one model: how fast the machine ran them.
+TIMING_FIELDS = ("samples_per_s", "epoch_seconds")
 
 
 def generative_loss(row: Mapping) -> float | None:
