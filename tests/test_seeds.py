@@ -334,7 +334,7 @@ def test_a_page_over_seeds_that_share_a_trained_model_says_so(tmp_path, capsys):
     assert len(shared) == 1
     assert "seed 0's `mse-bc-1` and seed 1's `mse-bc-0` (2 epochs)" in shared[0]
     assert "mse-bc-ema-1" not in shared[0] and "seed 1's `mse-bc-1`" not in shared[0]
-    assert "warning: seeds share trained models" in capsys.readouterr().out
+    assert "d2bc seeds: warning: seeds share trained models" in capsys.readouterr().err
     for seed, run in ((0, "mse-bc-1"), (0, "mse-bc-ema-1")):  # now every model is its own
         (dirs[seed] / "runs" / run / "metrics.jsonl").write_text(epochs([0.45, 0.25], 10.0))
     again = write_seeds(Stub(), dirs, tmp_path / "again").read_text()

@@ -34,6 +34,7 @@ seed by seed, the way `--against` sets rows beside one row.
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -429,7 +430,8 @@ def write_seeds(
     training = _training_figure(out, folders, title)
     shared = shared_models(folders)
     if shared:
-        print(f"seeds {experiment.name}: warning: seeds share trained models: {'; '.join(shared)}")
+        print(f"d2bc seeds: warning: seeds share trained models: {'; '.join(shared)}",
+              file=sys.stderr)  # fmt: skip
         shared = ["**These seeds share trained models**: the same loss at every epoch in "
                   + "; ".join(shared) + ". A spread over these seeds understates the models' "
                   "own spread.", ""]  # fmt: skip
