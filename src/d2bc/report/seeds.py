@@ -345,14 +345,23 @@ def plot_seeds(path: Path, rows: Sequence[dict], seeds: Sequence[int], title: st
     save_figure(fig, path)
 
 
-def _training_figure(out: Path, folders: Sequence[SeedFolder], title: str) -> list[str]:
-    """OUT/figures/training.png from every folder's runs/RUN/metrics.jsonl (kept copies keep
-    them), and its Markdown; nothing where no folder has them."""
-    curves: dict[str, dict[str, list[dict]]] = {}
-    for f in folders:  # a seed's parts share its panel
+Curves = dict[str, list[dict]]  # run -> its per-epoch rows (`run_curves`)
+
+
+def folder_curves(folder: SeedFolder) -> Curves:
+    """Every run's per-epoch rows under the folder's runs/ (kept copies keep metrics.jsonl)."""
+    return run_curves(folder.path, [p.name for p in sorted((folder.path / "runs").glob("*/"))])
+
+
+def _training_figure(
+    out: Path, folders: Sequence[SeedFolder], curves_of: Sequence[Curves], title: str
+) -> list[str]:
+    """OUT/figures/training.png from every folder's curves, and its Markdown; nothing where
+    no folder has them."""
+    curves: dict[str, Curves] = {}
+    for f, by_run in zip(folders, curves_of, strict=True):  # a seed's parts share its panel
         panel = f"seed {f.seed}, {f.arm}" if f.arm else f"seed {f.seed}"
-        runs = [p.name for p in sorted((f.path / "runs").glob("*/"))]
-        curves.setdefault(panel, {}).update(run_curves(f.path, runs))
+        curves.setdefault(panel, {}).update(by_run)
     curves = {panel: by_run for panel, by_run in curves.items() if by_run}
     if not curves:
         return []
@@ -362,16 +371,15 @@ def _training_figure(out: Path, folders: Sequence[SeedFolder], title: str) -> li
             "![training](figures/training.png)", ""]  # fmt: skip
 
 
-def shared_models(folders: Sequence[SeedFolder]) -> list[str]:
+def shared_models(folders: Sequence[SeedFolder], curves_of: Sequence[Curves]) -> list[str]:
     """Runs of two different seeds with the same loss at every epoch (timings aside): one
     model trained twice, so those seeds are not independent in it. A page that pools them
     says so. (Before `experiments.common.training_seed`, seed 1's model 0 of a
     route-conditioned preset was seed 0's model 1.)"""
     first: dict[str, tuple[SeedFolder, str]] = {}
     found = []
-    for f in folders:
-        runs = [p.name for p in sorted((f.path / "runs").glob("*/"))]
-        for run, epochs in run_curves(f.path, runs).items():
+    for f, by_run in zip(folders, curves_of, strict=True):
+        for run, epochs in by_run.items():
             key = json.dumps([{k: v for k, v in e.items() if k not in TIMING_FIELDS}
                               for e in epochs], sort_keys=True)  # fmt: skip
             if key not in first:
@@ -427,8 +435,9 @@ def write_seeds(
     presets = "/".join(dict.fromkeys(f.preset for f in folders))
     title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
     plot_seeds(figure, rows, seeds, title)
-    training = _training_figure(out, folders, title)
-    shared = shared_models(folders)
+    curves_of = [folder_curves(f) for f in folders]  # read once, for the figure and the check
+    training = _training_figure(out, folders, curves_of, title)
+    shared = shared_models(folders, curves_of)
     if shared:
         print(f"d2bc seeds: warning: seeds share trained models: {'; '.join(shared)}",
               file=sys.stderr)  # fmt: skip
