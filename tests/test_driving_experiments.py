@@ -251,7 +251,9 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
     )  # fmt: skip
     monkeypatch.setitem(FREE.presets, "tiny", tiny)
     out = tmp_path / "free"
-    assert FREE.reproduce(tiny_args(out, "tiny")) == 0
+    args = tiny_args(out, "tiny")
+    args.inference_precision = "fp32"
+    assert FREE.reproduce(args) == 0
     store = EpisodeStore.open(out / "data" / "train.zarr")
     assert store.num_episodes == 2 and store.spec.obs_shape == (48, 48, 3)
     rows = read_csv(out / "rollouts.csv")
@@ -297,11 +299,14 @@ def test_route_free_end_to_end_with_transfer(tmp_path, monkeypatch):
         assert (out / "figures" / f"{figure}.png").is_file(), figure
     compute = json.loads((out / "compute.json").read_text())
     assert set(compute["methods"]) == {"MSE-BC", "Diffusion-BC", "Diffusion-2BC"}
+    # timed as the rollouts ran: at the evaluation's --inference-precision, named on the page
+    assert {m["inference_precision"] for m in compute["methods"].values()} == {"fp32"}
+    assert "s (fp32) |" in page
     assert {"kerb_distance_m", "end_junction"} <= set(rows[0])
     assert all(float(r["kerb_distance_m"]) <= float(r["distance_m"]) + 1e-6 for r in rows)
     # Rerunning finds everything done: same rollouts, nothing retrained or re-evaluated.
     before = (out / "rollouts.jsonl").read_text()
-    FREE.reproduce(tiny_args(out, "tiny"))
+    FREE.reproduce(args)
     assert (out / "rollouts.jsonl").read_text() == before
     # The dataset's junction coverage is written with it; the probe reads the runs.
     coverage = read_csv(out / "data" / "coverage.csv")

@@ -445,7 +445,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 diffusion = [c for c in best if _sampler_family(c) == "diffusion"]
                 sweep(log, f"sampler-{name}", diffusion, ["Town01"], sampled, progress, executor)
         write_csv(out / "rollouts.csv", log.rows)
-        self.compute_stage(out, runs, exp)
+        self.compute_stage(out, runs, exp, ctx.inference_precision)
         if exp.probe and not self.route_conditioned:
             probe_ctx = replace(ctx, out=out / "probe")
             config = ProbeConfig(samples=exp.probe_samples, seed=seed)
@@ -457,9 +457,13 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                                        [(c, t) for c in best for t in towns], config)  # fmt: skip
         return log
 
-    def compute_stage(self, out: Path, runs: list[Path], exp: DrivingPreset) -> dict:
+    def compute_stage(
+        self, out: Path, runs: list[Path], exp: DrivingPreset, precision: str | None = None
+    ) -> dict:
         """Measured cost per method: training seconds per 10 epochs (mean over its runs' epochs)
-        and inference seconds per 100 single-vehicle steps (final policy, after a warm-up)."""
+        and inference seconds per 100 single-vehicle steps (final policy, after a warm-up), at
+        the evaluation's inference precision (`precision`; None: the saved one), as the rollouts
+        ran."""
         device = resolve_device("auto")
         table: dict[str, dict] = {}
         for run in map(Path, runs):
@@ -469,7 +473,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             entry = table.setdefault(method, {"epoch_seconds": [], "policy": str(policy_dir)})
             entry["epoch_seconds"] += seconds
         for entry in table.values():
-            policy = load_policy(entry["policy"], device)
+            policy = load_policy(entry["policy"], device, precision)
+            entry["inference_precision"] = precision_name(policy.config.inference_precision,
+                                                          policy.device)  # fmt: skip
             obs = torch.randint(0, 256, (1, *policy.config.obs_shape), dtype=torch.uint8)
             generator = torch.Generator(device=policy.device).manual_seed(0)
             for _ in range(5):

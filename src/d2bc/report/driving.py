@@ -466,8 +466,12 @@ def compute_table(out: Path) -> str:
         entry = data["methods"].get(method)
         paper = paper_values.COMPUTE.get(method.split(" (")[0])
         if entry and paper:
+            # Folders written before the precision was recorded say nothing of it.
+            precision = (
+                f" ({entry['inference_precision']})" if "inference_precision" in entry else ""
+            )
             lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s",
-                          f"{entry['inference_s_per_100_steps']:.2f} s",
+                          f"{entry['inference_s_per_100_steps']:.2f} s{precision}",
                           f"{paper[0]} min", f"{paper[1]} s"])  # fmt: skip
     header = [
         "method",
