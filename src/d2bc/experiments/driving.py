@@ -12,7 +12,7 @@ DIR/rollouts.jsonl groups            sweep (every checkpoint, Town01), transfer 
                                      (Fig. 6), variant-<termination> (the selected checkpoints
                                      under the other termination variant), sampler-<name> (each
                                      method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10)
-DIR/compute.json                     training s / 10 epochs, inference s / 100 steps, hardware
+DIR/compute.json                     train s / 10 epochs, inference s / 100 steps, precision, hardware
 DIR/report.md, DIR/figures/          the tables beside the paper's and all figures
 """
 
