@@ -466,12 +466,10 @@ def compute_table(out: Path) -> str:
         entry = data["methods"].get(method)
         paper = paper_values.COMPUTE.get(method.split(" (")[0])
         if entry and paper:
-            # Folders written before the precision was recorded say nothing of it.
-            precision = (
-                f" ({entry['inference_precision']})" if "inference_precision" in entry else ""
-            )
-            lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s",
-                          f"{entry['inference_s_per_100_steps']:.2f} s{precision}",
+            speed = f"{entry['inference_s_per_100_steps']:.2f} s"
+            if "inference_precision" in entry:  # absent in folders written before it was kept
+                speed += f" ({entry['inference_precision']})"
+            lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s", speed,
                           f"{paper[0]} min", f"{paper[1]} s"])  # fmt: skip
     header = [
         "method",
