@@ -65,6 +65,24 @@ def run_checkpoints(
     return found
 
 
+def select_checkpoints(
+    runs: list[Path], epochs, table_name: Callable[[RunConfig], str] | None = None
+) -> list[Checkpoint]:
+    """The checkpoints of `runs` at `epochs` (every one when None), or one error that names the
+    epochs asked for and those the runs hold."""
+    found = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
+    chosen = [c for c in found if epochs is None or c.epoch in set(epochs)]
+    if not found:
+        raise D2BCError("no run folders given (expected the --out of `d2bc train`)")
+    if not chosen:
+        held = sorted({c.epoch for c in found})
+        raise D2BCError(
+            f"--epochs {' '.join(map(str, sorted(epochs)))}: no such checkpoint in "
+            f"{', '.join(str(r) for r in runs)}; they hold epochs {' '.join(map(str, held))}"
+        )
+    return chosen
+
+
 # What every rollout row holds (d2bc 0.1's rows included): checked when a log is opened, so a
 # damaged or foreign rollouts.jsonl is one error naming the line, not a KeyError in a report.
 ROW_SCHEMA = {"group": str, "method": str, "run": str, "epoch": int, "town": str,

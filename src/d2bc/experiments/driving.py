@@ -78,7 +78,7 @@ from d2bc.evaluate.sweep import (
     Checkpoint,
     RolloutLog,
     fingerprint,
-    run_checkpoints,
+    select_checkpoints,
     sweep,
     top_checkpoints,
 )
@@ -385,9 +385,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         executor = make_executor(ctx.executor, ctx.address, ctx.workers)
         table_name = self.table_names(exp)
-        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
-        if not checkpoints:
-            raise D2BCError(f"no checkpoints in {', '.join(map(str, runs))}")
+        checkpoints = select_checkpoints(runs, None, table_name)
         ids = tuple(env_id(t, self.route_conditioned, exp.bev_palette) for t in TOWNS)
         for ckpt in checkpoints:  # before any rollout: every policy must be one of ours
             check_policy_fits(ckpt.path, ids, f"evaluate {self.name}")
@@ -511,11 +509,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 "policies (carla-free); a route-conditioned policy sees its exit in the route"
             )
         table_name = self.table_names(exp)
-        checkpoints = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
-        if epochs is not None:
-            checkpoints = [c for c in checkpoints if c.epoch in epochs]
-        if not checkpoints:
-            raise D2BCError(f"no checkpoints of epochs {sorted(epochs or [])} in {runs}")
+        checkpoints = select_checkpoints(runs, epochs, table_name)
         ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"probe {self.name}")
@@ -687,12 +681,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                             "guide drives route-free policies (carla-free) by commands")  # fmt: skip
         routes = load_experiment("carla-route")
         route_exp = routes.check(replace(ctx, preset=args.route_preset))
-        checkpoints = [c for run in args.runs
-                       for c in run_checkpoints(Path(run), self.table_names(exp))]  # fmt: skip
-        if args.epochs:
-            checkpoints = [c for c in checkpoints if c.epoch in set(args.epochs)]
-        if not checkpoints:
-            raise D2BCError(f"no checkpoints of epochs {sorted(args.epochs or [])} in {args.runs}")
+        runs = [Path(r) for r in args.runs]
+        checkpoints = select_checkpoints(runs, args.epochs or None, self.table_names(exp))
         ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"guide {self.name}")
