@@ -433,7 +433,7 @@ def write_seeds(
     arms = list(dict.fromkeys(f.arm for f in folders))
     figure = out / "figures" / "seeds.png"
     presets = "/".join(dict.fromkeys(f.preset for f in folders))
-    title = f"{experiment.name} ({presets}): {len(seeds)} seeds"
+    title = f"{experiment.name} ({presets}): {len(seeds)} seed{'' if len(seeds) == 1 else 's'}"
     plot_seeds(figure, rows, seeds, title)
     curves_of = [folder_curves(f) for f in folders]  # read once, for the figure and the check
     training = _training_figure(out, folders, curves_of, title)
