@@ -9,7 +9,7 @@ a kill is dropped and redone).
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -66,14 +66,16 @@ def run_checkpoints(
 
 
 def select_checkpoints(
-    runs: list[Path], epochs, table_name: Callable[[RunConfig], str] | None = None
+    runs: list[Path],
+    epochs: Collection[int] | None,
+    table_name: Callable[[RunConfig], str] | None = None,
 ) -> list[Checkpoint]:
     """The checkpoints of `runs` at `epochs` (every one when None), or one error that names the
     epochs asked for and those the runs hold."""
     found = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
-    chosen = [c for c in found if epochs is None or c.epoch in set(epochs)]
     if not found:
         raise D2BCError("no run folders given (expected the --out of `d2bc train`)")
+    chosen = [c for c in found if epochs is None or c.epoch in set(epochs)]
     if not chosen:
         held = sorted({c.epoch for c in found})
         raise D2BCError(
