@@ -27,6 +27,8 @@ ROWS = {
     ),
     "Diffusion-2BC (exponential per step)": "Diffusion-2BC, alpha per step",
     "Diffusion-2BC (EMA 0.999)": "Diffusion-2BC, EMA",
+    "Flow-BC": "Flow-BC (10 Euler steps)",
+    "Flow-2BC": "Flow-2BC (exponential, 10 Euler steps)",
 }
 SEEDS = ("0", "1")
 PASSES = "T-stem passes (closed loop)"

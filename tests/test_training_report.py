@@ -1,9 +1,11 @@
-"""The Training section: each run's loss terms per epoch, read from RUN/metrics.jsonl."""
+"""The report's measured sections: Training, each run's loss terms per epoch read from
+RUN/metrics.jsonl, and Compute, read from compute.json."""
 
 from __future__ import annotations
 
 import json
 
+from d2bc.report.driving import compute_table
 from d2bc.report.training import last_generative_loss, run_curves, training_section
 
 
@@ -39,3 +41,13 @@ def test_a_folder_of_deterministic_runs_draws_without_a_legend_warning(tmp_path,
     _metrics(tmp_path / "runs" / "mse-0", [{"epoch": 1, "loss": 0.2, "mse": 0.2}])
     assert training_section(tmp_path, {"mse-0": "MSE-BC"}, "t")
     assert not [w for w in recwarn if "legend" in str(w.message)]
+
+
+def test_the_compute_table_lists_every_timed_method_beside_the_papers_where_it_has_one(tmp_path):
+    """A method the paper did not time (a flow policy) still gets its measured row."""
+    timed = {"train_s_per_10_epochs": 1688.0, "inference_s_per_100_steps": 0.67}
+    methods = {"Flow-BC": {**timed, "inference_precision": "fp32"}, "Diffusion-2BC": timed}
+    (tmp_path / "compute.json").write_text(json.dumps({"hardware": "h", "methods": methods}))
+    rows = [line for line in compute_table(tmp_path).splitlines() if line.startswith("| ")]
+    assert rows[1:] == ["| Diffusion-2BC | 1688 s | 0.67 s | 10 min | 32 s |",
+                        "| Flow-BC | 1688 s | 0.67 s (fp32) |  |  |"]  # fmt: skip

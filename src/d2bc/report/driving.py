@@ -462,15 +462,14 @@ def compute_table(out: Path) -> str:
         return "(no compute.json yet)"
     data = json.loads(path.read_text())
     lines = []
-    for method in _ordered(data["methods"]):
-        entry = data["methods"].get(method)
+    for method in _ordered(data["methods"]):  # every timed method; the paper's where it has one
+        entry = data["methods"][method]
         paper = paper_values.COMPUTE.get(method.split(" (")[0])
-        if entry and paper:
-            speed = f"{entry['inference_s_per_100_steps']:.2f} s"
-            if "inference_precision" in entry:  # absent in folders written before it was kept
-                speed += f" ({entry['inference_precision']})"
-            lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s", speed,
-                          f"{paper[0]} min", f"{paper[1]} s"])  # fmt: skip
+        speed = f"{entry['inference_s_per_100_steps']:.2f} s"
+        if "inference_precision" in entry:  # absent in folders written before it was kept
+            speed += f" ({entry['inference_precision']})"
+        lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s", speed,
+                      f"{paper[0]} min" if paper else "", f"{paper[1]} s" if paper else ""])  # fmt: skip
     header = [
         "method",
         "train / 10 epochs",
