@@ -468,8 +468,8 @@ def compute_table(out: Path) -> str:
         speed = f"{entry['inference_s_per_100_steps']:.2f} s"
         if "inference_precision" in entry:  # absent in folders written before it was kept
             speed += f" ({entry['inference_precision']})"
-        lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s", speed,
-                      f"{paper[0]} min" if paper else "", f"{paper[1]} s" if paper else ""])  # fmt: skip
+        theirs = (f"{paper[0]} min", f"{paper[1]} s") if paper else ("", "")
+        lines.append([method, f"{entry['train_s_per_10_epochs']:.0f} s", speed, *theirs])
     header = [
         "method",
         "train / 10 epochs",
