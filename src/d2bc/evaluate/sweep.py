@@ -75,7 +75,8 @@ def select_checkpoints(
     found = [c for run in runs for c in run_checkpoints(Path(run), table_name)]
     if not found:
         raise D2BCError("no run folders given (expected the --out of `d2bc train`)")
-    chosen = [c for c in found if epochs is None or c.epoch in set(epochs)]
+    wanted = None if epochs is None else set(epochs)
+    chosen = [c for c in found if wanted is None or c.epoch in wanted]
     if not chosen:
         held = sorted({c.epoch for c in found})
         raise D2BCError(

@@ -39,12 +39,17 @@ MAP_COLOURS = np.array(
 )
 
 
+def _base_method(name: str) -> str:
+    """A variant's method: "Diffusion-2BC (cosine)" -> "Diffusion-2BC"."""
+    return name.split(" (")[0]
+
+
 def _ordered(names) -> list[str]:
     """Method names in registration order, each method's variants ("Diffusion-2BC (cosine)")
     after it, unknown names last."""
 
     def key(name: str) -> tuple[int, str]:
-        base = name.split(" (")[0]
+        base = _base_method(name)
         return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), name)
 
     return sorted(set(names), key=key)
@@ -464,7 +469,7 @@ def compute_table(out: Path) -> str:
     lines = []
     for method in _ordered(data["methods"]):  # every timed method; the paper's where it has one
         entry = data["methods"][method]
-        paper = paper_values.COMPUTE.get(method.split(" (")[0])
+        paper = paper_values.COMPUTE.get(_base_method(method))
         speed = f"{entry['inference_s_per_100_steps']:.2f} s"
         if "inference_precision" in entry:  # absent in folders written before it was kept
             speed += f" ({entry['inference_precision']})"
