@@ -22,9 +22,11 @@ from d2bc.evaluate.probe import (
     CATEGORIES,
     ProbeConfig,
     classify,
+    coverage,
     decisive,
     mean_steerer,
     mixture_steerer,
+    mode_shares,
     pooled,
     probe,
     record_frames,
@@ -143,6 +145,95 @@ def test_probe_validated_on_a_mixture_of_experts_and_on_their_mean(frames01):
     assert all(g["commitment"] == 1.0 for g in found.values())
 
 
+# ------------------------------------------------- calibration on noisy known policies
+def _ambiguous_stem_references(frames) -> np.ndarray:
+    stems = np.array([a.t_stem for a in frames.approaches])[frames.approach]
+    return frames.references[frames.ambiguous & stems][:, :2]  # T-stems: left, right
+
+
+def _noisy(references: np.ndarray, how: str, sd: float, seed: int, samples: int = 64):
+    """(F, S) steering of a known policy, blurred by N(0, sd): `mixture` of the two exits
+    50/50, their `mean`, one exit (`single`, the left) or `straight` ahead (0)."""
+    rng = np.random.default_rng(seed)
+    f = len(references)
+    if how == "mixture":
+        centre = references[np.arange(f)[:, None], rng.integers(2, size=(f, samples))]
+    else:
+        value = {"mean": references.mean(1), "single": references[:, 0],
+                 "straight": np.zeros(f)}[how]  # fmt: skip
+        centre = np.repeat(value[:, None], samples, axis=1)
+    return centre + rng.normal(0.0, sd, (f, samples))
+
+
+def _calibration_failures(commitment, references: np.ndarray) -> list[str]:
+    """The criteria a commitment measure must meet on the recorded T-stem frames, for every
+    noise sd from 0 to half the median gap of the exits' references (where two blurred modes
+    just stay apart); returns those it fails."""
+    gaps = references[:, 1] - references[:, 0]
+    failures = []
+    for k, sd in enumerate(np.linspace(0.0, np.median(gaps) / 2, 9)):
+        mixture = commitment(_noisy(references, "mixture", sd, k), references)
+        mean = commitment(_noisy(references, "mean", sd, 100 + k), references)
+        if not mixture > mean:
+            failures.append(f"sd {sd:.3f}: mixture {mixture:.3f} not above mean {mean:.3f}")
+        if sd <= np.median(gaps) / 4 and not mixture - mean >= 0.5:
+            failures.append(f"sd {sd:.3f}: mixture {mixture:.3f}, mean {mean:.3f}: margin < 0.5")
+    return failures
+
+
+def _mode_commitment(steer, references):
+    return float(mode_shares(steer, _with_straight(references))[:, :3].sum(1).mean())
+
+
+def _band_commitment(steer, references):
+    return float(classify(steer, _with_straight(references), 1 / 3)[:, :3].sum(1).mean())
+
+
+def _with_straight(references):  # the probe's (F, 3) layout: left, right, straight (none)
+    return np.column_stack([references, np.full(len(references), np.nan)])
+
+
+def test_commitment_tells_a_noisy_mixture_of_the_exits_from_their_noisy_mean(frames01):
+    """On the real ambiguous T-stem frames (the expert's gaps 0.15-0.27), with the probe's
+    own classification: the fitted mode shares pass every criterion; the band reading (d2bc
+    0.2's commitment) fails them, scoring the noisy mean above the noisy mixture."""
+    references = _ambiguous_stem_references(frames01)
+    assert len(references) >= 30
+    gaps = references[:, 1] - references[:, 0]
+    assert gaps.min() > 0.14 and np.median(gaps) < 0.25
+    assert _calibration_failures(_mode_commitment, references) == []
+    band = _calibration_failures(_band_commitment, references)
+    assert any("not above" in f for f in band), band
+
+
+def test_straight_ahead_is_no_mode_and_one_exit_commits_without_covering(frames01):
+    references = _ambiguous_stem_references(frames01)
+    full = _with_straight(references)
+    assert _mode_commitment(_noisy(references, "straight", 0.0, 0), references) < 0.25
+    quarter = np.median(references[:, 1] - references[:, 0]) / 4
+    for sd in (0.0, quarter / 2, quarter):
+        one = mode_shares(_noisy(references, "single", sd, 1), full)
+        both = mode_shares(_noisy(references, "mixture", sd, 2), full)
+        straight = _mode_commitment(_noisy(references, "straight", sd, 3), references)
+        assert one[:, :3].sum(1).mean() > 0.9 and both[:, :3].sum(1).mean() > 0.9
+        assert one[:, 0].mean() > 0.9  # its mass is the left exit's
+        assert coverage(one, full).mean() < 0.1 < 0.9 < coverage(both, full).mean()
+        assert straight < 0.5
+
+
+def test_mode_shares_by_hand():
+    """Samples on the references commit; samples on their midpoint average; beyond the
+    outer exit is outside; a deterministic value within a quarter gap of an exit commits."""
+    refs = np.array([[0.0, 0.2, np.nan]] * 4)
+    steer = np.array([[0.0] * 5 + [0.2] * 5, [0.1] * 10, [0.4] * 10, [0.04] * 10])
+    shares = mode_shares(steer, refs)
+    np.testing.assert_allclose(shares[0], [0.5, 0.5, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(shares[1], [0, 0, 0, 1, 0], atol=1e-6)
+    np.testing.assert_allclose(shares[2], [0, 0, 0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(shares[3], [1, 0, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(coverage(shares, refs), [1, 0, 0, 0], atol=1e-6)
+
+
 def test_probe_is_deterministic_and_refuses_a_wrong_steerer(frames01):
     a = probe(frames01, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
     b = probe(frames01, mixture_steerer(CONFIG), CONFIG).approach_rows(CONFIG)
@@ -256,3 +347,49 @@ def test_sides_read_steering_beyond_every_mode_as_the_outer_exit():
     assert sides(np.array([[-0.7, 0.05]]), np.array([[-0.6, np.nan, 0.0]]), 1 / 3).tolist() == [
         [0, 2]
     ]
+
+
+def test_closed_loop_reads_known_lost_drivers_as_lost_and_the_experts_never(town01):
+    """At Town01's first T-stem (junction 26), from 40 m before it: the left and right
+    experts leave by their exits; a car steering their average, and one steering straight
+    ahead, end at the stem and read as lost with the default window; at 4 m or 8 m past the
+    entry both still read as an exit, which is why no such window is a default."""
+    from d2bc.envs.driving.expert import PIDExpert
+    from d2bc.envs.driving.junctions import extend
+    from d2bc.envs.driving.routes import route_from_nodes
+    from d2bc.evaluate.closed_loop import WINDOW_AFTER_M
+    from d2bc.experiments.driving import DrivingPreset
+
+    stem = next(a for a in junction_approaches(town01) if a.t_stem)
+    assert stem.junction == 26
+    rng = np.random.default_rng(0)
+    lead = extend(town01, [stem.entry], 40.0, rng, forward=False)
+    routes = {m.kind: route_from_nodes(town01, extend(town01, [*lead, *m.nodes[1:]], 30.0, rng,
+                                                      forward=True)) for m in stem.exits}  # fmt: skip
+
+    def outcomes(after_m: float) -> list[str]:
+        left, right = PIDExpert(routes["left"].xy), PIDExpert(routes["right"].xy)
+        avg_l, avg_r, ahead = (PIDExpert(routes[k].xy) for k in ("left", "right", "left"))
+
+        def average(state):
+            return 0.5 * (np.asarray(avg_l.act(state)) + np.asarray(avg_r.act(state)))
+
+        def straight(state):
+            action = np.array(ahead.act(state), np.float64)
+            action[0] = 0.0
+            return action
+
+        config = ProbeConfig(samples=4, after_m=after_m)
+        recorder = _drive_watched(town01, config, [left.act, right.act, average, straight],
+                                  routes["left"])  # fmt: skip
+        at = {p.env: p.outcome for p in recorder.passes
+              if recorder.approaches[p.approach].name == stem.name}  # fmt: skip
+        return [at[i] for i in range(4)]
+
+    preset_default = DrivingPreset.__dataclass_fields__["closed_loop_after_m"].default
+    assert preset_default == WINDOW_AFTER_M
+    assert outcomes(WINDOW_AFTER_M) == ["left", "right", "lost", "lost"]
+    for short in (4.0, 8.0):
+        found = outcomes(short)
+        assert found[:2] == ["left", "right"]
+        assert all(o in ("left", "right") for o in found[2:]), (short, found)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from d2bc.report.driving import compute_table
 from d2bc.report.training import last_generative_loss, run_curves, training_section
 
@@ -51,3 +53,29 @@ def test_the_compute_table_lists_every_timed_method_beside_the_papers_where_it_h
     rows = [line for line in compute_table(tmp_path).splitlines() if line.startswith("| ")]
     assert rows[1:] == ["| Diffusion-2BC | 1688 s | 0.67 s | 10 min | 32 s |",
                         "| Flow-BC | 1688 s | 0.67 s (fp32) |  |  |"]  # fmt: skip
+
+
+def _checkpoint(epoch: int, mean: float, std: float, rollouts: int = 5, group: str = "sweep"):
+    return {"group": group, "town": "Town01", "method": "Diffusion-BC", "run": "diffusion-bc-0",
+            "epoch": epoch, "rollouts": rollouts, "distance_mean": mean, "distance_std": std,
+            "distance_min": mean - std, "distance_max": mean + std}  # fmt: skip
+
+
+def test_the_paper_rule_names_a_tie_between_its_top_two_and_the_last_epoch_is_reported():
+    """Seed 0's exponential peak: epoch 6 over epoch 8 by 0.026 m at the same 232 m stop,
+    a tie; a peak clear of its runner-up by many standard errors is not; the table adds
+    every method at the last epoch, whatever the rule picked."""
+    from d2bc.report.driving import free_table, selection_note, tie_margin
+
+    tied = [_checkpoint(6, 232.126, 0.4), _checkpoint(8, 232.100, 0.5), _checkpoint(4, 120.0, 9)]
+    assert selection_note(tied, "sweep", "Town01", "Diffusion-BC").startswith("tie with ep 8")
+    clear = [_checkpoint(6, 300.0, 5.0), _checkpoint(8, 232.1, 5.0)]
+    assert selection_note(clear, "sweep", "Town01", "Diffusion-BC").startswith("clear of ep 8")
+    # the margin: Welch's 95% half-width over rollouts (population sd in the table), >= 1%
+    assert tie_margin(*clear) == pytest.approx(1.96 * (2 * 25 / 4) ** 0.5)
+    assert tie_margin(_checkpoint(1, 500, 0), _checkpoint(2, 499, 0)) == pytest.approx(5.0)
+    assert selection_note(tied[:1], "sweep", "Town01", "Diffusion-BC") == ""
+    page = free_table(tied)
+    assert "tie with ep 8" in page
+    (last,) = [line for line in page.splitlines() if "at the last epoch" in line]
+    assert "232.1 (ep 8)" in last

@@ -76,6 +76,13 @@ from d2bc.evaluate.stats import bootstrap_ci
 MODE_COLUMNS = 3  # CATEGORIES[:3] are the exits' modes
 KINDS = CATEGORIES[:MODE_COLUMNS]  # the column order of ProbeFrames.references
 LOST_M = 6.0  # a car this far from every exit's route has left the approach (half a road)
+# Where a pass's window ends past the entry by default (`ProbeConfig.after_m` of a watched
+# rollout). Known drivers at Town01's first T-stem (junction 26; tests/test_probe.py): a car
+# steering the left and right experts' average, or straight ahead, is nearer one exit's route
+# than the other's at 4 m and 8 m past the entry, and reads as that exit; at 12 m it is
+# `LOST_M` from both and reads as lost, as it is. The experts read as their exits at every
+# window. So no window shorter than this is a default. This project's choice.
+WINDOW_AFTER_M = 12.0
 
 
 def approach_leads(town: Town, approaches: tuple[Approach, ...], metres: float) -> dict:

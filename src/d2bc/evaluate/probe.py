@@ -9,11 +9,17 @@ these reference steerings define the modes, never the policy.
 
     frame f, exits e = 1..k sorted by reference steering r_1 < ... < r_k
     decisive     the smallest gap between neighbouring r_e is at least `min_gap`
-    mode e       r_e - band * gap_left(e) <= steer <= r_e + band * gap_right(e)
-                 (an outer side uses its inner gap; band 1/3 leaves the middle third free)
-    averaging    between r_1 and r_k but in no mode
-    outside      beyond every mode
-    commitment   the share of samples in some mode (1: a mixture of the experts; 0: their mean)
+    commitment   the share of the samples' mass in some exit's mode (`mode_shares`: a mixture
+                 of Gaussians centred on the references, their midpoints and beyond the ends,
+                 its weights and one shared width fitted to the frame's samples); the rest is
+                 averaging (the midpoints) or outside (beyond the ends). 1: a mixture of the
+                 experts, noisy or not; 0: their mean, noisy or not
+    coverage     how evenly the committed mass splits over the exits (Pielou's evenness:
+                 1 an even split, 0 one exit): a one-exit policy commits without covering
+    band reading each sample by the band it falls in, r_e - band * gap_left(e) <= steer <=
+                 r_e + band * gap_right(e) (`classify`; d2bc 0.2's commitment, kept as
+                 `band_commitment`). It cannot tell a noisy mixture from a noisy mean:
+                 noise moves the mean's samples into the bands (tests/test_probe.py)
 
 A decisive frame is *ambiguous* when every exit's recording was at nearly the same poses over
 its whole frame stack (within `alike_m` = 0.5 m and `alike_deg` = 5 deg, under a pixel at 64 px):
@@ -216,7 +222,10 @@ def decisive(references: np.ndarray, min_gap: float) -> np.ndarray:
 
 
 def classify(steer: np.ndarray, references: np.ndarray, band: float) -> np.ndarray:
-    """(F, S) steering samples -> (F, 5) shares of CATEGORIES per frame."""
+    """(F, S) steering values -> (F, 5) shares of CATEGORIES per frame, each value read by the
+    band it falls in. Right for one value (the closed-loop probe's executed steering); for a
+    frame's samples `mode_shares` is the measure, since noise carries a policy's mass across
+    bands and a noisy mean of the exits lands in their bands as often as a noisy mixture."""
     shares = np.zeros((len(steer), len(CATEGORIES)))
     for i, (samples, r) in enumerate(zip(steer, references, strict=True)):
         kinds = [k for k in range(3) if np.isfinite(r[k])]
@@ -234,6 +243,83 @@ def classify(steer: np.ndarray, references: np.ndarray, band: float) -> np.ndarr
         shares[i, 3] = between.mean()
         shares[i, 4] = 1.0 - in_mode.mean() - shares[i, 3]
     return shares
+
+
+def mode_centres(references: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 3) references -> (F, 7) mixture centres and (F, 7) their CATEGORIES index (-1:
+    unused). For exits r_1 < ... < r_k with gaps g_j: one centre outside each end (half the
+    outer gap beyond), each exit's reference, and the midpoint of each pair of neighbours."""
+    centres = np.full((len(references), 7), np.nan)
+    labels = np.full((len(references), 7), -1, np.int64)
+    out, between = CATEGORIES.index("outside"), CATEGORIES.index("averaging")
+    for i, r in enumerate(references):
+        order = sorted((k for k in range(3) if np.isfinite(r[k])), key=lambda k: r[k])
+        values = r[order]
+        gaps = np.diff(values)
+        c = [values[0] - gaps[0] / 2]
+        lab = [out]
+        for j, kind in enumerate(order):
+            c.append(values[j])
+            lab.append(kind)
+            if j < len(gaps):
+                c.append(values[j] + gaps[j] / 2)
+                lab.append(between)
+        c.append(values[-1] + gaps[-1] / 2)
+        lab.append(out)
+        centres[i, : len(c)], labels[i, : len(lab)] = c, lab
+    return centres, labels
+
+
+def mode_shares(steer: np.ndarray, references: np.ndarray, iterations: int = 200) -> np.ndarray:
+    """(F, S) steering samples -> (F, 5) the share of each frame's sample mass in each exit's
+    mode, between the modes (averaging) and beyond them (outside), in CATEGORIES' layout.
+
+    The samples are fitted, by maximum likelihood (EM: Dempster, Laird & Rubin 1977), with a
+    mixture of Gaussians whose centres are fixed by the expert (`mode_centres`: the exits'
+    references, their midpoints and one beyond each end) and share one width; only the
+    weights and the width are estimated, so a mode's place comes from the expert, never from
+    the policy. This is the mixing-proportion problem with known components (Redner & Walker
+    1984, sec. 4): each weight is the share of the mass that component explains. A noisy
+    mixture of the exits is explained by the exits' components and a noisy mean by the
+    midpoint's, whatever the noise, as long as the data tell the shapes apart (two equal
+    modes blurred by an sd of half their gap merge into one flat top). A deterministic
+    policy's samples (all equal) sit on their nearest centre: within a quarter gap of an exit
+    they commit to it."""
+    steer = np.asarray(steer, np.float64)
+    centres, labels = mode_centres(references)
+    used = labels >= 0
+    gaps = np.array([np.min(np.diff(np.sort(r[np.isfinite(r)]))) for r in references])
+    floor = 0.01 * gaps[:, None]  # the width never collapses onto one value
+    weights = used / used.sum(1, keepdims=True)
+    width = np.maximum(steer.std(1, keepdims=True), floor)
+    dist2 = (steer[:, :, None] - np.nan_to_num(centres)[:, None, :]) ** 2  # (F, S, 7)
+    with np.errstate(divide="ignore"):
+        for _ in range(iterations):
+            log = np.log(weights)[:, None, :] - 0.5 * dist2 / width[:, :, None] ** 2
+            log = np.where(used[:, None, :], log, -np.inf)
+            log -= log.max(2, keepdims=True)
+            resp = np.exp(log)
+            resp /= resp.sum(2, keepdims=True)
+            weights = resp.mean(1)
+            width = np.sqrt((resp * dist2).sum((1, 2)) / steer.shape[1])[:, None]
+            width = np.maximum(width, floor)
+    shares = np.zeros((len(steer), len(CATEGORIES)))
+    for c in range(len(CATEGORIES)):
+        shares[:, c] = np.where(labels == c, weights, 0.0).sum(1)
+    return shares
+
+
+def coverage(shares: np.ndarray, references: np.ndarray) -> np.ndarray:
+    """(F, 5) shares -> (F,) how evenly the committed mass splits over the frame's exits:
+    Pielou's evenness (1966), the Shannon entropy of the exits' shares over its maximum,
+    log k. 1: every exit equally; 0: one exit only (or no mass in any mode)."""
+    exits = shares[:, : CATEGORIES.index("averaging")]
+    k = np.isfinite(references).sum(1)
+    total = exits.sum(1, keepdims=True)
+    p = np.where(total > 1e-9, exits / np.maximum(total, 1e-12), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        entropy = -np.where(p > 0, p * np.log(p), 0.0).sum(1)
+    return np.where((total[:, 0] > 1e-9) & (k > 1), entropy / np.log(np.maximum(k, 2)), 0.0)
 
 
 Steerer = Callable[[ProbeFrames], np.ndarray]  # frames -> (F, S) steering samples
@@ -284,14 +370,23 @@ def mean_steerer(config: ProbeConfig) -> Steerer:
 @dataclass
 class ProbeResult:
     town: str
-    shares: np.ndarray  # (F, 5) per frame
+    shares: np.ndarray  # (F, 5) per frame: `mode_shares` of the samples
     frames: ProbeFrames
     seconds: float  # spent in the steerer
+    band_shares: np.ndarray | None = None  # (F, 5) `classify`: the 0.2 probe's band reading
+
+    @property
+    def coverage(self) -> np.ndarray:
+        """(F,) `coverage` of each frame's mode shares."""
+        return coverage(self.shares, self.frames.references)
 
     def approach_rows(self, config: ProbeConfig) -> list[dict]:
         """One row per approach and frame set (every decisive frame; the ambiguous ones alone):
-        mean shares over its frames, commitment with its 95% CI."""
+        mean shares over its frames, commitment with its 95% CI, coverage, and the band
+        reading's commitment (`band_commitment`, the measure of d2bc 0.2's pages)."""
         rows = []
+        spread = self.coverage
+        bands = self.band_shares if self.band_shares is not None else self.shares
         sets = (("decisive", np.ones(len(self.frames), bool)), ("ambiguous", self.frames.ambiguous))
         for (frame_set, chosen), (a_index, approach) in itertools.product(
             sets, enumerate(self.frames.approaches)
@@ -315,6 +410,8 @@ class ProbeResult:
                 {c: round(float(v), 4) for c, v in zip(CATEGORIES, shares.mean(0), strict=True)}
             )
             row.update(commitment=round(float(committed.mean()), 4), ci_low=lo, ci_high=hi)
+            row.update(coverage=round(float(spread[mine].mean()), 4),
+                       band_commitment=round(float(bands[mine, :3].sum(1).mean()), 4))  # fmt: skip
             rows.append(row)
         return rows
 
@@ -327,12 +424,16 @@ def pooled(
     if not chosen:
         nan = float("nan")
         return {"approaches": 0, "frames": 0, **dict.fromkeys(CATEGORIES, nan),
-                "commitment": nan, "ci_low": nan, "ci_high": nan}  # fmt: skip
+                "commitment": nan, "ci_low": nan, "ci_high": nan, "coverage": nan,
+                "band_commitment": nan}  # fmt: skip
     committed = np.array([r["commitment"] for r in chosen])
     lo, hi = _bootstrap(committed, config.seed, config.bootstrap)
     out = {"approaches": len(chosen), "frames": sum(r["frames"] for r in chosen)}
     out.update({c: round(float(np.mean([r[c] for r in chosen])), 4) for c in CATEGORIES})
     out.update(commitment=round(float(committed.mean()), 4), ci_low=lo, ci_high=hi)
+    for name in ("coverage", "band_commitment"):  # absent from the rows of d2bc 0.2's parts
+        if all(name in r and r[name] not in ("", None) for r in chosen):
+            out[name] = round(float(np.mean([float(r[name]) for r in chosen])), 4)
     return out
 
 
@@ -367,7 +468,11 @@ def probe(frames: ProbeFrames, steerer: Steerer, config: ProbeConfig) -> ProbeRe
     if steer.shape[0] != len(frames):
         raise D2BCError(f"probe: the steerer gave {steer.shape[0]} rows for {len(frames)} frames")
     return ProbeResult(
-        frames.town, classify(steer, frames.references, config.band), frames, seconds
+        frames.town,
+        mode_shares(steer, frames.references),
+        frames,
+        seconds,
+        classify(steer, frames.references, config.band),
     )
 
 
@@ -390,9 +495,12 @@ __all__ = [
     "ProbeFrames",
     "ProbeResult",
     "classify",
+    "coverage",
     "decisive",
     "mean_steerer",
     "mixture_steerer",
+    "mode_centres",
+    "mode_shares",
     "policy_steerer",
     "pooled",
     "probe",

@@ -166,8 +166,10 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--closed-loop", action="store_true",
                    help="probe the policy's own frames: watch the preset's several-start "
                    "rollouts at every approach (closed_loop.md)")  # fmt: skip
-    p.add_argument("--after-m", type=float, default=4.0,
-                   help="the window ends this many metres past the junction entry (default 4)")  # fmt: skip
+    p.add_argument("--after-m", type=float, default=None,
+                   help="the window ends this many metres past the junction entry (default 4; "
+                   "with --closed-loop 12, the shortest that reads a car lost between the "
+                   "exits as lost)")  # fmt: skip
     text = ("the quality-versus-latency curve: each trained policy under each sampler it "
             "takes (DDPM, Diffusion-X, DDIM, flow Euler steps), its task's quality beside "
             "milliseconds per action on this machine")  # fmt: skip
@@ -204,9 +206,10 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--closed-loop", action="store_true",
                    help="also drive the guided rollouts again watched at every junction "
                    "(the closed-loop probe, in OUT/closed-loop/)")  # fmt: skip
-    p.add_argument("--after-m", type=float, default=4.0,
+    p.add_argument("--after-m", type=float, default=None,
                    help="with --closed-loop: the window ends this many metres past the "
-                   "junction entry (default 4)")  # fmt: skip
+                   "junction entry (default 12, the shortest that reads a car lost between "
+                   "the exits as lost)")  # fmt: skip
     text = ("put several `reproduce` folders of one experiment and preset, one seed each, side "
             "by side: each seed's headline numbers, their mean and spread, beside the paper's")  # fmt: skip
     p = sub.add_parser("seeds", help=text, description=text)

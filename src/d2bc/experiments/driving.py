@@ -58,7 +58,7 @@ from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.envs.driving.town import Town
 from d2bc.errors import D2BCError
 from d2bc.evaluate import closed_loop
-from d2bc.evaluate.closed_loop import JunctionRecorder
+from d2bc.evaluate.closed_loop import WINDOW_AFTER_M, JunctionRecorder
 from d2bc.evaluate.commands import Guidance, command_labeller
 from d2bc.evaluate.executors import make_executor
 from d2bc.evaluate.parts import Parts, piece_key
@@ -172,11 +172,12 @@ class DrivingPreset:
     # The closed-loop probe (`closed_loop`) of each method's best Town01 checkpoint on the
     # several-start rollouts, in both towns (DIR/closed-loop/), in evaluate; needs multi_start.
     closed_loop_probe: bool = False
-    # Where its window ends past the entry (`ProbeConfig.after_m`, `--after-m`): 12 m, since at
-    # 4 m a car still steering between the exits is nearer one exit's route than the other's
-    # and reads as a turn (Diffusion-2BC, quick preset, seed 0: 10 "right turns" at 4 m, of which
-    # 1 remained at 12 m; docs/results/junction-probe.md, "Closed loop"). This project's choice.
-    closed_loop_after_m: float = 12.0
+    # Where its window ends past the entry (`ProbeConfig.after_m`, `--after-m`): 12 m
+    # (`closed_loop.WINDOW_AFTER_M`), since at 4 m a car still steering between the exits is
+    # nearer one exit's route than the other's and reads as a turn (Diffusion-2BC, quick
+    # preset, seed 0: 10 "right turns" at 4 m, of which 1 remained at 12 m; known drivers in
+    # tests/test_probe.py). This project's choice.
+    closed_loop_after_m: float = WINDOW_AFTER_M
     probe_samples: int = 64  # steering samples per probe frame (the issue suggests up to 256)
     # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
     # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
@@ -490,7 +491,10 @@ class DrivingExperiment(Experiment[DrivingPreset]):
     def probe(self, args) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)
-        config = ProbeConfig(samples=args.samples, seed=ctx.seed, after_m=args.after_m)
+        after_m = args.after_m
+        if after_m is None:  # the open-loop window, or the one that reads lost cars as lost
+            after_m = WINDOW_AFTER_M if args.closed_loop else ProbeConfig.after_m
+        config = ProbeConfig(samples=args.samples, seed=ctx.seed, after_m=after_m)
         epochs = set(args.epochs) if args.epochs else None
         runs = [Path(r) for r in args.runs]
         stage = self.closed_probe_stage if args.closed_loop else self.probe_stage
@@ -563,7 +567,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         approach_rows, pooled_rows, profile_rows, profiles = [], [], [], []
         bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
         todo = [(c, t) for c in checkpoints for t in towns]
-        settings = {"probe": asdict(config), "inference_precision": ctx.inference_precision}
+        # "measure": a piece of d2bc 0.2 (the band reading as commitment) is refused, not reused
+        settings = {"probe": asdict(config), "inference_precision": ctx.inference_precision,
+                    "measure": "mode-mixture"}  # fmt: skip
         items = [(piece_key(c, t), fingerprint("probe", c, t, settings)) for c, t in todo]
         pieces = Parts(out / "parts", "junction probe").resume(
             items, lambda i: self._probe_piece(ctx, *todo[i], config, bins)
@@ -660,8 +666,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             settings = {"towns": ", ".join(frames), "samples per frame": str(config.samples),
                         "seed": str(ctx.seed), "machine": describe(resolve_device("auto")),
                         "inference precision": ctx.inference_precision or "saved",
-                        "commitment": "the junction probe's share of samples in some exit's "
-                        "mode (`d2bc probe`)"}  # fmt: skip
+                        "commitment": "the junction probe's share of the samples' mass in some "
+                        "exit's mode (`d2bc probe`; d2bc 0.2 read bands instead)"}  # fmt: skip
             page = write_sweep_page(out, rows, columns, settings,
                                     f"{self.name}: samplers, commitment against latency")  # fmt: skip
         print(f"sample-sweep: {page}")
@@ -687,7 +693,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"guide {self.name}")
         guidance = Guidance(samples=args.samples, ranks=args.ranks)
-        watched = ProbeConfig(seed=ctx.seed, after_m=args.after_m)  # checked before any rollout
+        after_m = WINDOW_AFTER_M if args.after_m is None else args.after_m
+        watched = ProbeConfig(seed=ctx.seed, after_m=after_m)  # checked before any rollout
         out = ctx.out
         with one_writer(out):
             log = RolloutLog(out)

@@ -297,15 +297,58 @@ def route_table(rows: Sequence[dict]) -> tuple[str, list[dict]]:
     return markdown_table(header, lines), picked
 
 
-def _best(table: Sequence[dict], group: str, town: str, method: str) -> dict | None:
+def _ranked(table: Sequence[dict], group: str, town: str, method: str) -> list[dict]:
+    """A method's checkpoints in one group and town, best first by the paper's rule (the
+    highest mean distance; the earlier epoch between equal means)."""
     rows = [r for r in table if (r["group"], r["town"], r["method"]) == (group, town, method)]
-    return max(rows, key=lambda r: (r["distance_mean"], -r["epoch"])) if rows else None
+    return sorted(rows, key=lambda r: (-r["distance_mean"], r["epoch"]))
+
+
+def _best(table: Sequence[dict], group: str, town: str, method: str) -> dict | None:
+    ranked = _ranked(table, group, town, method)
+    return ranked[0] if ranked else None
+
+
+def tie_margin(best: dict, second: dict) -> float:
+    """The margin under which the paper's rule picks between ties: the 95% half-width of the
+    difference of the two checkpoints' mean distances (Welch: 1.96 times the root of the
+    summed squared standard errors over their rollouts), at least 1% of the better mean.
+    This project's rule, fixed before any study result."""
+    se2 = sum(
+        float(r["distance_std"]) ** 2 / max(int(r["rollouts"]) - 1, 1) for r in (best, second)
+    )
+    return max(1.96 * float(np.sqrt(se2)), 0.01 * float(best["distance_mean"]))
+
+
+def selection_note(table: Sequence[dict], group: str, town: str, method: str) -> str:
+    """'tie with ep N (difference d < margin m)' when the paper's rule's top two lie within
+    `tie_margin`, else 'clear of ep N (d >= m)'; '' with one checkpoint."""
+    ranked = _ranked(table, group, town, method)
+    if len(ranked) < 2:
+        return ""
+    best, second = ranked[:2]
+    gap = float(best["distance_mean"] - second["distance_mean"])
+    margin = tie_margin(best, second)
+    if gap < margin:
+        return f"tie with ep {second['epoch']} ({gap:.1f} < {margin:.1f} m)"
+    return f"clear of ep {second['epoch']} ({gap:.1f} >= {margin:.1f} m)"
+
+
+def _last(table: Sequence[dict], group: str, town: str, method: str) -> dict | None:
+    """A method's checkpoint of the last epoch its runs share in this group and town (the
+    fixed-epoch comparison beside the paper's rule); its first run's where several ran."""
+    rows = [r for r in table if (r["group"], r["town"], r["method"]) == (group, town, method)]
+    if not rows:
+        return None
+    last = max(int(r["epoch"]) for r in rows)
+    return min((r for r in rows if int(r["epoch"]) == last), key=lambda r: str(r["run"]))
 
 
 FREE_ROWS = (  # (label, cell formatter, index into paper_values.FREE's tuple for that town or None)
     ("mean distance (m)", lambda b: f"{b['distance_mean']:.1f}", 0),
     ("min-max at it (m)", lambda b: f"{b['distance_min']:.1f}-{b['distance_max']:.1f}", 1),
     ("checkpoint", lambda b: f"{b['run']} ep {b['epoch']}", None),
+    ("the rule's top two", lambda b: b.get("selection", ""), None),
     ("distinct decision sequences", lambda b: f"{b['distinct_sequences']}/{b['rollouts']}", None),
     ("route entropy (bits)", lambda b: f"{b['route_entropy_bits']:.2f}", None),
     ("mean pairwise distance (m)", lambda b: f"{b['mean_pairwise_distance_m']:.1f}", None),
@@ -323,6 +366,9 @@ def free_table(table: Sequence[dict]) -> str:
     lines = []
     for town, group, offset in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
         best = {m: _best(table, group, town, m) for m in methods}
+        for m in methods:
+            if best[m]:
+                best[m] = {**best[m], "selection": selection_note(table, group, town, m)}
         for label, fmt, paper_index in FREE_ROWS:
             cells = []
             for m in methods:
@@ -332,6 +378,11 @@ def free_table(table: Sequence[dict]) -> str:
                     "" if paper is None or paper_index is None else paper[offset + paper_index]
                 )
             lines.append([town, label, *cells])
+        if group == "sweep":  # every checkpoint was driven: the same epoch for every method
+            last = {m: _last(table, group, town, m) for m in methods}
+            cells = [x for m in methods for x in (
+                f"{last[m]['distance_mean']:.1f} (ep {last[m]['epoch']})" if last[m] else "", "")]  # fmt: skip
+            lines.append([town, "mean distance at the last epoch (m)", *cells])
     return markdown_table(header, lines)
 
 
@@ -341,6 +392,7 @@ def label_ok(row: dict, label: str) -> bool:
         "mean distance (m)",
         "min-max at it (m)",
         "checkpoint",
+        "the rule's top two",
     )
 
 
@@ -536,7 +588,11 @@ def main_table_section(sweep_rows: list[dict], table: list[dict], route_conditio
         f"Rollouts from one fixed start per town ({horizon}-step horizon). Town01: the checkpoint "
         "with the highest mean distance; Town02: the highest mean among the top Town01 "
         "checkpoints, evaluated unchanged. Our distances are metres; the paper's are a "
-        "simulator coordinate sum. Decision sequences: the junction manoeuvres of each rollout.",
+        "simulator coordinate sum. Decision sequences: the junction manoeuvres of each rollout. "
+        "*The rule's top two*: whether the chosen checkpoint's mean beats the runner-up's by "
+        "more than the margin (the 95% half-width of their difference over rollouts, at least "
+        "1% of the mean); a tie means the rule chose by chance, so compare methods also at the "
+        "last epoch (the last row), where every method is read at the same training length.",
         "",
         free_table(table),
         "",

@@ -43,21 +43,30 @@ def probe_page(
     """Markdown: the pooled table (all approaches, then T-stems), the T-stems apart by how the
     training data took them (`probe.coverage_rows`), and how it was measured."""
     header = ["method", "run", "epoch", "town", "frames of", "scope", "approaches", "frames", "left",
-              "right", "straight", "averaging", "outside", "commitment (95% CI)", "s"]  # fmt: skip
+              "right", "straight", "averaging", "outside", "commitment (95% CI)", "coverage",
+              "band reading", "s"]  # fmt: skip
     rows = [
         [r["method"], r["run"], r["epoch"], r["town"], r["frame_set"], r["scope"],
          r["approaches"], r.get("frames", 0),
          r["left"], r["right"], r["straight"], r["averaging"], r["outside"],
-         f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})", r["seconds"]]
+         f"{r['commitment']:.3f} ({r['ci_low']:.3f}-{r['ci_high']:.3f})",
+         _optional(r, "coverage"), _optional(r, "band_commitment"), r["seconds"]]
         for r in pooled_rows
     ]  # fmt: skip
     lines = [
         "# Junction probe",
         "",
-        "Open loop at every junction approach with more than one way out: the share of "
-        "steering samples in each exit's mode (bands around the expert's own steering for "
-        "that exit), between them (averaging) or beyond them (outside). Commitment is the "
-        "share in some mode: 1 for a 50/50 mixture of the experts, 0 for their mean. "
+        "Open loop at every junction approach with more than one way out: the share of the "
+        "steering samples' mass in each exit's mode, between the modes (averaging) or beyond "
+        "them (outside), from a mixture of Gaussians fitted to each frame's samples whose "
+        "centres are the expert's own steering for each exit, their midpoints and one beyond "
+        "each end (only the weights and one shared width are fitted). Commitment is the mass "
+        "in some mode: 1 for a 50/50 mixture of the experts, 0 for their mean, with or "
+        "without noise up to half the exits' gap. Coverage: how evenly the committed mass "
+        "splits over the exits (Pielou's evenness; 1 an even split, 0 one exit only), "
+        "meaningful where commitment is high. Band reading: the share of samples inside "
+        "bands of a third of the gap around each exit (d2bc 0.2's commitment; a noisy mean "
+        "of the exits scores as high as a noisy mixture on it). "
         "Frames of `ambiguous`: the frames that hardly show which exit is being taken (every "
         "exit's recording within 0.5 m and 5 deg over the frame stack: the turn has barely "
         "begun), where the choice is the policy's; `decisive`: every frame where the exits' "
@@ -151,6 +160,12 @@ def closed_loop_page(
         "",
     ]
     return "\n".join(lines)
+
+
+def _optional(row: dict, name: str) -> str:
+    """A column that folders of d2bc 0.2 lack, as '-' there."""
+    value = row.get(name)
+    return "-" if value in (None, "") or value != value else f"{float(value):.3f}"
 
 
 def _probe_coverage_lines(rows: Sequence[dict]) -> list[str]:
