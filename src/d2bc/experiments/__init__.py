@@ -224,3 +224,21 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                    "--by bev_palette: each row is named with its value and set beside the same "
                    "row at the first folder's value, seed by seed")  # fmt: skip
     p.set_defaults(func=_run("seeds"))
+    text = ("the pre-registered study's answers: per question, paired ratios over seeds with "
+            "t and bootstrap intervals, the paired t-test, Holm's correction and the verdict")  # fmt: skip
+    p = sub.add_parser("study", help=text, description=text)
+    p.add_argument("plan", help="the study's plan (docs/results/study/plan.json)")
+    p.add_argument("dirs", nargs="+", metavar="DIR", help="output folders of `d2bc reproduce`")
+    p.add_argument("--out", required=True, help="folder for study.md, study.csv and ratios.csv")
+    p.set_defaults(func=_study)
+
+
+def _study(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from d2bc.report.study import write_study
+
+    page = write_study(Path(args.plan), [Path(d) for d in args.dirs], Path(args.out),
+                       load_experiment)  # fmt: skip
+    print(f"study: {page}")
+    return 0

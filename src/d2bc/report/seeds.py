@@ -192,7 +192,9 @@ def _same_variants(file: Path, folder: SeedFolder, other: SeedFolder) -> bool:
     return False
 
 
-def _rows(experiment: Experiment, folders: Sequence[SeedFolder]) -> list[dict[str, Any]]:
+def read_headline_rows(
+    experiment: Experiment, folders: Sequence[SeedFolder]
+) -> list[dict[str, Any]]:
     """Every folder's headline numbers; refused when the folders ran at different inference
     precisions (policies trained before the field load as fp32, newer ones as `auto`)."""
     rows, precisions = [], {}
@@ -402,7 +404,7 @@ def write_seeds(
     with `against`, the other rows' seed-by-seed differences from that row too; with `by`,
     each row's differences from itself at the first folder's value of that setting."""
     folders = check_folders(experiment.name, dirs, by)
-    rows = _rows(experiment, folders)
+    rows = read_headline_rows(experiment, folders)
     if not rows:
         raise D2BCError(f"{folders[0].path}: no headline results to combine")
     labels = list(dict.fromkeys(r["row"] for r in rows))

@@ -1,0 +1,250 @@
+"""The pre-registered study's analysis: every answer computed from the result folders.
+
+`d2bc study PLAN DIR... --out OUT` reads the plan (`docs/results/study/plan.json`, the machine
+copy of `docs/results/study.md`), sorts the folders to its questions by experiment and preset
+(each folder one seed of one `d2bc reproduce`, checked as `d2bc seeds` checks them), reads
+their headline numbers (`Experiment.headline`) and writes
+
+    OUT/study.md     per question and metric: each comparison's seeds so far, the geometric-
+                     mean ratio with its 95% t-interval and a bootstrap over seeds, the paired
+                     t-test's p-value, Holm's adjusted p over the question's primary family,
+                     the verdict; "not finished" until every registered seed is in
+    OUT/study.csv    the same, one row per comparison
+    OUT/ratios.csv   one row per comparison and seed: the log ratio it adds
+
+Comparisons are paired by seed (the arms of one seed share its data): per seed, log(arm /
+control); the test is a one-sample t-test of those logs against 0 (`scipy.stats.ttest_1samp`,
+equal to `ttest_rel` on the logs). The study's rules are on its page; this module applies them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from d2bc.errors import D2BCError
+from d2bc.files import read_json
+from d2bc.report.seeds import SeedFolder, check_folders, read_headline_rows
+from d2bc.report.tables import markdown_table, write_csv, write_page
+
+
+@dataclass(frozen=True)
+class Comparison:
+    question: str
+    metric: str
+    arm: str
+    control: str
+    primary: bool  # in the question's Holm family (else secondary: unadjusted, labelled)
+
+
+@dataclass(frozen=True)
+class Question:
+    id: str
+    experiment: str
+    preset: str
+    seeds: tuple[int, ...]
+    better: str  # "lower" or "higher"
+    paper_claim: bool  # the arm is the paper's claimed winner
+    smallest_powered_ratio: float
+    comparisons: tuple[Comparison, ...]
+
+
+def _field(entry: dict, name: str, kind, where: str):
+    value = entry.get(name)
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        expected = " or ".join(k.__name__ for k in kinds)
+        raise D2BCError(f"{where}: field {name!r} is {value!r}, expected {expected}")
+    return value
+
+
+def load_plan(path: Path) -> tuple[float, int, list[Question]]:
+    """The plan's alpha, bootstrap draws and questions; an error naming the field if malformed."""
+    plan = read_json(path, "study plan")
+    if not isinstance(plan, dict):
+        raise D2BCError(f"{path}: expected a JSON object with 'alpha' and 'questions'")
+    alpha = float(_field(plan, "alpha", (int, float), str(path)))
+    draws = int(_field(plan, "bootstrap", int, str(path)))
+    questions = []
+    for i, q in enumerate(_field(plan, "questions", list, str(path))):
+        where = f"{path}: questions[{i}]"
+        if not isinstance(q, dict):
+            raise D2BCError(f"{where}: expected an object")
+        qid = _field(q, "id", str, where)
+        better = _field(q, "better", str, where)
+        if better not in ("lower", "higher"):
+            raise D2BCError(f"{where}: field 'better' is {better!r}, expected 'lower' or 'higher'")
+        metrics = q.get("metric")
+        metrics = [metrics] if isinstance(metrics, str) else metrics
+        if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
+            raise D2BCError(f"{where}: field 'metric' is {metrics!r}, expected a name or a list")
+        if "controls" in q:  # one arm against several controls
+            pairs = [(_field(q, "arm", str, where), c) for c in _field(q, "controls", list, where)]
+        else:
+            control = _field(q, "control", str, where)
+            pairs = [(a, control) for a in _field(q, "arms", list, where)]
+        secondary = [(s["arm"], s["control"]) for s in q.get("secondary", [])]
+        comparisons = tuple(
+            Comparison(qid, m, arm, control, primary)
+            for m in metrics
+            for group, primary in ((pairs, True), (secondary, False))
+            for arm, control in group
+        )
+        seeds = tuple(_field(q, "seeds", list, where))
+        if not seeds or not all(isinstance(s, int) for s in seeds):
+            raise D2BCError(f"{where}: field 'seeds' is {seeds!r}, expected a list of integers")
+        questions.append(Question(
+            qid, _field(q, "experiment", str, where), _field(q, "preset", str, where), seeds,
+            better, bool(q.get("paper_claim", False)),
+            float(_field(q, "smallest_powered_ratio", (int, float), where)), comparisons,
+        ))  # fmt: skip
+    return alpha, draws, questions
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's (1979) step-down adjusted p-values, in the given order (NaN stays NaN)."""
+    p = np.asarray(pvalues, np.float64)
+    out = np.full(len(p), np.nan)
+    finite = np.flatnonzero(np.isfinite(p))
+    order = finite[np.argsort(p[finite], kind="stable")]
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(order) - rank) * p[i]))
+        out[i] = running
+    return out.tolist()
+
+
+def paired_ratio(logs: np.ndarray, draws: int, seed: int = 0) -> dict:
+    """The geometric-mean ratio of per-seed log ratios: its 95% t-interval, a percentile
+    bootstrap over seeds, and the two-sided one-sample t-test's p-value (NaN below 2 seeds)."""
+    n = len(logs)
+    nan = float("nan")
+    if n == 0:
+        return {"n": 0, "ratio": nan, "t_low": nan, "t_high": nan, "boot_low": nan,
+                "boot_high": nan, "p": nan}  # fmt: skip
+    mean = float(logs.mean())
+    if n < 2:
+        return {"n": 1, "ratio": math.exp(mean), "t_low": nan, "t_high": nan,
+                "boot_low": nan, "boot_high": nan, "p": nan}  # fmt: skip
+    se = float(logs.std(ddof=1)) / math.sqrt(n)
+    half = float(stats.t.ppf(0.975, n - 1)) * se
+    rng = np.random.default_rng(seed)
+    means = logs[rng.integers(n, size=(draws, n))].mean(1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    p = float(stats.ttest_1samp(logs, 0.0).pvalue) if se > 0 else (0.0 if mean else 1.0)
+    return {"n": n, "ratio": math.exp(mean), "t_low": math.exp(mean - half),
+            "t_high": math.exp(mean + half), "boot_low": math.exp(lo), "boot_high": math.exp(hi),
+            "p": p}  # fmt: skip
+
+
+def verdict(q: Question, row: dict, alpha: float) -> str:
+    """The registered verdict of one comparison (the study page's rules)."""
+    if row["n"] < len(q.seeds):
+        return f"not finished ({row['n']} of {len(q.seeds)} seeds)"
+    p = row["p_holm"] if row["primary"] else row["p"]
+    arm_better = row["ratio"] < 1 if q.better == "lower" else row["ratio"] > 1
+    if not p < alpha:
+        return f"no difference detected (powered for {q.smallest_powered_ratio:g}x)"
+    if q.paper_claim and row["primary"]:
+        return "supports the paper" if arm_better else "against the paper"
+    return f"{row['arm']} {'better' if arm_better else 'worse'}"
+
+
+def analyse(question: Question, rows: Sequence[dict], alpha: float, draws: int):
+    """(comparison rows, per-seed ratio rows) of one question, from `seeds.read_headline_rows` rows."""
+    values = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
+    out, ratios = [], []
+    for c in question.comparisons:
+        logs = []
+        for s in question.seeds:
+            arm, control = values.get((c.arm, c.metric, s)), values.get((c.control, c.metric, s))
+            if arm is None or control is None:
+                continue
+            if arm <= 0 or control <= 0:
+                raise D2BCError(f"{question.id}: {c.metric} of seed {s} is {arm!r} / {control!r}; "
+                                "a ratio needs positive values")  # fmt: skip
+            logs.append(math.log(arm / control))
+            ratios.append({"question": c.question, "metric": c.metric, "arm": c.arm,
+                           "control": c.control, "seed": s, "log_ratio": logs[-1]})  # fmt: skip
+        out.append({"question": c.question, "metric": c.metric, "arm": c.arm,
+                    "control": c.control, "primary": c.primary,
+                    **paired_ratio(np.array(logs), draws)})  # fmt: skip
+    for metric in dict.fromkeys(c.metric for c in question.comparisons):
+        family = [r for r in out if r["metric"] == metric and r["primary"]]
+        for r, adjusted in zip(family, holm([r["p"] for r in family]), strict=True):
+            r["p_holm"] = adjusted
+    for r in out:
+        r.setdefault("p_holm", float("nan"))
+        r["verdict"] = verdict(question, r, alpha)
+    return out, ratios
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -> Path:
+    """Check the plan and the folders, analyse every question with folders, write OUT/.
+    `experiments(name)` gives the experiment that reads a folder's headlines."""
+    alpha, draws, questions = load_plan(plan_path)
+    by_key: dict[tuple[str, str], list[Path]] = {}
+    for d in dirs:
+        record = read_json(d / "experiment.json", "record of `d2bc reproduce`")
+        key = (str(record.get("experiment")), str(record.get("preset")))
+        if not any((q.experiment, q.preset) == key for q in questions):
+            raise D2BCError(f"{d / 'experiment.json'}: {key[0]} --preset {key[1]} is in no "
+                            f"question of {plan_path}")  # fmt: skip
+        by_key.setdefault(key, []).append(d)
+    table, ratio_rows, sections = [], [], []
+    for q in questions:
+        folders = by_key.get((q.experiment, q.preset), [])
+        if not folders:
+            sections += [f"## {q.id}", "", "No folder yet.", ""]
+            continue
+        experiment = experiments(q.experiment)
+        checked = check_folders(q.experiment, folders) if len(folders) > 1 else None
+        if checked is None:
+            record = read_json(folders[0] / "experiment.json", "record")
+            checked = [SeedFolder(folders[0], int(record["seed"]), q.preset, record["settings"])]
+        for f in checked:
+            if f.seed not in q.seeds:
+                raise D2BCError(f"{f.path}: seed {f.seed} is not registered for {q.id} "
+                                f"(seeds {', '.join(map(str, q.seeds))})")  # fmt: skip
+        rows, ratios = analyse(q, read_headline_rows(experiment, checked), alpha, draws)
+        table += rows
+        ratio_rows += ratios
+        body = [[r["metric"], r["arm"], r["control"], "primary" if r["primary"] else "secondary",
+                 f"{r['n']}/{len(q.seeds)}", _fmt(r["ratio"]),
+                 f"{_fmt(r['t_low'])}-{_fmt(r['t_high'])}",
+                 f"{_fmt(r['boot_low'])}-{_fmt(r['boot_high'])}", _fmt(r["p"], 4),
+                 _fmt(r["p_holm"], 4), r["verdict"]] for r in rows]  # fmt: skip
+        header = ["metric", "arm", "control", "family", "seeds", "ratio (geometric mean)",
+                  "95% t-interval", "95% bootstrap over seeds", "p (paired t, logs)",
+                  "p (Holm)", "verdict"]  # fmt: skip
+        sections += [f"## {q.id}: {q.experiment} --preset {q.preset}", "",
+                     f"Seeds in: {', '.join(str(f.seed) for f in checked)} (registered: "
+                     f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
+                     markdown_table(header, body), ""]  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "study.csv", table)
+    write_csv(out / "ratios.csv", ratio_rows)
+    lines = [
+        "# The study's answers",
+        "",
+        f"Computed by `d2bc study {plan_path}` from the folders named below, under the rules of "
+        "the pre-registration (docs/results/study.md): ratios are arm over control per seed, "
+        "their geometric mean with a 95% t-interval and a percentile bootstrap over seeds; "
+        f"the paired t-test on the log ratios, Holm-adjusted over each question's primary "
+        f"comparisons per metric; alpha {alpha:g}. A comparison is answered only when every "
+        "registered seed is in.",
+        "",
+        *sections,
+        "Folders: " + ", ".join(f"`{d}`" for d in dirs) + ".",
+        "",
+    ]
+    return write_page(out / "study.md", lines)

@@ -1,0 +1,92 @@
+"""The pre-registered study's analysis: its statistics against scipy, its plan's errors, and a
+run over kept folders."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from d2bc.errors import D2BCError
+from d2bc.experiments import load_experiment
+from d2bc.report.study import holm, load_plan, paired_ratio, write_study
+
+ROOT = Path(__file__).resolve().parents[1]
+KEPT = ROOT / "docs" / "results" / "kept"
+
+
+def test_paired_ratio_matches_scipys_paired_t_test_and_its_interval():
+    rng = np.random.default_rng(3)
+    control = rng.lognormal(0.0, 0.3, 12)
+    arm = control * rng.lognormal(-0.1, 0.2, 12)  # noisy, not equal to its reference
+    found = paired_ratio(np.log(arm / control), draws=2000)
+    oracle = stats.ttest_rel(np.log(arm), np.log(control))
+    assert found["p"] == pytest.approx(oracle.pvalue)
+    low, high = oracle.confidence_interval(0.95)
+    assert (found["t_low"], found["t_high"]) == pytest.approx((math.exp(low), math.exp(high)))
+    assert found["ratio"] == pytest.approx(math.exp(np.mean(np.log(arm / control))))
+    assert found["boot_low"] < found["ratio"] < found["boot_high"]
+    assert math.isnan(paired_ratio(np.array([0.1]), 100)["p"])  # one seed: no test
+
+
+def test_holm_adjusts_in_step_down_order():
+    # by hand: sorted 0.01, 0.03, 0.04 -> 3 x 0.01, max(0.03, 2 x 0.03), max(0.06, 0.04)
+    assert holm([0.04, 0.01, 0.03]) == pytest.approx([0.06, 0.03, 0.06])
+    assert holm([0.5, float("nan")])[0] == pytest.approx(0.5)
+
+
+def _plan(tmp_path, **change) -> Path:
+    question = {"id": "Q0", "experiment": "claw-alpha", "preset": "quick", "seeds": [0, 1],
+                "metric": "distance to pixel centres (px)", "better": "lower",
+                "control": "Diffusion-BC, 100% data", "paper_claim": True,
+                "arms": ["Diffusion-2BC (fixed 0.3), 100% data",
+                         "Diffusion-2BC (exponential), 100% data"],
+                "smallest_powered_ratio": 1.25}  # fmt: skip
+    question.update(change)
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps({"alpha": 0.05, "bootstrap": 1000, "questions": [question]}))
+    return path
+
+
+def test_the_study_reads_kept_folders_and_answers_only_when_every_seed_is_in(tmp_path):
+    folders = [KEPT / "claw-alpha-s0", KEPT / "claw-alpha-s1"]
+    page = write_study(_plan(tmp_path), folders, tmp_path / "out", load_experiment)
+    rows = {r["arm"]: r for r in _csv(tmp_path / "out" / "study.csv")}
+    exp = rows["Diffusion-2BC (exponential), 100% data"]
+    # seed 0: 1.707 / 1.202; seed 1: 1.070 / 0.857 (the kept results)
+    assert float(exp["ratio"]) == pytest.approx(math.exp((math.log(1.7073 / 1.2021)
+                                                          + math.log(1.0699 / 0.8575)) / 2), rel=1e-3)  # fmt: skip
+    assert exp["n"] == "2" and "no difference detected" in exp["verdict"]
+    assert "study.md" in str(page)
+    unfinished = write_study(_plan(tmp_path, seeds=[0, 1, 2]), folders, tmp_path / "o2",
+                             load_experiment)  # fmt: skip
+    assert "not finished (2 of 3 seeds)" in unfinished.read_text()
+
+
+def test_a_bad_plan_or_an_unregistered_seed_is_refused_naming_it(tmp_path):
+    with pytest.raises(D2BCError, match=r"questions\[0\]: field 'better'"):
+        load_plan(_plan(tmp_path, better="smaller"))
+    with pytest.raises(D2BCError, match="field 'seeds'"):
+        load_plan(_plan(tmp_path, seeds=[]))
+    folders = [KEPT / "claw-alpha-s0", KEPT / "claw-alpha-s1"]
+    with pytest.raises(D2BCError, match="seed 1 is not registered for Q0"):
+        write_study(_plan(tmp_path, seeds=[0, 5]), folders, tmp_path / "out", load_experiment)
+    with pytest.raises(D2BCError, match="is in no question"):
+        write_study(_plan(tmp_path, preset="paper"), folders, tmp_path / "out", load_experiment)
+
+
+def test_the_registered_plan_loads():
+    alpha, _, questions = load_plan(ROOT / "docs" / "results" / "study" / "plan.json")
+    assert alpha == 0.05 and [q.id for q in questions] == ["Q0", "Q1", "Q2"]
+    assert all(len(q.seeds) == 12 for q in questions)
+
+
+def _csv(path: Path) -> list[dict]:
+    import csv
+
+    with open(path) as f:
+        return list(csv.DictReader(f))
