@@ -80,3 +80,53 @@ def test_a_wrong_preset_or_option_is_caught():
     parsed = build_parser().parse_args(["reproduce", "claw", "--preset", "nope", "--out", "x"])
     assert parsed.preset not in load_experiment("claw").presets
     assert "--no-such-option" not in SUBCOMMANDS["reproduce"]._option_string_actions
+
+
+def _python_blocks(page: Path, heading: str) -> list[str]:
+    """The ```python blocks under one `## heading` of a page."""
+    text = page.read_text().split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```python\n(.*?)```", text, re.S)
+
+
+def test_the_readme_python_example_drives_a_saved_policy_through_the_gymnasium_env(
+    tmp_path, capsys
+):
+    """The README's example, run as written but for the policy's path (a saved, untrained
+    policy with the quick presets' input) and fewer steps."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from conftest import driving_data_or_skip, tiny_policy_config
+    from d2bc.policies import build_policy, save_policy
+    from d2bc.policies.observation import ObservationSpec
+
+    driving_data_or_skip()
+    (example,) = _python_blocks(ROOT / "README.md", "Use a trained policy in Python")
+    config = replace(tiny_policy_config("diffusion_2bc", channels=4, size=32), action_dim=2,
+                     action_low=(-1.0, 0.0), action_high=(1.0, 1.0),
+                     action_names=("steer", "throttle"))  # fmt: skip
+    env_id = "d2bc/BEVDriving-Town01-RouteFree-v0"
+    save_policy(build_policy(config), tmp_path / "policy",
+                observation=ObservationSpec(4, True, "current", env_id, (4, 32, 32)))  # fmt: skip
+    assert '"runs/my-run"' in example and "range(300)" in example
+    code = example.replace('"runs/my-run"', repr(str(tmp_path / "policy")))
+    scope: dict = {}
+    exec(compile(code.replace("range(300)", "range(8)"), "README.md", "exec"), scope)
+    assert scope["step"] == 7 and scope["action"].shape == (2,)
+    assert scope["action"].dtype == np.float32 and 0.0 <= scope["action"][1] <= 1.0
+    assert capsys.readouterr().out.startswith("7 None")
+    # the same seed and observations give the same actions; a wrong frame is refused
+    policy, obs = scope["policy"], scope["obs"]
+    policy.reset(seed=3)
+    first = policy.select_action(obs)
+    policy.reset(seed=3)
+    np.testing.assert_array_equal(policy.select_action(obs), first)
+    from d2bc.errors import D2BCError
+
+    with pytest.raises(D2BCError, match=r"shape \(32, 32, 2\) and dtype uint8; this policy takes"):
+        policy.select_action(obs[..., :2])
+    with pytest.raises(D2BCError, match="dtype float32"):
+        policy.select_action(obs.astype(np.float32))
+    with pytest.raises(D2BCError, match="is a list"):
+        policy.select_action(obs.tolist())

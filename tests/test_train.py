@@ -263,8 +263,13 @@ def test_resume_applies_a_permitted_change_openly_and_refuses_the_rest(tmp_path,
     cosine = tiny_run(store_path, kind="mse_bc", epochs=2, lr_schedule="cosine")
     train(cosine, tmp_path / "cosine", progress=False)
     cosine.train.epochs = 3
-    with pytest.raises(D2BCError, match="the lr or alpha schedule is planned over the epochs"):
+    with pytest.raises(
+        D2BCError, match="the lr or alpha schedule is planned over the epochs"
+    ) as refused:
         train(cosine, tmp_path / "cosine", resume=True, progress=False)
+    # the list of what may change leaves out what was just refused
+    settable = str(refused.value).split("changeable on resume of this run: ")[1]
+    assert "train.epochs" not in settable and "train.device" in settable
 
 
 def test_resume_refuses_other_data_and_fewer_epochs_than_trained(tmp_path, store_path):

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from d2bc.errors import D2BCError
-from d2bc.experiments import run_preset_help
+from d2bc.experiments import policy_kind_help, run_preset_help
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -30,9 +30,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("store", nargs="?", help="episode store (zarr folder); omit with --resume")
     p.add_argument("--out", required=True, help="run folder (created; must be new unless --resume)")
-    p.add_argument(
-        "--policy", help="policy kind: mse_bc, diffusion_bc, diffusion_2bc or one you registered"
-    )
+    p.add_argument("--policy", help=policy_kind_help())
     p.add_argument("--preset", help=run_preset_help() + " (required unless --resume)")
     p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
     p.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")

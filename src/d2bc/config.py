@@ -83,7 +83,8 @@ class TrainConfig:
     precision: str = "fp32"  # fp32 | bf16 | auto (bf16 where the hardware has fast bf16)
     channels_last: bool = True
     compile: bool = False
-    tensorboard: bool = False
+    tensorboard: bool = False  # RUN/tensorboard/ (`d2bc.train.loggers`; the tensorboard extra)
+    wandb: bool = field(default=False, metadata={"absent": False})  # Weights & Biases (extra)
     # Exponential moving average of the weights (`d2bc.train.ema`): 0 is off (the paper's
     # runs); e.g. 0.999. Checkpoints then hold both weight sets and evaluation uses the EMA's.
     ema_decay: float = field(default=0.0, metadata={"absent": 0.0})  # runs saved before: off

@@ -86,7 +86,7 @@ class RunDir:
 
 # What `--resume` may change: how the run is watched and saved, never what it computes.
 RESUME_SETTABLE = (
-    "train.epochs", "train.device", "train.tensorboard", "train.compile",
+    "train.epochs", "train.device", "train.tensorboard", "train.wandb", "train.compile",
     "train.checkpoint_every", "train.state_every", "train.eval_every",
 )  # fmt: skip
 
@@ -163,10 +163,11 @@ def resume_changes(run: RunDir, config: RunConfig, store: EpisodeStore) -> dict[
     ):
         refused.append("train.epochs (the lr or alpha schedule is planned over the epochs)")
     if refused:
+        settable = [k for k in RESUME_SETTABLE if not any(r.startswith(k) for r in refused)]
         raise D2BCError(
             f"{run.path}: --resume cannot change {', '.join(refused)}: the restored "
             "model, optimiser and schedules were built with the saved values; start a new "
-            f"run instead (changeable on resume: {', '.join(RESUME_SETTABLE)})"
+            f"run instead (changeable on resume of this run: {', '.join(settable)})"
         )
     return changes
 

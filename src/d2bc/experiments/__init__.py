@@ -57,9 +57,11 @@ def run_preset(name: str) -> RunConfig:
 
 
 def _asking_for_help() -> bool:
-    """Whether this command prints help: only then are the presets listed (listing them
-    imports every experiment, about 2 s, too slow for every command's start)."""
-    return bool({"-h", "--help"} & set(sys.argv[1:]))
+    """Whether a subcommand's help is printed: only then are the presets and policy kinds
+    listed (listing them imports every experiment, about 2 s, too slow for every command's
+    start, and for `d2bc --help`, which lists only the subcommands)."""
+    words = sys.argv[1:]
+    return bool(words) and words[0] not in ("-h", "--help") and bool({"-h", "--help"} & set(words))
 
 
 def experiment_preset_help(text: str) -> str:
@@ -68,6 +70,15 @@ def experiment_preset_help(text: str) -> str:
         return text
     each = [f"{n}: {', '.join(load_experiment(n).presets)}" for n in sorted(EXPERIMENTS)]
     return f"{text} ({'; '.join(each)})"
+
+
+def policy_kind_help() -> str:
+    """What `d2bc train --policy` takes; when help is printed, every registered kind."""
+    if not _asking_for_help():
+        return "policy kind, e.g. diffusion_2bc (`d2bc train --help` lists them)"
+    from d2bc.policies import policy_kinds  # imports torch: only for help
+
+    return f"policy kind: one of {', '.join(policy_kinds())} (with plugins: theirs too)"
 
 
 def run_preset_help() -> str:

@@ -1,4 +1,5 @@
-"""What every policy offers: `loss(batch, alpha)` for training, `act(obs, num_samples)` for control.
+"""What every policy offers: `loss(batch, alpha)` for training, `act(obs, num_samples)` for
+control on batches, and `reset()` / `select_action(obs)` for one environment's raw observations.
 
 Training and evaluation talk to policies only through these two methods, so a new policy is one
 new module and its `@register_policy` (see `d2bc.policies.registry`). Networks work on actions normalised to [-1, 1]; `act` returns environment units,
@@ -9,14 +10,17 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+import numpy as np
 import torch
 from torch import nn
 
+from d2bc.data.frames import FrameStack
 from d2bc.errors import D2BCError
 from d2bc.hardware import resolve_precision
 from d2bc.policies.config import PolicyConfig
 from d2bc.policies.encoder import VisualEncoder
 from d2bc.policies.normalizer import ActionNormalizer
+from d2bc.policies.observation import ObservationSpec
 
 LossTerms = dict[str, torch.Tensor]
 
@@ -59,6 +63,11 @@ class Policy(nn.Module):
         self.register_buffer("action_low", torch.tensor(config.action_low), persistent=False)
         self.register_buffer("action_high", torch.tensor(config.action_high), persistent=False)
         self.channels_last = False
+        # How environment frames become this policy's input: set by `load_policy` from the
+        # saved config (None for a policy built in code); `select_action` needs it.
+        self.observation: ObservationSpec | None = None
+        self._stack: FrameStack | None = None
+        self._generator: torch.Generator | None = None
 
     @property
     def device(self) -> torch.device:
@@ -123,6 +132,45 @@ class Policy(nn.Module):
             actions = self.sample_from_features(features.float(), num_samples, generator)
         actions = self.normalizer.unnormalize(actions.float())
         return torch.maximum(torch.minimum(actions, self.action_high), self.action_low)
+
+    # ------------------------------------------------ one environment, step by step
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: the next `select_action` begins a fresh frame stack; `seed`
+        seeds the sampling noise (the same seed and observations give the same actions)."""
+        self._stack = None
+        self._generator = None
+        if seed is not None:
+            self._generator = torch.Generator(device=self.device).manual_seed(int(seed))
+
+    def select_action(self, obs) -> np.ndarray:
+        """One observation as the environment returns it (numpy uint8, (H, W, 3) RGB or (H, W)
+        luma; a torch tensor is taken too) -> one action, numpy float32 (action_dim,) in the
+        environment's units. Builds the frame stack and preprocessing from the saved
+        observation spec, exactly as rollouts and training do; call `reset()` at each
+        episode's start."""
+        spec = self.observation
+        if spec is None:
+            raise D2BCError("select_action: this policy has no observation spec (load it with "
+                            "d2bc.policies.load_policy from a folder saved by `d2bc train`)")  # fmt: skip
+        frame = obs.detach().cpu().numpy() if isinstance(obs, torch.Tensor) else obs
+        if not isinstance(frame, np.ndarray):
+            raise D2BCError(f"select_action: observation is a {type(obs).__name__}; expected a "
+                            "numpy array as the environment returns it")  # fmt: skip
+        size = spec.size
+        wanted = [(size, size, 3), (size, size)] if spec.grayscale else [(size, size, 3)]
+        if frame.dtype != np.uint8 or tuple(frame.shape) not in wanted:
+            raise D2BCError(
+                f"select_action: observation of shape {tuple(frame.shape)} and dtype "
+                f"{frame.dtype}; this policy takes uint8 frames of shape "
+                f"{' or '.join(map(str, wanted))} (environment {spec.env_id or 'unknown'})"
+            )
+        if self._stack is None:
+            self._stack = spec.frame_stack_for_rollout()
+            stacked = self._stack.reset(frame)
+        else:
+            stacked = self._stack.push(frame)
+        batch = torch.from_numpy(np.ascontiguousarray(stacked))[None]
+        return self.act(batch, 1, self._generator)[0, 0].cpu().numpy().astype(np.float32)
 
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
         """Weights needed at inference (training-only parts excluded)."""

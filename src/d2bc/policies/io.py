@@ -172,6 +172,11 @@ def load_policy(
     check_precision_override(inference_precision)
     path = Path(path)
     directory = path if path.is_dir() else path.parent
+    if directory.is_dir() and not (directory / CONFIG_FILE).is_file():
+        from d2bc.runs import RunDir  # a finished run folder: its final policy
+
+        if RunDir(directory).finished:
+            directory = RunDir(directory).policy_dir
     payload = read_policy_config(directory)
     config = _saved_policy_config(directory, payload)
     if inference_precision is not None:
@@ -190,6 +195,8 @@ def load_policy(
             f"{weights_path}: unreadable or truncated safetensors file ({exc})"
         ) from exc
     load_state_checked(policy, state, weights_path)
+    if {"frame_stack", "grayscale"} <= set(payload.get("observation") or {}):
+        policy.observation = ObservationSpec.from_saved(payload["observation"], str(directory))
     return policy.to(device).eval()
 
 

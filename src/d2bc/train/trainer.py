@@ -46,6 +46,7 @@ from d2bc.progress import tqdm
 from d2bc.runs import RunDir, check_new_folder, resume_changes
 from d2bc.train import distributed
 from d2bc.train.ema import WeightAverage
+from d2bc.train.loggers import Loggers, check_loggers, epoch_line
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
@@ -141,7 +142,7 @@ class Trainer:
         self.loss_fn = torch.compile(loss_module) if cfg.train.compile else loss_module
         self.ema = WeightAverage(self.policy, cfg.train.ema_decay) if cfg.train.ema_decay else None
         self.epoch = 0
-        self._tensorboard = None
+        self._loggers: Loggers | None = None
         distributed.barrier(self.world)  # every rank has checked the folder before rank 0 writes
 
     # ------------------------------------------------------------------ state
@@ -216,10 +217,9 @@ class Trainer:
 
     def _log(self, row: dict[str, Any]) -> None:
         append_jsonl(self.run.metrics_file, [row])
-        if self._tensorboard is not None:
-            for key, value in row.items():
-                if isinstance(value, int | float) and key != "epoch":
-                    self._tensorboard.add_scalar(key, value, row["epoch"])
+        if self._loggers is not None:
+            self._loggers.log(row)
+        print(epoch_line(row, self.config.train.epochs), flush=True)  # with or without bars
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> Path:
@@ -253,8 +253,8 @@ class Trainer:
         if main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self._write_manifest(resumes)
-        if cfg.tensorboard and main:
-            self._tensorboard = _tensorboard_writer(self.run_dir)
+        if main:
+            self._loggers = Loggers(cfg, self.run_dir, self.config.to_dict())
 
         for epoch in range(self.epoch + 1, cfg.epochs + 1):
             row = self._train_epoch(epoch)
@@ -278,8 +278,8 @@ class Trainer:
             self._log(row)
             if epoch % cfg.state_every == 0 or epoch == cfg.epochs:
                 self._save_state()
-        if self._tensorboard is not None:
-            self._tensorboard.close()
+        if self._loggers is not None:
+            self._loggers.close()
         if main:
             save_policy(
                 self.policy,
@@ -443,16 +443,6 @@ def _to_device(batches, device: torch.device):
         yield {k: v.pin_memory().to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _tensorboard_writer(run_dir: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError as exc:
-        raise D2BCError(
-            "train.tensorboard = true needs the tensorboard package: pip install tensorboard"
-        ) from exc
-    return SummaryWriter(str(run_dir / "tensorboard"))
-
-
 STATE_KEYS = ("model", "optimizer", "scheduler", "epoch")
 
 
@@ -491,6 +481,7 @@ def train(
     progress: bool = True,
 ) -> Path:
     """Train (or resume) one run; returns the final policy folder."""
+    check_loggers(config.train)  # before the folder is touched: a retry finds nothing
     world = distributed.World.from_env()
     # One writer per run folder: rank 0 holds it (the other ranks never write there).
     holding = one_writer(Path(run_dir)) if world.main else nullcontext()
