@@ -285,20 +285,32 @@ def test_vector_env_steps_all_vehicles_with_one_call(town01):
     assert np.isnan(episodes.rewards[:, 40:]).all() and np.isfinite(episodes.rewards[:, :40]).all()
 
 
-def test_drive_command_writes_gif_and_summary(tmp_path):
-    from d2bc.cli import main
-
-    code = main(["drive", "--town", "Town02", "--route", "leaderboard:2", "--max-steps", "60",
-                 "--data-dir", DATA, "--out", str(tmp_path), "--no-progress"])  # fmt: skip
-    assert code == 0
+def test_drive_command_writes_an_mp4_or_a_gif_and_the_summary(tmp_path):
     import json
 
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["ending"] == "horizon" and summary["steps"] == 60 and summary["distance_m"] > 0
+    import imageio_ffmpeg
     from PIL import Image
 
-    gif = Image.open(tmp_path / "rollout.gif")
-    assert gif.n_frames == 30 and gif.size == (384 + gif.size[1], 384)
+    from d2bc.cli import main
+
+    args = ["drive", "--town", "Town02", "--route", "leaderboard:2", "--max-steps", "60",
+            "--data-dir", DATA, "--no-progress"]  # fmt: skip
+    assert main([*args, "--out", str(tmp_path / "mp4")]) == 0
+    summary = json.loads((tmp_path / "mp4" / "summary.json").read_text())
+    assert summary["ending"] == "horizon" and summary["steps"] == 60 and summary["distance_m"] > 0
+    assert summary["video"].endswith("rollout.mp4")
+    reader = imageio_ffmpeg.read_frames(str(tmp_path / "mp4" / "rollout.mp4"))
+    meta = next(reader)
+    frames = list(reader)
+    assert len(frames) == 60 and meta["size"] == (768, 384) and meta["fps"] == 10
+    assert main([*args, "--video", "gif", "--out", str(tmp_path / "gif")]) == 0
+    gif = Image.open(tmp_path / "gif" / "rollout.gif")
+    durations = []  # Pillow merges identical neighbours (the car at rest) into one frame
+    for i in range(gif.n_frames):
+        gif.seek(i)
+        durations.append(gif.info["duration"])
+    assert sum(durations) == 6000 and gif.size == (384 + gif.size[1], 384)
+    assert sorted(p.name for p in (tmp_path / "gif").iterdir()) == ["rollout.gif", "summary.json"]
 
 
 def test_drive_with_a_saved_policy_builds_its_stacked_input(tmp_path):

@@ -617,9 +617,23 @@ def test_route_conditioned_end_to_end(tmp_path, monkeypatch):
     args = ["evaluate", "carla-route", *runs, "--preset", "tiny", "--data-dir", DATA,
             "--inference-precision", other, "--no-progress"]  # fmt: skip
     assert main([*args, "--out", str(out)]) == 2
-    assert main([*args, "--out", str(tmp_path / "other")]) == 0
+    assert main([*args, "--video", "1", "--out", str(tmp_path / "other")]) == 0
     again = read_csv(tmp_path / "other" / "rollouts.csv")
     assert len(again) == 6 and {r["inference_precision"] for r in again} == {other}
+    # --video 1: the first rollout of each checkpoint filmed, every step it drove, and the
+    # rollouts the same as unfilmed ones (the distances of the saved-precision folder's rows
+    # are another precision's, so compare the filmed folder with itself by steps)
+    import imageio_ffmpeg
+
+    videos = sorted((tmp_path / "other" / "videos").iterdir())
+    assert len(videos) == 3 and all(v.suffix == ".mp4" for v in videos)
+    first = {r["run"]: r for r in again if r["route"] == "eval-0"}
+    for video in videos:
+        run = video.name.split("-epoch_")[0]
+        reader = imageio_ffmpeg.read_frames(str(video))
+        next(reader)
+        assert sum(1 for _ in reader) == int(first[run]["steps"])
+    assert main(["evaluate", "claw", runs[0], "--video", "1", "--out", str(tmp_path / "c")]) == 2
 
 
 def test_route_conditioned_seeds_give_table_5_per_seed(tmp_path, monkeypatch):

@@ -280,6 +280,9 @@ def _add_drive(sub: argparse._SubParsersAction) -> None:
         help="drive the policy at this precision instead of its saved policy.inference_precision",
     )
     p.add_argument("--data-dir", help="folder with maps/ and routes/ (default: $D2BC_DATA_DIR)")
+    p.add_argument("--video", default="auto", choices=("auto", "mp4", "gif"),
+                   help="rollout.mp4 (every step, the `video` extra) or rollout.gif (at most "
+                   "300 frames); auto: mp4 where imageio-ffmpeg is installed")  # fmt: skip
     p.add_argument("--out", required=True)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_drive)
@@ -299,6 +302,7 @@ def _cmd_drive(args: argparse.Namespace) -> int:
         data_dir=args.data_dir,
         progress=not args.no_progress,
         inference_precision=args.inference_precision,
+        video=args.video,
     )
     summary.pop("trajectory")
     print(json.dumps(summary, indent=2))

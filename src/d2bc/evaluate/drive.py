@@ -1,8 +1,9 @@
-"""One rollout of the expert or a trained policy, saved as a GIF and a JSON summary.
+"""One rollout of the expert or a trained policy, saved as a video and a JSON summary.
 
     d2bc drive --policy expert|CHECKPOINT --town Town02 --route leaderboard:0 --out DIR
 
-The GIF shows the BEV the policy sees beside a map inset with the trajectory so far.
+The video (rollout.mp4, or rollout.gif with `--video gif`: `d2bc.report.video`) shows the BEV
+the policy sees beside a map inset with the trajectory so far.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from PIL import Image
 
 from d2bc.envs.driving.bev import BEVConfig
 from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, palette_of
@@ -26,9 +26,7 @@ from d2bc.hardware import precision_name, resolve_device
 from d2bc.policies import load_policy
 from d2bc.policies.io import read_observation_spec
 from d2bc.policies.observation import ObservationSpec
-
-MAX_GIF_FRAMES = 300
-
+from d2bc.report.video import resolve_format, video_writer
 
 EXPERT_VIEW = ObservationSpec(4, True, "current", None, (4, 192, 192))
 
@@ -76,20 +74,21 @@ def drive(
     seed: int = 0,
     route_free: bool = False,
     max_steps: int = 3000,
-    gif_stride: int = 2,
     data_dir: str | None = None,
     progress: bool = True,
     inference_precision: str | None = None,
+    video: str = "auto",
 ) -> dict[str, Any]:
     """`inference_precision` replaces the policy's saved one (None: keep it); the summary
-    records the precision the rollout ran at."""
+    records the precision the rollout ran at. `video`: mp4, gif or auto (`report.video`)."""
+    kind = resolve_format(video)  # before any work
     if max_steps < 1:
         raise D2BCError(
             f"--max-steps {max_steps} is invalid: expected a horizon of at least 1 step"
         )
     if out.exists() and not out.is_dir():
         raise D2BCError(
-            f"--out {out}: is a file; expected a folder for rollout.gif and summary.json"
+            f"--out {out}: is a file; expected a folder for rollout.{kind} and summary.json"
         )
     if (out / "summary.json").exists():
         raise D2BCError(
@@ -127,32 +126,20 @@ def drive(
             return expert.act(env.state)[None]
     else:
         decide = policy_decider(model, seed, 1)
-    zoom = max(1, 384 // env.config.bev.size)  # GIF frames at least 384 px high
+    zoom = max(1, 384 // env.config.bev.size)  # video frames at least 384 px high
     inset = MapInset(env, env.config.bev.size * zoom)
-    # At most MAX_GIF_FRAMES frames, each kept palettised (1 byte per pixel) until saved.
-    gif_stride = max(gif_stride, -(-max_steps // MAX_GIF_FRAMES))
-    frames: list[Image.Image] = []
-
-    def record(t: int, obs: np.ndarray, done: np.ndarray) -> None:
-        if (t + 1) % gif_stride == 0 or done[0]:
-            view = np.repeat(np.repeat(obs[0], zoom, 0), zoom, 1)
-            frame = np.concatenate([view, inset.draw(np.array(env.trajectory), chosen.xy)], axis=1)
-            frames.append(Image.fromarray(frame).quantize(64, method=Image.Quantize.FASTOCTREE))
-
-    episodes = run_episodes(
-        decide, envs, [{"route": chosen}], spec, max_steps, progress, f"drive {town}", record
-    )
-    info = episodes.infos[0]
     out.mkdir(parents=True, exist_ok=True)
-    gif = out / "rollout.gif"
-    frames[0].save(
-        gif,
-        save_all=True,
-        append_images=frames[1:],
-        duration=100 * gif_stride,
-        loop=0,
-        optimize=True,
-    )
+    path = out / f"rollout.{kind}"
+    with video_writer(path, kind, total_frames=max_steps) as write:
+
+        def record(t: int, obs: np.ndarray, done: np.ndarray) -> None:
+            view = np.repeat(np.repeat(obs[0], zoom, 0), zoom, 1)
+            write(np.concatenate([view, inset.draw(np.array(env.trajectory), chosen.xy)], axis=1))
+
+        episodes = run_episodes(
+            decide, envs, [{"route": chosen}], spec, max_steps, progress, f"drive {town}", record
+        )
+    info = episodes.infos[0]
     summary = {
         "policy": policy,
         "town": town,
@@ -167,7 +154,7 @@ def drive(
         "ending": info["ending"],
         "infraction": info["infraction"],
         "steps": info["steps"],
-        "gif": str(gif),
+        "video": str(path),
         "trajectory": np.round(np.array(env.trajectory), 3).tolist(),
     }
     atomic_write_json(out / "summary.json", summary)

@@ -137,6 +137,10 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
         if stage == "evaluate":
             p.add_argument("runs", nargs="+", help="training run folders or checkpoints")
         if stage in ("evaluate", "reproduce"):
+            p.add_argument("--video", type=int, default=0, metavar="N",
+                           help="driving: film the first N fixed-start rollouts of every "
+                           "checkpoint the sweep drives into OUT/videos/ (MP4 with the video "
+                           "extra, else GIF)")  # fmt: skip
             p.add_argument(
                 "--executor",
                 choices=("local", "ray"),

@@ -98,6 +98,7 @@ from d2bc.report import probe as report_probe
 from d2bc.report.samplers import write_sweep_page
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import write_csv
+from d2bc.report.video import RolloutVideos, Watchers
 from d2bc.runs import RunDir, policy_label, resolve_policy_dir
 
 
@@ -309,6 +310,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
     """One protocol (route-conditioned or route-free) with its presets and paper values."""
 
     summary_ends_at = "## Figures"
+    films_rollouts = True
     headline_note = (
         "Distances in metres at the preset's horizon, sampler and termination variant (the "
         "settings above); the route-free paper values are in the paper's simulator units. Steer "
@@ -403,7 +405,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             return _Evaluator(self, exp, seed, data_dir, progress,
                               precision=ctx.inference_precision, **options)  # fmt: skip
 
-        evaluator = evaluator_with(termination=main)
+        films = (ctx.video, str(out / "videos")) if ctx.video else None
+        evaluator = evaluator_with(termination=main, films=films)
         sweep(log, "sweep", checkpoints, ["Town01"], evaluator, progress, executor)
         by_key = {(c.run, c.epoch): c for c in checkpoints}
         towns = ["Town01"] if self.route_conditioned else ["Town01", "Town02"]
@@ -864,8 +867,12 @@ class _Evaluator:
         starts: tuple[int, int] | None = None,
         guidance: Guidance | None = None,
         hide_route: bool = False,
+        films: tuple[int, str] | None = None,
     ) -> None:
         self.experiment, self.exp, self.seed = experiment, exp, seed
+        # (N, folder): film the first N rollouts of each call (`report.video.RolloutVideos`);
+        # filming changes no rollout, so it is no part of the settings.
+        self.films = films
         self.guidance = guidance  # navigation commands pick among the policy's samples
         self.hide_route = hide_route  # the route protocol without the route in the view
         self.data_dir, self.progress = data_dir, progress
@@ -952,10 +959,19 @@ class _Evaluator:
             config = replace(config, show_route=False)
         options = self.options(town)
         start = time.perf_counter()
-        results, policy_seconds = rollout(
-            policy, config, options, spec, self.seed, self.progress,
-            f"{ckpt.run} epoch {ckpt.epoch} {town}", guidance=self.guidance, watch=watch,
-        )  # fmt: skip
+        films = None
+        if self.films:
+            count, folder = self.films
+            films = RolloutVideos(Path(folder), f"{ckpt.run}-epoch_{ckpt.epoch:04d}-{town}", count)
+            watch = Watchers(watch, films)
+        try:
+            results, policy_seconds = rollout(
+                policy, config, options, spec, self.seed, self.progress,
+                f"{ckpt.run} epoch {ckpt.epoch} {town}", guidance=self.guidance, watch=watch,
+            )  # fmt: skip
+        finally:
+            if films is not None:
+                films.close()
         steps = max(r.steps for r in results)
         extra = {
             "testbed": testbed_label(self.exp.testbed),

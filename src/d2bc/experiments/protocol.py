@@ -31,6 +31,7 @@ from d2bc.evaluate.executors import check_executor
 from d2bc.experiments.common import choose_preset, method_trainings, train_all
 from d2bc.files import atomic_write_json, one_writer
 from d2bc.policies.io import check_precision_override
+from d2bc.report.video import resolve_format
 
 if TYPE_CHECKING:
     from d2bc.report.seeds import Headline
@@ -56,6 +57,7 @@ class Context:
     # preset's (`auto` follows the CPU: bf16 where it has fast bf16, so one preset trains in
     # fp32 on one machine and bf16 on another; fp32 pins it).
     train_precision: str | None = None
+    video: int = 0  # evaluate/reproduce --video N: film the first N rollouts per checkpoint
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
@@ -71,6 +73,7 @@ class Context:
             getattr(args, "inference_precision", None),
             tuple(args.variants) if getattr(args, "variants", None) else None,
             getattr(args, "train_precision", None),
+            int(getattr(args, "video", 0) or 0),
         )
 
 
@@ -93,6 +96,8 @@ class Experiment(ABC, Generic[P]):
     def preset(self, name: str) -> P:
         return choose_preset(self.name, self.presets, name)
 
+    films_rollouts = False  # `--video N` films its evaluation rollouts
+
     def check(self, ctx: Context) -> P:
         """The preset, once the command's choices are known to be valid (before any work)."""
         exp = self.preset(ctx.preset)
@@ -104,6 +109,11 @@ class Experiment(ABC, Generic[P]):
         check_executor(ctx.executor, ctx.address, ctx.workers)
         check_precision_override(ctx.inference_precision)
         check_precision_override(ctx.train_precision, "--train-precision")
+        if ctx.video and not self.films_rollouts:
+            raise D2BCError(f"--video {ctx.video}: {self.name} has no rollouts to film (the "
+                            "driving experiments do)")  # fmt: skip
+        if ctx.video:
+            resolve_format("auto")
         return exp if ctx.variants is None else choose_variants(self.name, ctx.preset, exp,
                                                                 ctx.variants)  # fmt: skip
 
