@@ -29,6 +29,7 @@ class Case:
     argv: Callable[[Path, Path], list[str]]  # (fixtures, scratch folder) -> arguments
     message: str  # must appear in the one error line
     needs_maps: bool = False
+    env: tuple[tuple[str, str], ...] = ()  # environment variables of the command
 
 
 def _tiny_config(store: Path) -> RunConfig:
@@ -187,6 +188,13 @@ CASES = [
          "train.lr = '0.001' (str) is invalid: expected a number"),
     Case("set-int-bool", lambda f, s: _train(f, "--out", f"{s}/r", "--set", "train.batch_size=true"),
          "train.batch_size = True (bool) is invalid: expected an integer"),
+    Case("set-batch-huge",
+         lambda f, s: _train(f, "--out", f"{s}/r", "--set", f"train.batch_size={10**30}"),
+         "train.batch_size = 1000000000000000000000000000000 is invalid: expected an integer "
+         "from 1 to 1048576"),
+    Case("store-twice",
+         lambda f, s: _train(f, "--out", f"{s}/r", "--set", f"data.store={f / 'store.zarr'}"),
+         "train: the store is given twice"),
     Case("set-tuple-length",
          lambda f, s: _train(f, "--out", f"{s}/r", "--set", "policy.encoder_channels=[8]"),
          "policy.encoder_channels = [8] is invalid: expected 2 entries"),
@@ -239,6 +247,8 @@ CASES = [
     Case("teleop-episodes-negative",
          lambda f, s: ["teleop", "--out", f"{s}/t.zarr", "--episodes", "-3"],
          "argument --episodes: -3: expected a whole number >= 1"),
+    Case("teleop-sdl-driver-empty", lambda f, s: ["teleop", "--out", f"{s}/t.zarr"],
+         "SDL_VIDEODRIVER is '': unset it", env=(("SDL_VIDEODRIVER", ""),)),
     Case("probe-samples-zero", lambda f, s: ["probe", "carla-free", str(f / "run"), "--out",
                                              f"{s}/p", "--samples", "0"],
          "argument --samples: 0: expected a whole number >= 1"),
@@ -440,7 +450,7 @@ def test_bad_input_gets_one_clear_line_and_exit_2(case: Case, fixtures: Path, tm
         pytest.skip(find_driving_data()[1])
     argv = case.argv(fixtures, tmp_path)
     before = sorted(str(p) for p in fixtures.rglob("*"))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **dict(case.env)}
     result = subprocess.run(
         [sys.executable, "-m", "d2bc.cli", *argv], capture_output=True, text=True, env=env,
         timeout=300,

@@ -52,3 +52,21 @@ def test_no_module_imports_a_layer_above_it():
 
 def test_the_rule_sees_imports():
     assert "data" in imported_parts(PACKAGE / "policies" / "observation.py")
+
+
+def test_the_compiled_chain_caches_where_this_user_can_write(tmp_path, monkeypatch):
+    """numba's own choices (beside the module, the user's cache) where either is writable;
+    a read-only install run by a user without a writable home gets a temporary folder, and
+    an explicit NUMBA_CACHE_DIR is always kept."""
+    from d2bc.policies.denoiser_cpu import numba_cache_dir
+
+    module, home = tmp_path / "site" / "d2bc" / "policies", tmp_path / "home" / ".cache"
+    module.mkdir(parents=True)
+    home.parent.mkdir()
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    assert numba_cache_dir(module, home, lambda p: True) is None
+    assert numba_cache_dir(module, home, lambda p: p == home.parent) is None  # home writable
+    chosen = numba_cache_dir(module, home, lambda p: False)
+    assert chosen is not None and chosen.name.startswith("d2bc-numba-")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    assert numba_cache_dir(module, home, lambda p: False) is None

@@ -384,3 +384,47 @@ def test_a_run_saved_before_inference_precision_keeps_fp32_on_reuse_and_resume(
     assert _epochs(tmp_path / "cut") == [1, 2]
     for policy_dir in [tmp_path / "cut" / "policy", *(tmp_path / "cut").glob("checkpoints/*")]:
         assert load_policy(policy_dir).config.inference_precision == "fp32", policy_dir
+
+
+FULL_DISK = """
+import resource, sys
+sys.path.insert(0, {tests!r})
+from test_train import tiny_run
+from d2bc.cli import main
+from d2bc.train.trainer import Trainer
+
+saved = Trainer._save_state
+
+
+def save_then_fill_the_disk(self):  # after epoch 1's state, no file may grow past 1 KB
+    saved(self)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1024, resource.RLIM_INFINITY))
+
+
+Trainer._save_state = save_then_fill_the_disk
+sys.exit(main(["train", {store!r}, "--preset", "claw/quick", "--policy", "mse_bc", "--out",
+               {run!r}, "--set", "data.frame_stack=2", "--set", "train.checkpoint_every=1",
+               "--set", "train.epochs=3", "--set", "train.batch_size=4", "--no-progress"]))
+"""
+
+
+def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_run_resumes(tmp_path, store_path):
+    """A file-size limit (as `ulimit -f`) hit while saving epoch 2's checkpoint: one line
+    naming the file, epoch 1 intact, and --resume finishes the run."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = tmp_path / "run"
+    script = FULL_DISK.format(tests=str(Path(__file__).parent), store=str(store_path),
+                              run=str(run))  # fmt: skip
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=300)  # fmt: skip
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    last = result.stderr.strip().splitlines()[-1]
+    assert "epoch_0002" in last and "could not be written" in last and "--resume" in last
+    assert RunDir(run).checkpoint(1).is_dir() and _epochs(run) == [1]
+    assert not any(p.name.startswith(".") for p in run.rglob("*"))  # no torn temporary file
+    assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 0
+    assert _epochs(run) == [1, 2, 3]

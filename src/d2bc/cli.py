@@ -92,6 +92,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         value = getattr(args, flag)
         if value is not None:
             overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
+    if args.store and any(o.partition("=")[0].strip() == "data.store" for o in overrides):
+        raise D2BCError(f"train: the store is given twice ({args.store!r} and --set data.store); "
+                        "give it once, as the positional argument")  # fmt: skip
     from d2bc.runs import STORE_DERIVED  # an override of these would be replaced
 
     from_store = [o.partition("=")[0].strip() for o in overrides
@@ -309,6 +312,62 @@ def _cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_formats(sub: argparse._SubParsersAction) -> None:
+    formats_in = ("diffusion-policy", "robomimic", "minari")  # d2bc.data.formats.FORMATS_IN
+    text = ("read demonstrations of another library into a new episode store: a "
+            "diffusion_policy replay buffer (zarr v2 or v3), a robomimic HDF5 file or a Minari "
+            "dataset (d2bc.data.formats; docs/tutorial.md)")  # fmt: skip
+    p = sub.add_parser("import", help=text, description=text)
+    p.add_argument("format", choices=formats_in)
+    p.add_argument("source", help="the file or folder (minari: a dataset folder or local id)")
+    p.add_argument("--out", required=True, help="the new episode store (zarr folder)")
+    p.add_argument("--obs-key", help="the image array (default: img, image, ... or the one "
+                   "array shaped like frames)")  # fmt: skip
+    p.add_argument("--action-key", default="action",
+                   help="the action array (default: action; robomimic: actions)")  # fmt: skip
+    p.add_argument("--env-id", help="the environment the store records (default: the source's)")
+    p.add_argument("--control-hz", type=float, help="steps per second, where the source says none")
+    p.set_defaults(func=_cmd_import)
+    text = ("write an episode store's frames and actions in another library's format: a "
+            "diffusion_policy replay buffer (zarr v2) or a Minari dataset")  # fmt: skip
+    p = sub.add_parser("export", help=text, description=text)
+    p.add_argument("format", choices=("diffusion-policy", "minari"))
+    p.add_argument("store", help="the episode store (zarr folder)")
+    p.add_argument("--out", required=True, help="diffusion-policy: the new replay buffer; "
+                   "minari: the datasets root (MINARI_DATASETS_PATH) to write into")  # fmt: skip
+    p.add_argument("--dataset-id", help="minari: the new dataset's id, e.g. me/carracing-v0")
+    p.add_argument("--zarr-format", type=int, default=2, choices=(2, 3),
+                   help="diffusion-policy: zarr format (default 2, what diffusion_policy reads)")  # fmt: skip
+    p.set_defaults(func=_cmd_export)
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from d2bc.data.formats import import_store
+
+    store = import_store(args.format, args.source, Path(args.out), args.obs_key,
+                         args.action_key, args.env_id, args.control_hz)  # fmt: skip
+    spec = store.spec
+    print(f"import: {store.num_episodes} episodes, {store.num_steps} steps of {spec.obs_shape} "
+          f"frames and {spec.action_dim} actions -> {store.path}; train it with `d2bc train "
+          f"{store.path} --preset imported/quick --policy diffusion_2bc --out RUN`")  # fmt: skip
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from d2bc.data.formats import export_diffusion_policy, export_minari
+    from d2bc.data.store import EpisodeStore
+
+    store = EpisodeStore.open(args.store)
+    if args.format == "minari":
+        if not args.dataset_id:
+            raise D2BCError("export minari: give --dataset-id, e.g. me/carracing-v0")
+        written = export_minari(store, Path(args.out), args.dataset_id)
+    else:
+        written = export_diffusion_policy(store, Path(args.out), args.zarr_format)
+    print(f"export: {store.num_episodes} episodes, {store.num_steps} steps -> {written}")
+    return 0
+
+
 def _add_teleop(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "teleop",
@@ -349,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_info(sub)
     _add_drive(sub)
     _add_teleop(sub)
+    _add_formats(sub)
     add_experiment_commands(sub)
     _check_numbers(parser)
     return parser

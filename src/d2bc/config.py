@@ -64,6 +64,9 @@ class DataConfig:
         )
 
 
+MAX_BATCH = 2**20  # a million samples: beyond any machine's memory at these image sizes
+
+
 @dataclass
 class TrainConfig:
     """Optimisation, schedules, checkpointing and speed options (paper Table S3 defaults)."""
@@ -91,7 +94,9 @@ class TrainConfig:
 
     def validate(self) -> None:
         _check(self.epochs >= 1, "train.epochs", self.epochs, "an integer >= 1")
-        _check(self.batch_size >= 1, "train.batch_size", self.batch_size, "an integer >= 1")
+        _check(1 <= self.batch_size <= MAX_BATCH, "train.batch_size", self.batch_size,
+               f"an integer from 1 to {MAX_BATCH} (a batch larger than the store is one "
+               "batch of the whole store)")  # fmt: skip
         _check(self.lr > 0, "train.lr", self.lr, "> 0")
         _check(
             self.lr_schedule in LR_SCHEDULES,

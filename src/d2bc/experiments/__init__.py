@@ -41,15 +41,19 @@ def load_experiment(name: str) -> Experiment:
     return importlib.import_module(EXPERIMENTS[name]).EXPERIMENT
 
 
+# Modules with run configurations (`RUNS`): every experiment's, and those for imported data.
+RUN_PRESET_MODULES: dict[str, str] = {**EXPERIMENTS, "imported": "d2bc.experiments.imported"}
+
+
 def run_presets() -> dict[str, Callable[[], RunConfig]]:
-    """Every experiment's run configurations by name ("claw/quick", "carla-free/paper", ...)."""
-    return {name: make for module in EXPERIMENTS.values()
+    """Every run configuration by name ("claw/quick", "carla-free/paper", "imported/quick")."""
+    return {name: make for module in RUN_PRESET_MODULES.values()
             for name, make in importlib.import_module(module).RUNS.items()}  # fmt: skip
 
 
 def run_preset(name: str) -> RunConfig:
-    """A fresh copy of the run configuration `name` (EXPERIMENT/NAME), from its experiment."""
-    module = EXPERIMENTS.get(name.partition("/")[0])
+    """A fresh copy of the run configuration `name` (EXPERIMENT/NAME), from its module."""
+    module = RUN_PRESET_MODULES.get(name.partition("/")[0])
     runs = importlib.import_module(module).RUNS if module else {}
     if name not in runs:
         raise D2BCError(f"run preset {name!r} is unknown: expected one of {sorted(run_presets())}")

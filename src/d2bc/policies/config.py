@@ -139,7 +139,9 @@ class PolicyConfig:
     action_high: tuple[float, ...] = (1.0, 1.0)
     action_names: tuple[str, ...] = ("steer", "throttle")
     encoder_channels: tuple[int, int] = (64, 128)
-    encoder_pool: int = 8  # AvgPool2d kernel after the two residual blocks
+    # AvgPool2d kernel after the two residual blocks; 0: sized from the store's frames when a
+    # run starts (`train.trainer.resolve_config`: a 6 x 6 map, the paper's 192 px -> 6)
+    encoder_pool: int = 8
     mse_hidden: tuple[int, ...] = (2304, 1024, 64)
     embed_dim: int = 128
     token_dim: int = 64
@@ -195,9 +197,10 @@ class PolicyConfig:
             (self.action_low, self.action_high),
             "low < high in every dimension",
         )
-        _check(self.encoder_pool >= 1, "policy.encoder_pool", self.encoder_pool, ">= 1")
+        _check(self.encoder_pool >= 0, "policy.encoder_pool", self.encoder_pool,
+               ">= 1, or 0 to size it from the frames")  # fmt: skip
         _check(
-            self.feature_dim > 0,
+            self.encoder_pool == 0 or self.feature_dim > 0,
             "policy.obs_shape",
             self.obs_shape,
             f"height and width of at least {4 * self.encoder_pool} for encoder_pool={self.encoder_pool}",

@@ -24,12 +24,53 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import torch
-from numba import njit
-from threadpoolctl import ThreadpoolController
+
+
+def numba_cache_dir(
+    module_dir: Path, user_cache: Path, writable: Callable[[Path], bool]
+) -> Path | None:
+    """Where numba must cache the compiled chain, None where its own choice works: beside this
+    module (`__pycache__`), else the user's cache (~/.cache/numba). A read-only install run by
+    a user without a writable home has neither, and numba then refuses to compile ("cannot
+    cache function: no locator available"): a folder of this user's in the temporary
+    directory instead."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return None
+    for folder in (module_dir / "__pycache__", user_cache / "numba"):
+        while not folder.exists() and folder.parent != folder:  # numba creates what is missing
+            folder = folder.parent
+        if writable(folder):
+            return None
+    return Path(tempfile.gettempdir()) / f"d2bc-numba-{os.getuid() if hasattr(os, 'getuid') else 0}"
+
+
+def _writable(folder: Path) -> bool:
+    return folder.is_dir() and os.access(folder, os.W_OK | os.X_OK)
+
+
+def _user_cache() -> Path:
+    try:
+        return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    except RuntimeError:  # no home directory known for this user
+        return Path("/nonexistent")
+
+
+_folder = numba_cache_dir(Path(__file__).parent, _user_cache(), _writable)
+if _folder is not None:
+    os.environ["NUMBA_CACHE_DIR"] = str(_folder)  # numba reads it when first imported ...
+    import numba
+
+    numba.config.CACHE_DIR = str(_folder)  # ... and this, where it was imported already
+
+from numba import njit  # noqa: E402  (after the cache folder is chosen)
+from threadpoolctl import ThreadpoolController  # noqa: E402
 
 LEAKY_SLOPE = 0.01  # torch.nn.LeakyReLU's default, as the action embedding uses
 _INV_SQRT2 = np.float32(0.5**0.5)

@@ -54,8 +54,15 @@ def save_policy(
     sets = [(WEIGHTS_FILE, weights)] + ([(EMA_FILE, {k: ema[k] for k in weights})] if ema else [])
     for name, state in sets:
         tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
-        with atomic_path(path / name) as tmp:
-            save_file(tensors, str(tmp), metadata={"format": FORMAT})
+        try:
+            with atomic_path(path / name) as tmp:
+                save_file(tensors, str(tmp), metadata={"format": FORMAT})
+        except (SafetensorError, OSError) as exc:  # a full disk, a file-size limit, ...
+            raise D2BCError(
+                f"{path / name}: could not be written ({exc}); nothing of it was kept and "
+                "earlier files are intact: free space, then run again (a training resumes "
+                "with --resume)"
+            ) from exc
     atomic_write_json(
         path / CONFIG_FILE,
         {
@@ -172,7 +179,7 @@ def load_policy(
     check_precision_override(inference_precision)
     path = Path(path)
     directory = path if path.is_dir() else path.parent
-    if directory.is_dir() and not (directory / CONFIG_FILE).is_file():
+    if directory.is_dir() and not (directory / WEIGHTS_FILE).is_file():
         from d2bc.runs import RunDir  # a finished run folder: its final policy
 
         if RunDir(directory).finished:

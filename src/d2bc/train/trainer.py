@@ -59,6 +59,8 @@ def resolve_config(config: RunConfig, store: EpisodeStore) -> RunConfig:
     colours = 1 if len(spec.obs_shape) == 2 else spec.obs_shape[2]
     expected = config.data.input_shape(spec.obs_shape[0], spec.obs_shape[1], colours)
     config.policy.obs_shape = expected
+    if config.policy.encoder_pool == 0:  # sized from the frames: a 6 x 6 map, as the paper's
+        config.policy.encoder_pool = max(1, min(spec.obs_shape[:2]) // 24)
     config.policy.action_dim = spec.action_dim
     config.policy.action_names = tuple(spec.action_names)
     config.policy.action_low = tuple(float(v) for v in spec.action_low)
@@ -156,8 +158,14 @@ class Trainer:
         }
 
     def _save_state(self) -> None:
-        with atomic_path(self.run.state_file) as tmp:
-            torch.save(self._state(), tmp)
+        try:
+            with atomic_path(self.run.state_file) as tmp:
+                torch.save(self._state(), tmp)
+        except (OSError, RuntimeError) as exc:  # torch reports a failed write as RuntimeError
+            raise D2BCError(
+                f"{self.run.state_file}: could not be written ({exc}); the previous state is "
+                "intact: free space, then continue with --resume"
+            ) from exc
 
     def _load_state(self) -> None:
         path = self.run.state_file

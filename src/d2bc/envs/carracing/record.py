@@ -10,6 +10,7 @@ brake; Backspace discards the episode in progress; Esc or closing the window sto
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -131,12 +132,16 @@ class Keyboard:
         import pygame
 
         self.pygame = pygame
-        pygame.display.init()  # the window and its key events; no audio
         try:
+            pygame.display.init()  # the window and its key events; no audio
             self.screen = pygame.display.set_mode((96 * scale, 96 * scale))
-        except pygame.error as exc:
+        except pygame.error as exc:  # e.g. SDL_VIDEODRIVER set to a driver SDL lacks, or ""
+            driver = os.environ.get("SDL_VIDEODRIVER")
+            why = str(exc)
+            if driver is not None:
+                why += f"; SDL_VIDEODRIVER is {driver!r}: unset it, or name a driver SDL has"
             pygame.quit()
-            raise D2BCError(f"teleop needs a display to show the track (pygame: {exc})") from exc
+            raise D2BCError(f"teleop needs a display to show the track (pygame: {why})") from exc
         driver = pygame.display.get_driver()
         if script is None and driver in HEADLESS_DRIVERS:
             pygame.quit()  # nobody could see the track or press a key: refuse, record nothing

@@ -1,0 +1,397 @@
+"""Demonstrations in other libraries' formats, in and out of the episode store.
+
+    d2bc import diffusion-policy replay.zarr --out store.zarr    (zarr v2 or v3)
+    d2bc import robomimic demos.hdf5 --obs-key agentview_image --out store.zarr
+    d2bc import minari DATASET_ID_OR_FOLDER --out store.zarr
+    d2bc export diffusion-policy store.zarr --out replay.zarr    (zarr v2: what it reads)
+    d2bc export minari store.zarr --out DATASETS_ROOT --dataset-id me/task-v0
+
+The layouts, as each library writes them:
+
+    diffusion_policy ReplayBuffer (diffusion_policy/common/replay_buffer.py)
+      data/<key>          (N, ...) per-step arrays: an image key (N, H, W, C), `action` (N, D)
+      meta/episode_ends   (E,) int64 cumulative step counts
+    robomimic HDF5 (robomimic docs, "Dataset Structure")
+      data/demo_K/obs/<key>   (T, H, W, C) uint8 image observations (and low-dim ones)
+      data/demo_K/actions     (T, D) float
+      data.attrs["env_args"]  JSON with env_name
+    Minari (minari.MinariDataset)
+      episode.observations    (T + 1, ...): the observation after the last action too
+      episode.actions         (T, D) for a Box action space
+
+An imported store holds what a policy needs: frames (uint8; float images in [0, 255] are
+rounded, in [0, 1] scaled by 255) and actions (float32), with the action bounds of the
+source's action space where it declares finite ones, else the data's per-dimension min and
+max. `metadata.imported_from` names the source. Export writes the same frames and actions
+back, so import -> export -> import is byte-identical in observations and actions. Each source
+is checked before anything is written: a missing key or a wrong shape is one line naming the
+file and what is missing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from d2bc.data.store import EpisodeStore, StoreSpec
+from d2bc.errors import D2BCError
+
+FORMATS_IN = ("diffusion-policy", "robomimic", "minari")
+FORMATS_OUT = ("diffusion-policy", "minari")
+IMAGE_KEYS = ("img", "image", "rgb", "camera0_rgb", "agentview_image")
+BATCH_STEPS = 20_000  # steps appended per commit while importing
+
+
+@dataclass
+class Source:
+    """What an importer found, checked before any store is written."""
+
+    env_id: str
+    frame_shape: tuple[int, ...]  # (H, W) or (H, W, C)
+    action_dim: int
+    bounds: tuple[np.ndarray, np.ndarray] | None  # the source's declared finite bounds
+    episodes: Iterator[tuple[np.ndarray, np.ndarray]]  # (frames, actions) per episode
+    described: dict  # metadata.imported_from
+
+
+def as_frames(values: np.ndarray, where: str) -> np.ndarray:
+    """uint8 frames from a source's images (uint8 as they are; float in [0, 255] rounded,
+    in [0, 1] scaled)."""
+    values = np.asarray(values)
+    if values.dtype == np.uint8:
+        return values
+    if not np.issubdtype(values.dtype, np.floating) and not np.issubdtype(values.dtype, np.integer):
+        raise D2BCError(f"{where}: images of dtype {values.dtype}; expected uint8 or float")
+    values = values.astype(np.float64)
+    if values.size and (values.min() < 0 or values.max() > 255):
+        raise D2BCError(f"{where}: image values in [{values.min():g}, {values.max():g}]; "
+                        "expected [0, 1] or [0, 255]")  # fmt: skip
+    if values.size and values.max() <= 1.0:
+        values = values * 255.0
+    return np.clip(np.rint(values), 0, 255).astype(np.uint8)
+
+
+def _check_frames(shape: tuple[int, ...], where: str) -> None:
+    if len(shape) not in (3, 4) or (len(shape) == 4 and shape[-1] not in (1, 3, 4)):
+        raise D2BCError(f"{where}: shape {shape}; expected image frames (N, H, W) or "
+                        "(N, H, W, C) with C of 1, 3 or 4, channels last")  # fmt: skip
+
+
+def _actions(values, where: str, steps: int) -> np.ndarray:
+    action = np.asarray(values, np.float32)
+    if action.ndim == 1:
+        action = action[:, None]
+    if action.ndim != 2 or len(action) != steps:
+        raise D2BCError(f"{where}: actions of shape {np.shape(values)}; expected ({steps}, D)")
+    return action
+
+
+# ------------------------------------------------------------------ diffusion_policy (zarr)
+def read_diffusion_policy(path: Path, obs_key: str | None, action_key: str) -> Source:
+    import zarr
+
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as exc:
+        raise D2BCError(f"{path}: not a zarr group ({exc})") from exc
+    keys = set(root["data"].array_keys()) if "data" in root else set()
+    if "meta" not in root or "episode_ends" not in root["meta"]:
+        raise D2BCError(f"{path}: no meta/episode_ends; expected a diffusion_policy replay "
+                        "buffer (data/<key>, meta/episode_ends)")  # fmt: skip
+    if action_key not in keys:
+        raise D2BCError(f"{path}: no data/{action_key}; arrays: {sorted(keys)} (--action-key)")
+    obs_key = obs_key or _image_key(path, {k: root["data"][k].shape for k in keys})
+    if obs_key not in keys:
+        raise D2BCError(f"{path}: no data/{obs_key}; arrays: {sorted(keys)} (--obs-key)")
+    images, actions = root["data"][obs_key], root["data"][action_key]
+    _check_frames(tuple(images.shape), f"{path}/data/{obs_key}")
+    ends = np.asarray(root["meta"]["episode_ends"][:], np.int64)
+    if ends.size == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] > images.shape[0]:
+        raise D2BCError(f"{path}: meta/episode_ends {ends[:5].tolist()}...: expected increasing "
+                        f"positive step counts up to the {images.shape[0]} steps of data/{obs_key}")  # fmt: skip
+    if actions.shape[0] < ends[-1]:
+        raise D2BCError(f"{path}: data/{action_key} has {actions.shape[0]} steps; episode_ends "
+                        f"names {int(ends[-1])}")  # fmt: skip
+
+    def episodes():
+        for start, end in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):
+            where = f"{path}/data/{obs_key}"
+            yield (as_frames(images[start:end], where),
+                   _actions(actions[start:end], f"{path}/data/{action_key}", end - start))  # fmt: skip
+
+    attrs = dict(root.attrs)
+    return Source(
+        str(attrs.get("env_id", f"diffusion_policy:{path.stem}")), tuple(images.shape[1:]),
+        int(np.prod(actions.shape[1:])) if len(actions.shape) > 1 else 1, None, episodes(),
+        {"format": "diffusion-policy", "source": str(path), "obs_key": obs_key,
+         "action_key": action_key, "zarr_format": _zarr_format(root)},
+    )  # fmt: skip
+
+
+def _zarr_format(root) -> int:
+    return int(getattr(root.metadata, "zarr_format", 3))
+
+
+def _image_key(path: Path, shapes: dict[str, tuple]) -> str:
+    """The image array among a source's: a known name, else the one array shaped like frames."""
+    for key in IMAGE_KEYS:
+        if key in shapes:
+            return key
+    frames = [k for k, s in shapes.items() if len(s) == 4 and s[-1] in (1, 3, 4)]
+    if len(frames) == 1:
+        return frames[0]
+    raise D2BCError(f"{path}: which array holds the images? candidates {sorted(frames)} of "
+                    f"{sorted(shapes)}; give --obs-key")  # fmt: skip
+
+
+# ----------------------------------------------------------------------- robomimic (HDF5)
+def read_robomimic(path: Path, obs_key: str | None, action_key: str) -> Source:
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise D2BCError(f"{path}: not an HDF5 file ({exc})") from exc
+    if "data" not in f or not any(k.startswith("demo") for k in f["data"]):
+        f.close()
+        raise D2BCError(f"{path}: no data/demo_* groups; expected robomimic's layout "
+                        "(data/demo_K/obs/<key>, data/demo_K/actions)")  # fmt: skip
+    demos = sorted((k for k in f["data"] if k.startswith("demo")),
+                   key=lambda k: int(k.split("_")[-1]) if k.split("_")[-1].isdigit() else k)  # fmt: skip
+    first = f["data"][demos[0]]
+    if "obs" not in first:
+        f.close()
+        raise D2BCError(f"{path}: data/{demos[0]} has no obs group")
+    shapes = {k: first["obs"][k].shape for k in first["obs"]}
+    obs_key = obs_key or _image_key(path, shapes)
+    for demo in demos:
+        group = f["data"][demo]
+        for what in (f"obs/{obs_key}", action_key):
+            if what not in group:
+                f.close()
+                raise D2BCError(f"{path}: data/{demo}/{what} is missing (obs keys of "
+                                f"{demos[0]}: {sorted(shapes)}; --obs-key, --action-key)")  # fmt: skip
+    _check_frames(tuple(first["obs"][obs_key].shape), f"{path}/data/{demos[0]}/obs/{obs_key}")
+    env_id = "robomimic"
+    if "env_args" in f["data"].attrs:
+        with contextlib.suppress(ValueError, KeyError, TypeError):
+            env_id = f"robomimic:{json.loads(f['data'].attrs['env_args'])['env_name']}"
+    action_shape = first[action_key].shape
+
+    def episodes():
+        try:
+            for demo in demos:
+                group = f["data"][demo]
+                frames = as_frames(group["obs"][obs_key][:], f"{path}/data/{demo}/obs/{obs_key}")
+                yield frames, _actions(group[action_key][:], f"{path}/data/{demo}/{action_key}",
+                                       len(frames))  # fmt: skip
+        finally:
+            f.close()
+
+    return Source(env_id, tuple(first["obs"][obs_key].shape[1:]),
+                  int(action_shape[1]) if len(action_shape) > 1 else 1, None, episodes(),
+                  {"format": "robomimic", "source": str(path), "obs_key": obs_key,
+                   "action_key": action_key, "demos": len(demos)})  # fmt: skip
+
+
+# ------------------------------------------------------------------------------- Minari
+def _minari_dataset(source: str):
+    try:
+        import minari
+    except ImportError as exc:
+        raise D2BCError("the minari format needs the minari package: pip install "
+                        "'d2bc[minari]'") from exc  # fmt: skip
+    path = Path(source)
+    if (path / "data" / "metadata.json").is_file():
+        path = path / "data"
+    if (path / "metadata.json").is_file():
+        return minari.MinariDataset(path), str(path)
+    try:
+        return minari.load_dataset(source), source
+    except Exception as exc:  # minari raises several types for an unknown id
+        raise D2BCError(f"{source}: neither a Minari dataset folder (with data/metadata.json) "
+                        f"nor a local dataset id ({exc})") from exc  # fmt: skip
+
+
+def read_minari(source: str, obs_key: str | None, action_key: str) -> Source:
+    import gymnasium as gym
+
+    dataset, where = _minari_dataset(source)
+    space, actions = dataset.observation_space, dataset.action_space
+    if isinstance(space, gym.spaces.Dict):
+        if obs_key is None or obs_key not in space.spaces:
+            raise D2BCError(f"{where}: observations are a Dict of {sorted(space.spaces)}; "
+                            "give --obs-key for the image")  # fmt: skip
+        frame_space = space.spaces[obs_key]
+    elif obs_key is not None:
+        raise D2BCError(f"{where}: observations are one {type(space).__name__}; --obs-key "
+                        f"{obs_key!r} names none")  # fmt: skip
+    else:
+        frame_space = space
+    if not isinstance(frame_space, gym.spaces.Box):
+        raise D2BCError(f"{where}: the observations are {frame_space}; expected image frames")
+    _check_frames((0, *frame_space.shape), where)
+    if not isinstance(actions, gym.spaces.Box):
+        raise D2BCError(f"{where}: action space {actions}; d2bc's policies take continuous "
+                        "(Box) actions")  # fmt: skip
+    low, high = actions.low.reshape(-1), actions.high.reshape(-1)
+    bounds = (low, high) if np.all(np.isfinite(low)) and np.all(np.isfinite(high)) else None
+    env_id = dataset.spec.env_spec.id if dataset.spec.env_spec is not None else f"minari:{where}"
+
+    def episodes():
+        for episode in dataset.iterate_episodes():
+            obs = episode.observations[obs_key] if obs_key else episode.observations
+            steps = len(episode.actions)
+            frames = as_frames(np.asarray(obs)[:steps], f"{where} episode {episode.id}")
+            yield frames, _actions(np.asarray(episode.actions).reshape(steps, -1),
+                                   f"{where} episode {episode.id}", steps)  # fmt: skip
+
+    return Source(env_id, tuple(frame_space.shape), int(np.prod(actions.shape)), bounds,
+                  episodes(), {"format": "minari", "source": where, "obs_key": obs_key,
+                               "dataset_id": dataset.spec.dataset_id})  # fmt: skip
+
+
+READERS = {"diffusion-policy": read_diffusion_policy, "robomimic": read_robomimic,
+           "minari": read_minari}  # fmt: skip
+
+
+def import_store(
+    fmt: str,
+    source: str,
+    out: Path,
+    obs_key: str | None = None,
+    action_key: str = "action",
+    env_id: str | None = None,
+    control_hz: float | None = None,
+) -> EpisodeStore:
+    """Read `source` in `fmt` into a new episode store at `out` (refused if it exists)."""
+    if fmt not in READERS:
+        raise D2BCError(f"import format {fmt!r}: expected one of {', '.join(FORMATS_IN)}")
+    if out.exists():
+        raise D2BCError(f"--out {out}: already exists; importing writes a new store")
+    if fmt != "minari" and not Path(source).exists():
+        raise D2BCError(f"{source}: no such file or folder")
+    if fmt == "robomimic" and action_key == "action":
+        action_key = "actions"  # robomimic's name
+    found = READERS[fmt](Path(source) if fmt != "minari" else source, obs_key, action_key)
+    episodes = list(found.episodes)  # checked whole before the store exists
+    if not episodes:
+        raise D2BCError(f"{source}: no episodes")
+    for frames, actions in episodes:
+        if tuple(frames.shape[1:]) != found.frame_shape or actions.shape[1] != found.action_dim:
+            raise D2BCError(f"{source}: an episode of frames {frames.shape[1:]} and actions "
+                            f"{actions.shape[1]}, unlike the first's {found.frame_shape} and "
+                            f"{found.action_dim}")  # fmt: skip
+        if not np.isfinite(actions).all():
+            raise D2BCError(f"{source}: non-finite actions; expected finite values")
+    all_actions = np.concatenate([a for _, a in episodes])
+    if found.bounds is not None:
+        low, high = (np.asarray(b, np.float64) for b in found.bounds)
+    else:
+        low, high = all_actions.min(0).astype(np.float64), all_actions.max(0).astype(np.float64)
+        flat = high <= low
+        low, high = np.where(flat, low - 1.0, low), np.where(flat, high + 1.0, high)
+    frame_shape = found.frame_shape
+    if len(frame_shape) == 3 and frame_shape[-1] == 1:
+        frame_shape = frame_shape[:2]
+    spec = StoreSpec(
+        env_id=env_id or found.env_id,
+        obs_shape=tuple(int(v) for v in frame_shape),
+        action_names=tuple(f"a{i}" for i in range(found.action_dim)),
+        action_low=tuple(float(v) for v in low),
+        action_high=tuple(float(v) for v in high),
+        control_hz=control_hz,
+    )
+    store = EpisodeStore.create(out, spec, {"imported_from": found.described})
+    batch: list[tuple[np.ndarray, np.ndarray]] = []
+    for item in [*episodes, None]:
+        if item is not None:
+            batch.append(item)
+        if batch and (item is None or sum(len(a) for _, a in batch) >= BATCH_STEPS):
+            frames = np.concatenate([f.reshape(len(f), *frame_shape) for f, _ in batch])
+            store.append_episodes([len(a) for _, a in batch], frames,
+                                  np.concatenate([a for _, a in batch]))  # fmt: skip
+            batch = []
+    return store
+
+
+# ------------------------------------------------------------------------------- export
+def _store_episodes(store: EpisodeStore) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    obs, action = store.read("obs"), store.read("action")
+    starts = np.concatenate([[0], store.episode_ends[:-1]])
+    for start, end in zip(starts, store.episode_ends, strict=True):
+        yield obs[start:end], action[start:end]
+
+
+def export_diffusion_policy(store: EpisodeStore, out: Path, zarr_format: int = 2) -> Path:
+    """A diffusion_policy replay buffer: data/img (N, H, W, C) uint8, data/action (N, D)
+    float32, meta/episode_ends; zarr v2 by default (diffusion_policy pins zarr 2)."""
+    import zarr
+
+    if out.exists():
+        raise D2BCError(f"--out {out}: already exists; export writes a new replay buffer")
+    obs, action = store.read("obs"), store.read("action")
+    if obs.ndim == 3:
+        obs = obs[..., None]
+    root = zarr.open_group(str(out), mode="w", zarr_format=zarr_format)
+    chunk = max(1, (4 * 2**20) // int(np.prod(obs.shape[1:])))
+    root.create_array("data/img", data=obs, chunks=(chunk, *obs.shape[1:]))
+    root.create_array("data/action", data=action, chunks=(max(1, min(len(action), 65536)),
+                                                          action.shape[1]))  # fmt: skip
+    root.create_array("meta/episode_ends", data=store.episode_ends.astype(np.int64))
+    root.attrs["env_id"] = store.spec.env_id
+    return out
+
+
+def export_minari(store: EpisodeStore, out: Path, dataset_id: str) -> Path:
+    """A Minari dataset `dataset_id` under the datasets root `out` (MINARI_DATASETS_PATH).
+    Minari holds T + 1 observations per episode: the last frame is repeated as the one after
+    the last action (an import drops it again)."""
+    import gymnasium as gym
+
+    try:
+        import minari
+        from minari.data_collector import EpisodeBuffer
+    except ImportError as exc:
+        raise D2BCError("the minari format needs the minari package: pip install "
+                        "'d2bc[minari]'") from exc  # fmt: skip
+    target = out / dataset_id
+    if target.exists():
+        raise D2BCError(f"{target}: already exists; export writes a new dataset")
+    spec = store.spec
+    frame_shape = tuple(spec.obs_shape)
+    observation_space = gym.spaces.Box(0, 255, frame_shape, np.uint8)
+    action_space = gym.spaces.Box(np.asarray(spec.action_low, np.float32),
+                                  np.asarray(spec.action_high, np.float32), dtype=np.float32)  # fmt: skip
+    buffers = []
+    for i, (frames, actions) in enumerate(_store_episodes(store)):
+        steps = len(actions)
+        terminal = np.zeros(steps, bool)
+        truncated = np.zeros(steps, bool)
+        truncated[-1] = True
+        buffers.append(EpisodeBuffer(
+            id=i, observations=np.concatenate([frames, frames[-1:]]), actions=actions,
+            rewards=np.zeros(steps, np.float32), terminations=terminal, truncations=truncated,
+            infos={},
+        ))  # fmt: skip
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        minari.create_dataset_from_buffers(
+            dataset_id, buffers, observation_space=observation_space, action_space=action_space,
+            algorithm_name="d2bc export", description=f"exported by d2bc from {store.path}",
+            author="d2bc", author_email="-", code_permalink="-", jpeg_encoding=False,
+        )  # fmt: skip
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+    return target
