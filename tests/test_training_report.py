@@ -79,3 +79,21 @@ def test_the_paper_rule_names_a_tie_between_its_top_two_and_the_last_epoch_is_re
     assert "tie with ep 8" in page
     (last,) = [line for line in page.splitlines() if "at the last epoch" in line]
     assert "232.1 (ep 8)" in last
+
+
+def test_the_leaderboard_driving_score_by_hand():
+    """Completion x penalty: a completed clean route 100; a collision at 40% keeps 0.65 of
+    it; time outside the lanes costs its share of the route; a deviation costs nothing."""
+    from d2bc.evaluate.driving_score import driving_score
+
+    clean = {"ending": "route_completed", "route_completion": 0.99, "steps": 500}
+    assert driving_score(clean) == {"route_completion": 100.0, "penalty": 1.0,
+                                    "driving_score": 100.0}  # fmt: skip
+    crash = {"ending": "collision", "route_completion": 0.4, "steps": 200}
+    assert driving_score(crash)["driving_score"] == pytest.approx(40 * 0.65)
+    # authors' termination: 50 of 500 steps outside, 80% completed -> 8% of the route outside
+    wide = {"ending": "horizon", "route_completion": 0.8, "steps": 500, "outside_lane_steps": 30,
+            "wrong_lane_steps": 20}  # fmt: skip
+    assert driving_score(wide)["penalty"] == pytest.approx(1 - 0.08)
+    deviated = {"ending": "route_deviation", "route_completion": 0.3, "steps": 100}
+    assert driving_score(deviated)["driving_score"] == pytest.approx(30.0)

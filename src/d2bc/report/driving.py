@@ -21,6 +21,7 @@ from d2bc.envs.driving.env import load_town
 from d2bc.envs.driving.junctions import coverage_summary
 from d2bc.errors import D2BCError
 from d2bc.evaluate.checkpoints import checkpoint_table, csv_rows
+from d2bc.evaluate.driving_score import driving_score
 from d2bc.evaluate.stats import bootstrap_ci
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
 from d2bc.policies.registry import method_order
@@ -286,13 +287,16 @@ def route_table(rows: Sequence[dict]) -> tuple[str, list[dict]]:
             e for e in sorted(by_epoch) if all(float(r["completion"]) == 1.0 for r in by_epoch[e])
         ]
         paper = paper_values.ROUTE.get(method)
+        scores = np.array([driving_score(r)["driving_score"] for r in by_epoch[best]])
         lines.append(
-            [method, best, _pm(d), _pm(c), len(d), full[0] if full else "never",
+            [method, best, _pm(d), _pm(c), f"{scores.mean():.1f} ± {scores.std():.1f}", len(d),
+             full[0] if full else "never",
              paper and paper[0], paper and f"{paper[1]:.2f} ± {paper[2]:.2f}",
              paper and f"{paper[3]:.2f} ± {paper[4]:.2f}"]
         )  # fmt: skip
         picked.append({"method": method, "epoch": best})
-    header = ["method", "epoch", "distance (m)", "completion", "rollouts", "first epoch all complete",
+    header = ["method", "epoch", "distance (m)", "completion", "driving score (LB 1.0 formula)",
+              "rollouts", "first epoch all complete",
               "paper epoch", "paper distance", "paper completion"]  # fmt: skip
     return markdown_table(header, lines), picked
 
@@ -577,7 +581,10 @@ def main_table_section(sweep_rows: list[dict], table: list[dict], route_conditio
             "",
             f"Per method, the epoch with the highest mean completion (fraction of the {horizon}-step "
             "horizon), pooled over its training runs and random Town01 routes; ± is the standard "
-            "deviation over those rollouts. Paper values beside (3,000-step horizon).",
+            "deviation over those rollouts. Paper values beside (3,000-step horizon). Driving "
+            "score: the CARLA Leaderboard 1.0 formula (route completion % x infraction "
+            "penalty, its coefficients: `d2bc.evaluate.driving_score`) on these episodes, which "
+            "end at their first infraction and meet no traffic: not a Leaderboard result.",
             "",
             text,
             "",

@@ -21,7 +21,7 @@ import numpy as np
 
 from d2bc.envs.driving.bev import PALETTES, BEVConfig, BEVRenderer, TownRaster
 from d2bc.envs.driving.infractions import CONTROL_HZ, InfractionConfig, InfractionMonitor
-from d2bc.envs.driving.routes import Route, random_route
+from d2bc.envs.driving.routes import Route, advance, ahead_of, random_route
 from d2bc.envs.driving.town import Town
 from d2bc.envs.driving.vehicle import VehicleParams, VehicleState, step_vehicle
 from d2bc.errors import D2BCError
@@ -178,9 +178,7 @@ class DrivingEnv(gym.Env):
         cfg, st = self.config, self.state
         lateral = None
         if self.route is not None:
-            window = self.route.xy[self.route_index : self.route_index + 50]
-            d = np.hypot(*(window - (st.x, st.y)).T)
-            self.route_index += int(np.argmin(d))
+            self.route_index = advance(self.route, self.route_index, st.x, st.y)
             # Lateral distance to the route point, across the route's heading there.
             rx, ry = self.route.xy[self.route_index]
             ryaw = self.route.yaw[self.route_index]
@@ -203,9 +201,7 @@ class DrivingEnv(gym.Env):
     def _route_ahead(self) -> np.ndarray | None:
         if not (self.config.route_conditioned and self.config.show_route) or self.route is None:
             return None
-        cum = self.route.cumulative
-        end = int(np.searchsorted(cum, cum[self.route_index] + self.config.route_ahead_m))
-        return self.route.xy[self.route_index : end + 1]
+        return ahead_of(self.route, self.route_index, self.config.route_ahead_m)
 
     def _observation(self) -> np.ndarray:
         st = self.state

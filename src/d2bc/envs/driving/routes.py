@@ -41,6 +41,21 @@ class Route:
         return np.concatenate([[0.0], np.cumsum(steps)])
 
 
+def advance(route: Route, index: int, x: float, y: float, window: int = 50) -> int:
+    """The route point a car at (x, y) has reached: the nearest of the `window` points from
+    `index` on (progress never goes back; one definition for the environment and the
+    Leaderboard agent)."""
+    ahead = route.xy[index : index + window]
+    return index + int(np.argmin(np.hypot(*(ahead - (x, y)).T)))
+
+
+def ahead_of(route: Route, index: int, metres: float) -> np.ndarray:
+    """(M, 2) the route from point `index` to `metres` further on: what the BEV draws."""
+    cum = route.cumulative
+    end = int(np.searchsorted(cum, cum[index] + metres))
+    return route.xy[index : end + 1]
+
+
 def route_from_nodes(town: Town, nodes: list[int], name: str = "") -> Route:
     nodes = [n for i, n in enumerate(nodes) if i == 0 or n != nodes[i - 1]]
     xy = town.lanes.xy[nodes]

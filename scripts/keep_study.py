@@ -1,0 +1,72 @@
+"""Keep a finished study seed's small results in the repository, without weights or data.
+
+    python scripts/keep_study.py RUNS/study-q0-s10 [...]     -> docs/results/kept/study-q0-s10/
+
+Copies the result tables, pages, experiment.json and each run's metrics.jsonl and config.json
+(no *.safetensors, no *.zarr, no trainer state), adds cpu.json (the CPU that ran it: model
+name and the vector extensions that decide `auto` precision and rounding), and checks that
+`d2bc seeds`' headline reading of the copy equals the full folder's. A folder without
+results.md (claw) or report.md (driving) is not finished and is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+KEEP_SUFFIXES = {".csv", ".md", ".json", ".jsonl", ".png"}
+SKIP_PARTS = {"checkpoints", "data", "videos"}
+
+
+def cpu() -> dict:
+    info = {"machine": platform.machine(), "model": "", "flags": []}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return info
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and not info["model"]:
+            info["model"] = value.strip()
+        if key.strip() == "flags" and not info["flags"]:
+            wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+            info["flags"] = [f for f in value.split() if f in wanted]
+    return info
+
+
+def keep(folder: Path) -> Path:
+    record = json.loads((folder / "experiment.json").read_text())
+    if not ((folder / "results.md").is_file() or (folder / "report.md").is_file()):
+        raise SystemExit(f"{folder}: not finished (no results.md or report.md); nothing kept")
+    dest = ROOT / "docs" / "results" / "kept" / folder.name
+    if dest.resolve() == folder.resolve():
+        raise SystemExit(f"{folder}: already the kept copy")
+    if dest.exists():
+        shutil.rmtree(dest)
+    for path in sorted(folder.rglob("*")):
+        rel = path.relative_to(folder)
+        if path.is_dir() or path.suffix not in KEEP_SUFFIXES or SKIP_PARTS & set(rel.parts):
+            continue
+        if any(p.endswith(".zarr") for p in rel.parts):
+            continue
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path, dest / rel)
+    (dest / "cpu.json").write_text(json.dumps(cpu(), indent=2) + "\n")
+    from d2bc.experiments import load_experiment
+
+    experiment = load_experiment(record["experiment"])
+    full, kept = experiment.headline(folder), experiment.headline(dest)
+    if full != kept:
+        raise SystemExit(f"{dest}: the kept copy reads {len(kept)} headline numbers, the full "
+                         f"folder {len(full)}; not the same")  # fmt: skip
+    print(f"kept {dest.relative_to(ROOT)}: {len(kept)} headline numbers, as the full folder's")
+    return dest
+
+
+if __name__ == "__main__":
+    for arg in sys.argv[1:]:
+        keep(Path(arg))

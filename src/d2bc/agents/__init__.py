@@ -1,0 +1,1 @@
+"""Trained policies behind other frameworks' agent interfaces (the CARLA Leaderboard)."""

@@ -1,0 +1,122 @@
+"""The Leaderboard agent, tested by equivalence: the embedded simulator plays the CARLA server,
+handing the agent each tick what the Leaderboard would (GNSS, IMU compass, speed, the route
+plan), and the agent's controls must equal the embedded rollout's actions step for step."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from conftest import driving_data_or_skip, tiny_policy_config
+from d2bc.agents.leaderboard import (
+    D2BCAgent,
+    compass_to_yaw,
+    get_entry_point,
+    gnss_to_xy,
+    xy_to_gnss,
+    yaw_to_compass,
+)
+from d2bc.errors import D2BCError
+
+DATA = driving_data_or_skip()
+
+
+def test_gnss_and_compass_conversions_invert_carlas():
+    rng = np.random.default_rng(0)
+    for x, y, yaw in rng.uniform((-50, -350, -math.pi), (420, 30, math.pi), (50, 3)):
+        lat, lon = xy_to_gnss(x, y)
+        assert gnss_to_xy(lat, lon) == pytest.approx((x, y), abs=1e-6)
+        assert compass_to_yaw(yaw_to_compass(yaw)) == pytest.approx(yaw, abs=1e-12)
+    # CARLA's frame: +x is east (longitude grows), +y is south (latitude falls), north is
+    # compass 0 and yaw -90 degrees
+    assert xy_to_gnss(100.0, 0.0)[1] > 0 and xy_to_gnss(0.0, 100.0)[0] < 0
+    assert compass_to_yaw(0.0) == pytest.approx(-math.pi / 2)
+    assert get_entry_point() == "D2BCAgent"
+
+
+def _saved_policy(tmp_path, env_id: str, size: int = 32):
+    from d2bc.policies import build_policy, save_policy
+    from d2bc.policies.observation import ObservationSpec
+
+    config = replace(tiny_policy_config("diffusion_2bc", channels=4, size=size), action_dim=2,
+                     action_low=(-1.0, 0.0), action_high=(1.0, 1.0),
+                     action_names=("steer", "throttle"))  # fmt: skip
+    import torch
+
+    torch.manual_seed(1)
+    policy = build_policy(config)
+    with torch.no_grad():  # throttle well above zero so that the car moves
+        for p in policy.parameters():
+            p.mul_(0.5)
+    return save_policy(policy, tmp_path / "policy",
+                       observation=ObservationSpec(4, True, "current", env_id, (4, size, size)))  # fmt: skip
+
+
+def test_the_agents_controls_equal_the_embedded_rollouts_step_for_step(tmp_path):
+    import carla
+
+    from d2bc.envs.driving.assets import resolve_asset
+    from d2bc.envs.driving.bev import BEVConfig
+    from d2bc.envs.driving.env import DrivingConfig, DrivingEnv, load_town
+    from d2bc.envs.driving.routes import parse_leaderboard_routes, route_through
+    from d2bc.envs.driving.vector import DrivingVectorEnv
+    from d2bc.evaluate.runner import policy_decider, run_episodes
+    from d2bc.policies import load_policy
+    from d2bc.policies.io import read_observation_spec
+
+    path = _saved_policy(tmp_path, "d2bc/BEVDriving-Town01-Route-v0")
+    town, _ = load_town("Town01", DATA)
+    (first, *_) = parse_leaderboard_routes(resolve_asset("routes_training", data_dir=DATA),
+                                           "Town01")  # fmt: skip
+    route = route_through(town, first["waypoints"], name="leaderboard-0")
+    config = DrivingConfig(town="Town01", bev=BEVConfig().scaled(32), horizon=120,
+                           data_dir=DATA)  # fmt: skip
+    # the embedded rollout, as every evaluation drives it
+    policy, spec = load_policy(path), read_observation_spec(path)
+    decide, actions = policy_decider(policy, 7, 1), []
+
+    def recorded(obs):
+        actions.append(decide(obs)[0].copy())
+        return actions[-1][None]
+
+    episodes = run_episodes(recorded, DrivingVectorEnv(1, config), [{"route": route}], spec, 120)
+    steps = int(episodes.steps[0])
+    assert steps >= 30, episodes.infos[0]["ending"]
+    # the agent, the embedded simulator playing the server
+    conf = tmp_path / "agent.json"
+    conf.write_text(json.dumps({"policy": str(path), "town": "Town01", "data_dir": DATA,
+                                "seed": 7}))  # fmt: skip
+    agent = D2BCAgent(str(conf))
+    plan = [(carla.Transform(carla.Location(x=x, y=y), carla.Rotation(yaw=math.degrees(yaw))),
+             "LANEFOLLOW") for x, y, yaw in first["waypoints"]]  # fmt: skip
+    agent.set_global_plan([({"lat": xy_to_gnss(t.location.x, t.location.y)[0]}, o)
+                           for t, o in plan], plan)  # fmt: skip
+    server = DrivingEnv(config)
+    server.reset(options={"route": route})
+    controls = []
+    for tick in range(steps):
+        st = server.state
+        lat, lon = xy_to_gnss(st.x, st.y)
+        input_data = {"gps": (tick, np.array([lat, lon, 0.0])),
+                      "imu": (tick, np.array([0, 0, 9.81, 0, 0, 0, yaw_to_compass(st.yaw)])),
+                      "speed": (tick, {"speed": st.speed})}  # fmt: skip
+        control = agent.run_step(input_data, tick * 0.1)
+        assert isinstance(control, carla.VehicleControl) and control.brake == 0.0
+        controls.append((control.steer, control.throttle))
+        server.step(np.array(controls[-1], np.float32))
+    agent.destroy()
+    np.testing.assert_array_equal(np.array(controls, np.float32), np.array(actions[:steps]))
+    assert agent.route is None and server.route_index > 10
+
+
+def test_a_bad_agent_configuration_is_one_line(tmp_path):
+    (tmp_path / "agent.json").write_text("{not json")
+    with pytest.raises(D2BCError, match="not a JSON agent configuration"):
+        D2BCAgent(str(tmp_path / "agent.json"))
+    path = _saved_policy(tmp_path, "CarRacing-v3")
+    with pytest.raises(D2BCError, match="not a d2bc driving policy"):
+        D2BCAgent(str(path))
