@@ -29,7 +29,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("store", nargs="?", help="episode store (zarr folder); omit with --resume")
-    p.add_argument("--out", required=True, help="run folder (created; must be new unless --resume)")
+    p.add_argument("--out", help="run folder (created; must be new unless --resume); "
+                   "required but with --print-config")  # fmt: skip
     p.add_argument("--policy", help=policy_kind_help())
     p.add_argument("--preset", help=run_preset_help() + " (required unless --resume)")
     p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
@@ -43,6 +44,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         metavar="SECTION.FIELD=VALUE",
         help="override a configuration field, e.g. --set train.alpha.name=cosine (repeatable)",
     )
+    p.add_argument("--config", metavar="FILE",
+                   help="overrides from a JSON (or TOML) file of sections, e.g. {\"train\": "
+                   "{\"epochs\": 50}}; --set wins over it")  # fmt: skip
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved configuration (preset, --config, --set) as JSON "
+                   "and exit without training")  # fmt: skip
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument(
         "--nproc",
@@ -59,7 +66,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from d2bc.experiments import run_preset
     from d2bc.train import train
 
-    out = Path(args.out)
+    if not args.out and not args.print_config:
+        raise D2BCError("train: --out is required (the run folder)")
+    out = Path(args.out or ".")
     if args.resume:
         if args.store:
             raise D2BCError(
@@ -72,7 +81,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             )
         config = RunConfig.of_run(out)
     else:
-        if not args.store:
+        if not args.store and not args.print_config:
             raise D2BCError("train: give the episode store to train on (or --resume)")
         if not args.preset:
             raise D2BCError(
@@ -81,8 +90,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 "--help lists them)"
             )
         config = run_preset(args.preset)
-        config.data.store = args.store
-    overrides = list(args.overrides)
+        config.data.store = args.store or ""
+    from d2bc.config import overrides_from_file
+
+    overrides = [*(overrides_from_file(args.config) if args.config else []), *args.overrides]
     for flag, key in (
         ("policy", "policy.kind"),
         ("epochs", "train.epochs"),
@@ -111,6 +122,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "covers instead of the declared bounds, --set data.normalize=data"
         )
     config = config.with_overrides(overrides).validate()
+    if args.print_config:  # the store still decides the input shape and action space
+        print(json.dumps(config.to_dict(), indent=2))
+        return 0
     if args.nproc is not None and "WORLD_SIZE" not in os.environ:
         from d2bc.train.distributed import launch
 

@@ -179,6 +179,45 @@ class RunConfig:
         return RunConfig.from_dict(tree, "override")
 
 
+def overrides_from_file(path: str | Path) -> list[str]:
+    """A configuration file (JSON, or TOML on Python 3.11+) of nested sections, e.g.
+    {"train": {"epochs": 50, "alpha": {"name": "cosine"}}}, as "section.field=value"
+    overrides: what `--config FILE` adds before any `--set` (which wins)."""
+    path = Path(path)
+    if not path.is_file():
+        raise D2BCError(f"--config {path}: no such file")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            tree = tomllib.loads(text)
+        else:
+            tree = json.loads(text)
+    except ImportError as exc:
+        raise D2BCError(f"{path}: TOML needs Python 3.11 or later; write it as JSON") from exc
+    except ValueError as exc:  # json.JSONDecodeError and tomllib.TOMLDecodeError
+        raise D2BCError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'} "
+                        f"({exc})") from exc  # fmt: skip
+    if not isinstance(tree, dict):
+        raise D2BCError(f"{path}: expected sections (policy, data, train) at the top level")
+    out: list[str] = []
+
+    def walk(node: dict, prefix: str) -> None:
+        for key, value in node.items():
+            name = f"{prefix}{key}"
+            if isinstance(value, dict) and value:
+                walk(value, f"{name}.")
+            else:
+                out.append(f"{name}={json.dumps(value)}")
+
+    walk(tree, "")
+    if any("." not in o.partition("=")[0] for o in out):
+        bad = next(o.partition("=")[0] for o in out if "." not in o.partition("=")[0])
+        raise D2BCError(f"{path}: {bad!r} is not inside a section (policy, data, train)")
+    return out
+
+
 def _parse_value(raw: str) -> Any:
     try:
         return json.loads(raw)

@@ -58,6 +58,8 @@ class Context:
     # fp32 on one machine and bf16 on another; fp32 pins it).
     train_precision: str | None = None
     video: int = 0  # evaluate/reproduce --video N: film the first N rollouts per checkpoint
+    # reproduce --config FILE, then --set: "section.field=value" for every run it trains
+    overrides: tuple[str, ...] = ()
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
@@ -74,7 +76,15 @@ class Context:
             tuple(args.variants) if getattr(args, "variants", None) else None,
             getattr(args, "train_precision", None),
             int(getattr(args, "video", 0) or 0),
+            _overrides(args),
         )
+
+
+def _overrides(args: argparse.Namespace) -> tuple[str, ...]:
+    from d2bc.config import overrides_from_file
+
+    config = getattr(args, "config", None)
+    return (*(overrides_from_file(config) if config else []), *getattr(args, "overrides", []))
 
 
 class Experiment(ABC, Generic[P]):
@@ -114,6 +124,15 @@ class Experiment(ABC, Generic[P]):
                             "driving experiments do)")  # fmt: skip
         if ctx.video:
             resolve_format("auto")
+        if ctx.overrides:  # checked on the run configuration now, before any work
+            from d2bc.runs import STORE_DERIVED
+
+            derived = [o for o in ctx.overrides if o.partition("=")[0].strip() in STORE_DERIVED]
+            if derived:
+                raise D2BCError(f"--set {derived[0]}: the input shape and action space come "
+                                "from the collected data, never from the configuration")  # fmt: skip
+            exp = replace(exp, overrides=(*exp.overrides, *ctx.overrides))  # type: ignore[type-var]
+            exp.run_config()  # type: ignore[attr-defined]
         return exp if ctx.variants is None else choose_variants(self.name, ctx.preset, exp,
                                                                 ctx.variants)  # fmt: skip
 
@@ -193,6 +212,11 @@ class Experiment(ABC, Generic[P]):
     def reproduce(self, args: argparse.Namespace) -> int:
         ctx = Context.of(args)
         exp = self.check(ctx)
+        if getattr(args, "print_config", False):
+            print(json.dumps({"experiment": self.name, "preset": ctx.preset,
+                              "settings": asdict(exp),  # type: ignore[call-overload]
+                              "run": exp.run_config().to_dict()}, indent=2))  # type: ignore[attr-defined]  # fmt: skip
+            return 0
         with one_writer(ctx.out):
             return self._reproduce(ctx, exp)
 
