@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from d2bc.errors import D2BCError
-from d2bc.experiments import policy_kind_help, run_preset_help
+from d2bc.experiments import add_config_arguments, policy_kind_help, run_preset_help
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -36,20 +36,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, help="shortcut for --set train.epochs=N")
     p.add_argument("--seed", type=int, help="shortcut for --set train.seed=N")
     p.add_argument("--device", help="shortcut for --set train.device=DEV (auto, cpu, cuda)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="override a configuration field, e.g. --set train.alpha.name=cosine (repeatable)",
+    add_config_arguments(
+        p,
+        "override a configuration field, e.g. --set train.alpha.name=cosine (repeatable)",
+        "print the resolved configuration (preset, --config, --set) as JSON and exit without "
+        "training",
     )
-    p.add_argument("--config", metavar="FILE",
-                   help="overrides from a JSON (or TOML) file of sections, e.g. {\"train\": "
-                   "{\"epochs\": 50}}; --set wins over it")  # fmt: skip
-    p.add_argument("--print-config", action="store_true",
-                   help="print the resolved configuration (preset, --config, --set) as JSON "
-                   "and exit without training")  # fmt: skip
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument(
         "--nproc",

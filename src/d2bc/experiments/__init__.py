@@ -92,6 +92,16 @@ def run_preset_help() -> str:
         f"{text}, e.g. claw/quick")  # fmt: skip
 
 
+def add_config_arguments(p: argparse.ArgumentParser, set_help: str, print_help: str) -> None:
+    """--set, --config and --print-config, as `train` and `reproduce` take them."""
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.FIELD=VALUE", help=set_help)  # fmt: skip
+    p.add_argument("--config", metavar="FILE",
+                   help="overrides from a JSON (or TOML, Python 3.11+) file of sections, e.g. "
+                   '{"train": {"epochs": 50}}; --set wins over it')  # fmt: skip
+    p.add_argument("--print-config", action="store_true", help=print_help)
+
+
 def _run(stage: str):
     def run(args: argparse.Namespace) -> int:
         return int(getattr(load_experiment(args.experiment), stage)(args) or 0)
@@ -169,17 +179,12 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                            "train.precision (driving presets: auto, which is bf16 on CPUs "
                            "with fast bf16 and fp32 elsewhere; fp32 gives every machine "
                            "the same arithmetic)")  # fmt: skip
-            p.add_argument("--set", dest="overrides", action="append", default=[],
-                           metavar="SECTION.FIELD=VALUE",
-                           help="override a field of every run it trains, after the preset's "
-                           "own overrides, e.g. --set train.epochs=20 (repeatable; recorded "
-                           "in experiment.json)")  # fmt: skip
-            p.add_argument("--config", metavar="FILE",
-                           help="the same overrides from a JSON (or TOML) file of sections; "
-                           "--set wins over it")  # fmt: skip
-            p.add_argument("--print-config", action="store_true",
-                           help="print the preset's settings and its resolved run "
-                           "configuration as JSON, and exit")  # fmt: skip
+            add_config_arguments(
+                p,
+                "override a field of every run it trains, after the preset's own overrides, "
+                "e.g. --set train.epochs=20 (repeatable; recorded in experiment.json)",
+                "print the preset's settings and its resolved run configuration as JSON, and exit",
+            )
             p.add_argument("--variants", nargs="+", metavar="SLUG",
                            help="train and evaluate only these of a variants preset's runs "
                            "(e.g. --preset quick-ablation --variants mse-bc diffusion-bc-ema): "
