@@ -90,3 +90,49 @@ def _csv(path: Path) -> list[dict]:
 
     with open(path) as f:
         return list(csv.DictReader(f))
+
+
+def test_the_study_preset_trains_as_the_quick_preset_and_reads_the_last_epoch(tmp_path):
+    """Registered: the study preset's training is the quick preset's (the same data, encoder,
+    epochs and seeds), its arms the ablation's, the EMA twin the exponential run but for the
+    average; its sweep reads each run's last checkpoint alone."""
+    from dataclasses import replace
+
+    from d2bc.evaluate.sweep import Checkpoint
+    from d2bc.experiments.carla_free import PRESETS
+    from d2bc.experiments.driving import swept
+
+    study, quick = PRESETS["study"], PRESETS["quick"]
+    evaluation = ("variants", "sweep_epochs", "top_k", "probe", "closed_loop_probe", "samplers",
+                  "overlay_rollouts", "terminations")  # fmt: skip
+    assert replace(study, **{f: getattr(quick, f) for f in evaluation}) == quick
+    runs = {t.run: t.config for t in study.plan(tmp_path / "store.zarr", 12)}
+    assert sorted(runs) == ["diffusion-2bc-0", "diffusion-2bc-ema-0", "diffusion-2bc-fixed-0",
+                            "diffusion-bc-0", "mse-bc-0"]  # fmt: skip
+    by_kind = {t.config.policy.kind: t.config for t in
+               quick.plan(tmp_path / "store.zarr", 12) if t.config.policy.kind}  # fmt: skip
+    for name, kind in (("mse-bc-0", "mse_bc"), ("diffusion-bc-0", "diffusion_bc"),
+                       ("diffusion-2bc-0", "diffusion_2bc")):  # fmt: skip
+        assert runs[name].to_dict() == by_kind[kind].to_dict(), name
+    twin = runs["diffusion-2bc-ema-0"].to_dict()
+    assert twin["train"].pop("ema_decay") == 0.999
+    plain = runs["diffusion-2bc-0"].to_dict()
+    assert plain["train"].pop("ema_decay") == 0.0 and twin == plain
+    # the sweep: each run's last checkpoint
+    ckpts = [Checkpoint("m", run, e, tmp_path / run / "checkpoints" / f"epoch_{e:04d}")
+             for run in ("a", "b") for e in (2, 4, 8)]  # fmt: skip
+    assert [(c.run, c.epoch) for c in swept(ckpts, "last")] == [("a", 8), ("b", 8)]
+    assert swept(ckpts, "all") == ckpts
+
+
+def test_the_twin_check_reads_equal_and_different_training_losses(tmp_path):
+    from d2bc.report.study import twin_check
+
+    for run, losses in (("a", [0.5, 0.4]), ("b", [0.5, 0.4]), ("c", [0.5, 0.41])):
+        (tmp_path / "runs" / run).mkdir(parents=True)
+        (tmp_path / "runs" / run / "metrics.jsonl").write_text(
+            "".join(json.dumps({"epoch": e + 1, "loss": v}) + "\n" for e, v in enumerate(losses))
+        )
+    same, differ = twin_check(tmp_path, [("a", "b"), ("a", "c")])
+    assert "trained identically (the same loss at all 2 epochs)" in same
+    assert "**differ**" in differ

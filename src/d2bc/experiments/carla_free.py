@@ -100,4 +100,15 @@ PRESETS["quick-flow"] = replace(PRESETS["quick-ablation"], variants=FLOW)
 # the two folders differ in the palette alone (d2bc seeds keeps them apart: another setting).
 PRESETS["quick-authors-palette"] = replace(PRESETS["quick-ablation-core"], bev_palette="authors")
 
+# The pre-registered study's Q1 and Q2 (docs/results/study.md): the ablation's training of
+# the quick preset's methods, alpha fixed 0.3, and the exponential run's EMA twin, each read at
+# its last epoch alone. The twin trains with the same data and train.seed as the exponential
+# run, and an EMA draws no random numbers, so its raw weights are the exponential run's (the
+# study checks their losses epoch by epoch) and its evaluated EMA weights are that training's
+# average: the registered pairing "EMA weights against raw weights of the same training".
+STUDY = tuple(v for v in ABLATION if v[0] in
+              ("mse-bc", "diffusion-bc", "diffusion-2bc", "diffusion-2bc-fixed", "diffusion-2bc-ema"))  # fmt: skip
+PRESETS["study"] = replace(PRESETS["quick-ablation"], variants=STUDY, sweep_epochs="last",
+                           top_k=1)  # fmt: skip
+
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)

@@ -25,4 +25,12 @@ PRESETS = {
     ),
 }
 
+# The pre-registered study's Q3 pilot (docs/results/study.md): the paper's 300 epochs at the
+# quick preset's 64 px and encoder, one model per method, read at its last epoch alone.
+PRESETS["study-pilot"] = DrivingPreset(
+    "carla-route/quick", trainings=1, horizon=3000, rollouts=10, terminations=("paper",),
+    overrides=("train.epochs=300", "train.checkpoint_every=50", "train.eval_every=50"),
+    sweep_epochs="last", samplers=False,
+)  # fmt: skip
+
 EXPERIMENT = DrivingExperiment("carla-route", route_conditioned=True, presets=PRESETS)

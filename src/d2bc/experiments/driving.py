@@ -162,6 +162,10 @@ class DrivingPreset:
     # re-drives the selected checkpoints (rollout group variant-<name>).
     terminations: tuple[str, ...] = ("paper", "authors")
     selection: str = "per_model"  # route-free top-k: per trained model (the paper) | pooled
+    # Which checkpoints the sweep (and the probe) evaluates: every saved one, as the paper's
+    # selection rule needs, or each run's last alone, as the pre-registered study reads them
+    # (docs/results/study.md): its several-start and closed-loop rows are then the last epoch's.
+    sweep_epochs: str = "all"
     samplers: bool = True  # each method's best checkpoint with DDPM, Diffusion-X 16, DDIM-10
     # BEV grey levels (`bev.PALETTES`): the paper's, or the authors' code's (an option).
     bev_palette: str = "paper"
@@ -214,6 +218,8 @@ class DrivingPreset:
             raise D2BCError(f"bev_palette {self.bev_palette!r}: expected one of {sorted(PALETTES)}")
         if self.selection not in SELECTIONS:
             raise D2BCError(f"selection {self.selection!r}: expected one of {SELECTIONS}")
+        if self.sweep_epochs not in SWEEP_EPOCHS:
+            raise D2BCError(f"sweep_epochs {self.sweep_epochs!r}: expected one of {SWEEP_EPOCHS}")
         if self.samplers:  # each compared sampler must run on the preset's noise schedule
             own = self.run_config().policy.diffusion
             for name, fields in SAMPLERS.items():
@@ -242,6 +248,20 @@ class DrivingPreset:
 
 
 SELECTIONS = ("per_model", "pooled")
+SWEEP_EPOCHS = ("all", "last")
+
+
+def swept(checkpoints: list[Checkpoint], which: str) -> list[Checkpoint]:
+    """`DrivingPreset.sweep_epochs`: every checkpoint, or each run's last."""
+    if which == "all":
+        return checkpoints
+    last = {}
+    for c in checkpoints:
+        key = (c.run, str(Path(c.path).parent.parent))  # a run folder, whatever its name
+        last[key] = max(last.get(key, c), c, key=lambda k: k.epoch)
+    return [c for c in checkpoints if c in last.values()]
+
+
 TOWNS = ("Town01", "Town02")
 # name -> diffusion-config fields: the paper's DDPM, the authors' CARLA sampler, a fast DDIM.
 SAMPLERS = {
@@ -388,7 +408,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         executor = make_executor(ctx.executor, ctx.address, ctx.workers)
         table_name = self.table_names(exp)
-        checkpoints = select_checkpoints(runs, None, table_name)
+        checkpoints = swept(select_checkpoints(runs, None, table_name), exp.sweep_epochs)
         ids = tuple(env_id(t, self.route_conditioned, exp.bev_palette) for t in TOWNS)
         for ckpt in checkpoints:  # before any rollout: every policy must be one of ours
             check_policy_fits(ckpt.path, ids, f"evaluate {self.name}")
@@ -517,6 +537,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             )
         table_name = self.table_names(exp)
         checkpoints = select_checkpoints(runs, epochs, table_name)
+        if epochs is None:  # a preset's own probe: the checkpoints its sweep evaluates
+            checkpoints = swept(checkpoints, exp.sweep_epochs)
         ids = tuple(env_id(t, False, p) for t in TOWNS for p in PALETTES)
         for ckpt in checkpoints:
             check_policy_fits(ckpt.path, ids, f"probe {self.name}")

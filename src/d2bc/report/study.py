@@ -52,6 +52,9 @@ class Question:
     paper_claim: bool  # the arm is the paper's claimed winner
     smallest_powered_ratio: float
     comparisons: tuple[Comparison, ...]
+    # (run, run): two runs of each folder that must have trained identically (an EMA twin and
+    # its plain run: the same loss at every epoch), checked in every folder
+    twins: tuple[tuple[str, str], ...] = ()
 
 
 def _field(entry: dict, name: str, kind, where: str):
@@ -102,6 +105,7 @@ def load_plan(path: Path) -> tuple[float, int, list[Question]]:
             qid, _field(q, "experiment", str, where), _field(q, "preset", str, where), seeds,
             better, bool(q.get("paper_claim", False)),
             float(_field(q, "smallest_powered_ratio", (int, float), where)), comparisons,
+            tuple((str(a), str(b)) for a, b in q.get("twins", [])),
         ))  # fmt: skip
     return alpha, draws, questions
 
@@ -184,6 +188,26 @@ def analyse(question: Question, rows: Sequence[dict], alpha: float, draws: int):
     return out, ratios
 
 
+def twin_check(folder: Path, twins: Sequence[tuple[str, str]]) -> list[str]:
+    """Lines saying, per pair of twin runs in `folder`, whether they trained identically."""
+    from d2bc.files import read_jsonl
+
+    lines = []
+    for a, b in twins:
+        losses = []
+        for run in (a, b):
+            rows, _ = read_jsonl(folder / "runs" / run / "metrics.jsonl")
+            losses.append([(r.get("epoch"), r.get("loss")) for r in rows])
+        if not losses[0] or not losses[1]:
+            lines.append(f"`{folder}`: {a} / {b}: a run's metrics are missing")
+            continue
+        same = losses[0] == losses[1]
+        lines.append(f"`{folder}`: {a} and {b} " + (
+            f"trained identically (the same loss at all {len(losses[0])} epochs)" if same
+            else "**differ**: the EMA twin is not the same training; its comparison is void"))  # fmt: skip
+    return lines
+
+
 def _fmt(x: float, digits: int = 3) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
@@ -226,10 +250,12 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
         header = ["metric", "arm", "control", "family", "seeds", "ratio (geometric mean)",
                   "95% t-interval", "95% bootstrap over seeds", "p (paired t, logs)",
                   "p (Holm)", "verdict"]  # fmt: skip
+        twins = [line for f in checked for line in twin_check(f.path, q.twins)]
         sections += [f"## {q.id}: {q.experiment} --preset {q.preset}", "",
                      f"Seeds in: {', '.join(str(f.seed) for f in checked)} (registered: "
                      f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
-                     markdown_table(header, body), ""]  # fmt: skip
+                     markdown_table(header, body), "",
+                     *([f"- {t}" for t in twins] + [""] if twins else [])]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "study.csv", table)
     write_csv(out / "ratios.csv", ratio_rows)
