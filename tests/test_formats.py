@@ -63,6 +63,14 @@ def test_a_diffusion_policy_replay_buffer_imports_and_round_trips(tmp_path, zarr
     assert again.episode_ends.tolist() == first.episode_ends.tolist()
 
 
+def test_training_on_a_replay_buffer_points_to_the_importer(tmp_path):
+    _diffusion_policy_buffer(tmp_path / "replay.zarr", 2)
+    with pytest.raises(
+        D2BCError, match=r"looks like a diffusion_policy replay buffer: `d2bc import"
+    ):
+        EpisodeStore.open(tmp_path / "replay.zarr")
+
+
 def test_float_images_of_0_to_255_become_the_same_bytes(tmp_path):
     _diffusion_policy_buffer(tmp_path / "pusht.zarr", 2, float_images=True)
     _check_store(import_store("diffusion-policy", str(tmp_path / "pusht.zarr"), tmp_path / "s"))

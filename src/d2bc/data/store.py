@@ -156,8 +156,12 @@ class EpisodeStore:
             raise D2BCError(f"{path}: not a zarr episode store ({exc})") from exc
         attrs = dict(group.attrs)
         if attrs.get("format") != FORMAT:
+            hint = ""
+            if attrs.get("format") is None and "meta" in group and "episode_ends" in group["meta"]:
+                hint = (f"; it looks like a diffusion_policy replay buffer: `d2bc import "
+                        f"diffusion-policy {path} --out STORE.zarr` reads it")  # fmt: skip
             raise D2BCError(
-                f"{path}: attribute format is {attrs.get('format')!r}, expected {FORMAT!r}"
+                f"{path}: attribute format is {attrs.get('format')!r}, expected {FORMAT!r}{hint}"
             )
         if attrs.get("format_version") != FORMAT_VERSION:
             raise D2BCError(
