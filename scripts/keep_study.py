@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-KEEP_SUFFIXES = {".csv", ".md", ".json", ".jsonl", ".png"}
+KEEP_SUFFIXES = {".csv", ".md", ".json", ".jsonl"}  # no figures: `report` redraws them
 SKIP_PARTS = {"checkpoints", "data", "videos"}
 
 
