@@ -36,7 +36,8 @@ def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys)
     presets = {
         "claw": "['paper', 'quick', 'quick-90', 'quick-flow']",
         "carracing": "['paper', 'quick']",
-        "carla-free": "['medium', 'paper', 'quick', 'quick-ablation', 'quick-ablation-core', 'quick-authors-palette', 'quick-flow']",
+        "carla-free": "['medium', 'paper', 'quick', 'quick-ablation', 'quick-ablation-core', 'quick-authors-palette', 'quick-flow', 'study']",
+        "carla-route": "['medium', 'paper', 'quick', 'study-pilot']",
     }.get(experiment, "['medium', 'paper', 'quick']")
     assert f"{experiment} preset 'huge' is unknown: expected one of {presets}" in (
         capsys.readouterr().err
@@ -57,8 +58,12 @@ def test_each_experiment_owns_the_run_configurations_its_presets_train():
         for preset in load_experiment(name).presets.values():
             assert preset.run_preset in runs  # no preset trains another experiment's runs
             preset.run_config().validate()
-    assert set(run_presets()) == {k for m in EXPERIMENTS.values()
+    from d2bc.experiments import RUN_PRESET_MODULES
+
+    assert set(run_presets()) == {k for m in RUN_PRESET_MODULES.values()
                                   for k in importlib.import_module(m).RUNS}  # fmt: skip
+    assert {k for k in run_presets() if k.startswith("imported/")} == {"imported/paper",
+                                                                        "imported/quick"}  # fmt: skip
 
 
 @pytest.mark.parametrize("command", ["reproduce", "train", "probe"])

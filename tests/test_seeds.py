@@ -183,7 +183,7 @@ def test_a_part_run_into_the_folder_of_another_part_records_both(tmp_path):
 def test_a_number_two_parts_of_one_seed_both_give_must_agree(tmp_path):
     """Parts of one seed share its data: a number both give (the data's coverage) is taken
     once where it agrees and refused where it does not."""
-    from d2bc.report.seeds import Headline, SeedFolder, _rows
+    from d2bc.report.seeds import Headline, SeedFolder, read_headline_rows
 
     class Stub:
         name, headline_note = "stub", ""
@@ -195,9 +195,9 @@ def test_a_number_two_parts_of_one_seed_both_give_must_agree(tmp_path):
             return [Headline("data", "T-stems shown both ways", self.values[out.name])]
 
     parts = [SeedFolder(tmp_path / n, 1, "p", {}) for n in ("a", "b")]
-    assert len(_rows(Stub({"a": 2.0, "b": 2.0}), parts)) == 1
+    assert len(read_headline_rows(Stub({"a": 2.0, "b": 2.0}), parts)) == 1
     with pytest.raises(D2BCError, match="'data', 'T-stems shown both ways' of seed 1 again"):
-        _rows(Stub({"a": 2.0, "b": 3.0}), parts)
+        read_headline_rows(Stub({"a": 2.0, "b": 3.0}), parts)
 
 
 def cells(row: str, metric: str, by_seed: dict[int, float]) -> list[dict]:

@@ -2,7 +2,7 @@
 
     d2bc drive --policy expert|CHECKPOINT --town Town02 --route leaderboard:0 --out DIR
 
-The video (rollout.mp4, or rollout.gif with `--video gif`: `d2bc.report.video`) shows the BEV
+The video (rollout.mp4, or rollout.gif with `--video gif`: `d2bc.evaluate.video`) shows the BEV
 the policy sees beside a map inset with the trajectory so far.
 """
 
@@ -21,12 +21,12 @@ from d2bc.envs.driving.routes import Route, leaderboard_routes, random_route
 from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.errors import D2BCError
 from d2bc.evaluate.runner import policy_decider, run_episodes
+from d2bc.evaluate.video import resolve_format, video_writer
 from d2bc.files import atomic_write_json
 from d2bc.hardware import precision_name, resolve_device
 from d2bc.policies import load_policy
 from d2bc.policies.io import read_observation_spec
 from d2bc.policies.observation import ObservationSpec
-from d2bc.report.video import resolve_format, video_writer
 
 EXPERT_VIEW = ObservationSpec(4, True, "current", None, (4, 192, 192))
 
@@ -80,7 +80,7 @@ def drive(
     video: str = "auto",
 ) -> dict[str, Any]:
     """`inference_precision` replaces the policy's saved one (None: keep it); the summary
-    records the precision the rollout ran at. `video`: mp4, gif or auto (`report.video`)."""
+    records the precision the rollout ran at. `video`: mp4, gif or auto (`evaluate.video`)."""
     kind = resolve_format(video)  # before any work
     if max_steps < 1:
         raise D2BCError(

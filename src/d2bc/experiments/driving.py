@@ -82,6 +82,7 @@ from d2bc.evaluate.sweep import (
     sweep,
     top_checkpoints,
 )
+from d2bc.evaluate.video import RolloutVideos, Watchers
 from d2bc.experiments import run_preset
 from d2bc.experiments.common import Training, method_trainings, train_all, training_seed
 from d2bc.experiments.protocol import Context, Experiment
@@ -98,7 +99,6 @@ from d2bc.report import probe as report_probe
 from d2bc.report.samplers import write_sweep_page
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import write_csv
-from d2bc.report.video import RolloutVideos, Watchers
 from d2bc.runs import RunDir, policy_label, resolve_policy_dir
 
 
@@ -892,7 +892,7 @@ class _Evaluator:
         films: tuple[int, str] | None = None,
     ) -> None:
         self.experiment, self.exp, self.seed = experiment, exp, seed
-        # (N, folder): film the first N rollouts of each call (`report.video.RolloutVideos`);
+        # (N, folder): film the first N rollouts of each call (`evaluate.video.RolloutVideos`);
         # filming changes no rollout, so it is no part of the settings.
         self.films = films
         self.guidance = guidance  # navigation commands pick among the policy's samples

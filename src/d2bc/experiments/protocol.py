@@ -28,10 +28,10 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import check_executor
+from d2bc.evaluate.video import resolve_format
 from d2bc.experiments.common import choose_preset, method_trainings, train_all
 from d2bc.files import atomic_write_json, one_writer
 from d2bc.policies.io import check_precision_override
-from d2bc.report.video import resolve_format
 
 if TYPE_CHECKING:
     from d2bc.report.seeds import Headline

@@ -179,11 +179,8 @@ def load_policy(
     check_precision_override(inference_precision)
     path = Path(path)
     directory = path if path.is_dir() else path.parent
-    if directory.is_dir() and not (directory / WEIGHTS_FILE).is_file():
-        from d2bc.runs import RunDir  # a finished run folder: its final policy
-
-        if RunDir(directory).finished:
-            directory = RunDir(directory).policy_dir
+    if not (directory / WEIGHTS_FILE).is_file() and (directory / "policy" / WEIGHTS_FILE).is_file():
+        directory = directory / "policy"  # a finished run folder (`runs.RunDir`): its policy
     payload = read_policy_config(directory)
     config = _saved_policy_config(directory, payload)
     if inference_precision is not None:
