@@ -63,3 +63,21 @@ def test_a_logger_that_cannot_start_leaves_nothing_behind(tmp_path, store_path, 
     monkeypatch.undo()
     train(tiny_run(store_path, epochs=1), run, progress=False)  # the retry, without it
     assert (run / "policy").is_dir()
+
+
+def test_a_logger_failing_at_start_lets_the_retry_start_over(tmp_path, store_path, monkeypatch):  # noqa: F811
+    """W&B unreachable (its init raises): the folder holds the manifest but no epoch; the
+    retry without the logger starts the same run over instead of refusing the folder."""
+    from d2bc.train import loggers
+
+    def unreachable(self, *args, **kwargs):
+        raise ConnectionError("wandb.init: network is unreachable")
+
+    monkeypatch.setattr(loggers.Loggers, "__init__", unreachable)
+    run = tmp_path / "run"
+    with pytest.raises(ConnectionError):
+        train(tiny_run(store_path, epochs=1, tensorboard=True), run, progress=False)
+    assert (run / "config.json").is_file()
+    monkeypatch.undo()
+    train(tiny_run(store_path, epochs=1), run, progress=False)
+    assert (run / "policy").is_dir()

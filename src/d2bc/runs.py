@@ -188,11 +188,16 @@ def check_new_folder(run: RunDir, config: RunConfig) -> dict:
     return {}
 
 
+# Where a run's numbers are also sent: no part of what it trains, so a run whose start failed
+# in a logger (W&B unreachable, say) starts over without it.
+LOGGING = ("train.tensorboard", "train.wandb")
+
+
 def _restartable(run: RunDir, config: RunConfig, present: list[str]) -> bool:
     if run.resumable or "config.json" not in present:
         return False
     try:
-        return not config_differences(run.config(), config)
+        return not set(config_differences(run.config(), config)) - set(LOGGING)
     except D2BCError:
         return False
 
