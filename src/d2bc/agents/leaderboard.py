@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from d2bc.envs.driving.bev import BEVConfig
+from d2bc.envs.driving.bev import BEVConfig, BEVRenderer
 from d2bc.envs.driving.env import display_raster, load_town, palette_of
 from d2bc.envs.driving.routes import Route, advance, ahead_of, route_through
 from d2bc.errors import D2BCError
@@ -128,7 +128,7 @@ class D2BCAgent(AutonomousAgent):
             raise D2BCError(f"{conf['policy']}: not a d2bc driving policy (trained on "
                             f"{spec.env_id if spec else 'an unknown environment'})")  # fmt: skip
         self.spec = spec
-        self.route_conditioned = "-Route-" in spec.env_id or spec.env_id.endswith("-Route-v0")
+        self.route_conditioned = "-Route-" in spec.env_id  # `env.env_id`: ...-Route[-palette]-v0
         self.data_dir = conf.get("data_dir")
         self.seed = int(conf.get("seed", 0))
         self.route_ahead_m = float(conf.get("route_ahead_m", 60.0))  # DrivingConfig's default
@@ -165,8 +165,6 @@ class D2BCAgent(AutonomousAgent):
         if len(plan) >= 2:
             self.route = route_through(town, [_waypoint(t) for t, _ in plan], name="leaderboard")
         bev = BEVConfig(palette=palette_of(self.spec.env_id)).scaled(self.spec.size)
-        from d2bc.envs.driving.bev import BEVRenderer
-
         self.renderer = BEVRenderer(display_raster(town.name, self.data_dir, bev.ppm), bev)
 
     def localise(self, input_data: dict) -> tuple[float, float, float]:

@@ -255,10 +255,10 @@ def swept(checkpoints: list[Checkpoint], which: str) -> list[Checkpoint]:
     """`DrivingPreset.sweep_epochs`: every checkpoint, or each run's last."""
     if which == "all":
         return checkpoints
-    last = {}
-    for c in checkpoints:
-        key = (c.run, str(Path(c.path).parent.parent))  # a run folder, whatever its name
-        last[key] = max(last.get(key, c), c, key=lambda k: k.epoch)
+    last: dict[Path, Checkpoint] = {}
+    for c in checkpoints:  # keyed by the run folder: two seeds' folders share run names
+        run = Path(c.path).parent.parent
+        last[run] = max(last.get(run, c), c, key=lambda k: k.epoch)
     return [c for c in checkpoints if c in last.values()]
 
 
