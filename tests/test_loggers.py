@@ -24,6 +24,12 @@ def test_one_console_line_per_epoch_with_the_loss_terms(tmp_path, store_path, ca
                                    "alpha 0.464  22.5 s")  # fmt: skip
 
 
+def test_a_policy_without_alpha_prints_none(tmp_path, store_path, capsys):  # noqa: F811
+    train(tiny_run(store_path, epochs=1, kind="mse_bc"), tmp_path / "run", progress=False)
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("epoch ")]
+    assert len(lines) == 1 and "loss" in lines[0] and "alpha" not in lines[0]
+
+
 @pytest.mark.skipif(importlib.util.find_spec("tensorboard") is None, reason="no tensorboard")
 def test_tensorboard_logs_every_epoch_and_survives_a_resume(tmp_path, store_path):  # noqa: F811
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

@@ -42,9 +42,10 @@ def check_loggers(train_config) -> None:
 NOT_TERMS = ("epoch", "loss", "val_loss", "alpha", "lr", "samples_per_s", "epoch_seconds")
 
 
-def epoch_line(row: dict[str, Any], epochs: int) -> str:
+def epoch_line(row: dict[str, Any], epochs: int, alpha: bool = True) -> str:
     """'epoch 3/12  loss 0.6027  (mse 0.2077, dbc 0.9448)  alpha 0.464  22.5 s': one
-    metrics.jsonl row, its loss terms (and any evaluation numbers) in brackets."""
+    metrics.jsonl row, its loss terms (and any evaluation numbers) in brackets; `alpha` off
+    for a policy whose loss has no alpha (its rows carry one all the same)."""
     terms = [k for k, v in row.items() if k not in NOT_TERMS
              and isinstance(v, int | float) and not isinstance(v, bool)]  # fmt: skip
     parts = [f"epoch {row['epoch']}/{epochs}", f"loss {row.get('loss', float('nan')):.4f}"]
@@ -52,7 +53,7 @@ def epoch_line(row: dict[str, Any], epochs: int) -> str:
         parts.append("(" + ", ".join(f"{k} {row[k]:.4g}" for k in terms) + ")")
     if "val_loss" in row:
         parts.append(f"val {row['val_loss']:.4f}")
-    if "alpha" in row:
+    if alpha and "alpha" in row:
         parts.append(f"alpha {row['alpha']:.3f}")
     if "epoch_seconds" in row:
         parts.append(f"{row['epoch_seconds']:.1f} s")

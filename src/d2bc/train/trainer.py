@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import platform
+import sys
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -227,7 +228,8 @@ class Trainer:
         append_jsonl(self.run.metrics_file, [row])
         if self._loggers is not None:
             self._loggers.log(row)
-        print(epoch_line(row, self.config.train.epochs), flush=True)  # with or without bars
+        line = epoch_line(row, self.config.train.epochs, alpha=self.policy.uses_alpha)
+        print(line, flush=True)  # with or without bars
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> Path:
@@ -348,7 +350,7 @@ class Trainer:
             total=len(self.train_set),
             desc=f"{self.policy.kind} epoch {epoch}/{cfg.epochs}",
             disable=not self.progress,
-            leave=False,
+            leave=not sys.stderr.isatty(),  # in a log file the bar's last state keeps its line
             unit="sample",
             unit_scale=True,
         )
