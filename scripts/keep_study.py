@@ -6,12 +6,15 @@ Copies the result tables, pages, experiment.json and each run's metrics.jsonl an
 (no *.safetensors, no *.zarr, no trainer state), adds cpu.json (the CPU that ran it: model
 name and the vector extensions that decide `auto` precision and rounding), and checks that
 `d2bc seeds`' headline reading of the copy equals the full folder's. A folder without
-results.md (claw) or report.md (driving) is not finished and is refused.
+results.md (claw) or report.md (driving) is not finished and is refused. Then it rewrites
+docs/results/study/so-far/ (`d2bc study` over every kept study folder): the answers as far
+as the study has got, each comparison marked *not finished* until all its seeds are in.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import sys
@@ -67,6 +70,22 @@ def keep(folder: Path) -> Path:
     return dest
 
 
+def refresh_answers() -> Path:
+    """`d2bc study` over every kept study folder, into docs/results/study/so-far/."""
+    from d2bc.experiments import load_experiment
+    from d2bc.report.study import write_study
+
+    results = Path("docs/results")  # relative, so the page names the folders portably
+    os.chdir(ROOT)
+    kept = sorted(results.glob("kept/study-*"), key=lambda d: (d.name.rsplit("-s", 1)[0],
+                                                                int(d.name.rsplit("-s", 1)[1])))  # fmt: skip
+    page = write_study(results / "study" / "plan.json", kept, results / "study" / "so-far",
+                       load_experiment)  # fmt: skip
+    print(f"answers so far: {page}")
+    return page
+
+
 if __name__ == "__main__":
     for arg in sys.argv[1:]:
-        keep(Path(arg))
+        keep(Path(arg).resolve())
+    refresh_answers()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -62,9 +63,19 @@ def test_the_study_reads_kept_folders_and_answers_only_when_every_seed_is_in(tmp
                                                           + math.log(1.0699 / 0.8575)) / 2), rel=1e-3)  # fmt: skip
     assert exp["n"] == "2" and "no difference detected" in exp["verdict"]
     assert "study.md" in str(page)
+    assert f"`{KEPT / 'claw-alpha-s0'}`: ?" in page.read_text()  # kept before CPUs were
     unfinished = write_study(_plan(tmp_path, seeds=[0, 1, 2]), folders, tmp_path / "o2",
                              load_experiment)  # fmt: skip
     assert "not finished (2 of 3 seeds)" in unfinished.read_text()
+
+
+def test_the_answers_name_the_cpu_that_ran_each_folder(tmp_path):
+    folders = [tmp_path / d for d in ("claw-alpha-s0", "claw-alpha-s1")]
+    for d in folders:
+        shutil.copytree(KEPT / d.name, d)
+    (folders[0] / "cpu.json").write_text(json.dumps({"model": "AMD EPYC", "flags": ["avx2"]}))
+    page = write_study(_plan(tmp_path), folders, tmp_path / "out", load_experiment).read_text()
+    assert f"`{folders[0]}`: AMD EPYC avx2" in page and f"`{folders[1]}`: ?" in page
 
 
 def test_a_bad_plan_or_an_unregistered_seed_is_refused_naming_it(tmp_path):

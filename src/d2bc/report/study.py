@@ -212,6 +212,17 @@ def _fmt(x: float, digits: int = 3) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
 
+def folder_cpu(folder: Path) -> str:
+    """The CPU that ran a folder: its kept cpu.json (model and vector extensions) or else
+    the first run's `config.json` hardware name; '?' when neither says."""
+    if (folder / "cpu.json").is_file():
+        info = read_json(folder / "cpu.json", "CPU record")
+        return " ".join([str(info.get("model", "?")), *map(str, info.get("flags", []))])
+    for config in sorted(folder.glob("runs/*/config.json")):
+        return str(read_json(config, "run config").get("hardware", {}).get("name", "?"))
+    return "?"
+
+
 def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -> Path:
     """Check the plan and the folders, analyse every question with folders, write OUT/.
     `experiments(name)` gives the experiment that reads a folder's headlines."""
@@ -270,7 +281,9 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
         "registered seed is in.",
         "",
         *sections,
-        "Folders: " + ", ".join(f"`{d}`" for d in dirs) + ".",
+        "Folders, and the CPU that ran each:",
+        "",
+        *[f"- `{d}`: {folder_cpu(d)}" for d in dirs],
         "",
     ]
     return write_page(out / "study.md", lines)
