@@ -544,6 +544,9 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         assert found[(name, "Town01, T-stem commitment (open loop)")] == pytest.approx(
             float(stem["commitment"]), nan_ok=True
         )
+        assert found[(name, "Town01, T-stem coverage (open loop)")] == pytest.approx(
+            float(stem["coverage"]), nan_ok=True
+        )
         # the peak run's last training epoch, its diffusion or flow loss as the run logged it
         last = json.loads((out / "runs" / run / "metrics.jsonl").read_text().splitlines()[-1])
         term = "fm" if name == "Flow-2BC" else "dbc"

@@ -489,8 +489,8 @@ def _rows_if_written(path: Path, columns: dict[str, type]) -> list[dict]:
 
 def junction_headlines(out: Path, method: str, peak: tuple[str, int]) -> list[Headline]:
     """The junction probes' numbers at a method's Town01 peak checkpoint, where `evaluate` ran
-    them (`probe`, `closed_loop_probe`): the open-loop T-stem commitment on ambiguous frames
-    per town, and how its closed-loop T-stem passes ended, both towns pooled."""
+    them (`probe`, `closed_loop_probe`): the open-loop T-stem commitment (and, from probes of
+    the mode measure, coverage) on ambiguous frames per town, and how its closed-loop T-stem passes ended, both towns pooled."""
     found = []
 
     def at_peak(r: dict) -> bool:
@@ -502,6 +502,9 @@ def junction_headlines(out: Path, method: str, peak: tuple[str, int]) -> list[He
         if at_peak(r) and (r["frame_set"], r["scope"]) == ("ambiguous", "t_stems"):
             found.append(Headline(method, f"{r['town']}, T-stem commitment (open loop)",
                                   float(r["commitment"])))  # fmt: skip
+            if r.get("coverage", "") != "":  # written since the mode measure
+                found.append(Headline(method, f"{r['town']}, T-stem coverage (open loop)",
+                                      float(r["coverage"])))  # fmt: skip
     passes = {**who, "t_stem": str, "outcome": str, "executed_between": float}
     stems = [r for r in _rows_if_written(out / "closed-loop" / "closed_loop_passes.csv", passes)
              if at_peak(r) and r["t_stem"] == "True"]  # fmt: skip
