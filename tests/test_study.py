@@ -64,6 +64,8 @@ def test_the_study_reads_kept_folders_and_answers_only_when_every_seed_is_in(tmp
     assert exp["n"] == "2" and "no difference detected" in exp["verdict"]
     assert "study.md" in str(page)
     assert f"`{KEPT / 'claw-alpha-s0'}`: ?" in page.read_text()  # kept before CPUs were
+    # the data under the ratios: seed 0's distances (results.md of the kept folder)
+    assert "| 0 | 1.202 | " in page.read_text() and "| 1 | 0.857 | " in page.read_text()
     unfinished = write_study(_plan(tmp_path, seeds=[0, 1, 2]), folders, tmp_path / "o2",
                              load_experiment)  # fmt: skip
     assert "not finished (2 of 3 seeds)" in unfinished.read_text()

@@ -188,6 +188,20 @@ def analyse(question: Question, rows: Sequence[dict], alpha: float, draws: int):
     return out, ratios
 
 
+def per_seed_lines(question: Question, rows: Sequence[dict]) -> list[str]:
+    """Each metric's value per seed and method (the data under the ratios), one table each."""
+    values = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
+    lines = []
+    for metric in dict.fromkeys(c.metric for c in question.comparisons):
+        methods = list(dict.fromkeys(m for c in question.comparisons if c.metric == metric
+                                     for m in (c.control, c.arm)))  # fmt: skip
+        seeds = [s for s in question.seeds if any((m, metric, s) in values for m in methods)]
+        body = [[str(s), *(_fmt(values.get((m, metric, s), float("nan"))) for m in methods)]
+                for s in seeds]  # fmt: skip
+        lines += [f"Per seed, {metric}:", "", markdown_table(["seed", *methods], body), ""]
+    return lines
+
+
 def twin_check(folder: Path, twins: Sequence[tuple[str, str]]) -> list[str]:
     """Lines saying, per pair of twin runs in `folder`, whether they trained identically."""
     from d2bc.files import read_jsonl
@@ -210,6 +224,10 @@ def twin_check(folder: Path, twins: Sequence[tuple[str, str]]) -> list[str]:
 
 def _fmt(x: float, digits: int = 3) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _interval(low: float, high: float) -> str:
+    return f"{_fmt(low)}-{_fmt(high)}" if np.isfinite(low) and np.isfinite(high) else "-"
 
 
 def folder_cpu(folder: Path) -> str:
@@ -250,13 +268,14 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
             if f.seed not in q.seeds:
                 raise D2BCError(f"{f.path}: seed {f.seed} is not registered for {q.id} "
                                 f"(seeds {', '.join(map(str, q.seeds))})")  # fmt: skip
-        rows, ratios = analyse(q, read_headline_rows(experiment, checked), alpha, draws)
+        headline_rows = read_headline_rows(experiment, checked)
+        rows, ratios = analyse(q, headline_rows, alpha, draws)
         table += rows
         ratio_rows += ratios
         body = [[r["metric"], r["arm"], r["control"], "primary" if r["primary"] else "secondary",
                  f"{r['n']}/{len(q.seeds)}", _fmt(r["ratio"]),
-                 f"{_fmt(r['t_low'])}-{_fmt(r['t_high'])}",
-                 f"{_fmt(r['boot_low'])}-{_fmt(r['boot_high'])}", _fmt(r["p"], 4),
+                 _interval(r["t_low"], r["t_high"]), _interval(r["boot_low"], r["boot_high"]),
+                 _fmt(r["p"], 4),
                  _fmt(r["p_holm"], 4), r["verdict"]] for r in rows]  # fmt: skip
         header = ["metric", "arm", "control", "family", "seeds", "ratio (geometric mean)",
                   "95% t-interval", "95% bootstrap over seeds", "p (paired t, logs)",
@@ -266,7 +285,8 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                      f"Seeds in: {', '.join(str(f.seed) for f in checked)} (registered: "
                      f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
                      markdown_table(header, body), "",
-                     *([f"- {t}" for t in twins] + [""] if twins else [])]  # fmt: skip
+                     *([f"- {t}" for t in twins] + [""] if twins else []),
+                     *per_seed_lines(q, headline_rows)]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "study.csv", table)
     write_csv(out / "ratios.csv", ratio_rows)
