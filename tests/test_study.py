@@ -66,6 +66,10 @@ def test_the_study_reads_kept_folders_and_answers_only_when_every_seed_is_in(tmp
     assert f"`{KEPT / 'claw-alpha-s0'}`: ?" in page.read_text()  # kept before CPUs were
     # the data under the ratios: seed 0's distances (results.md of the kept folder)
     assert "| 0 | 1.202 | " in page.read_text() and "| 1 | 0.857 | " in page.read_text()
+    coverage = [float(r["mode_coverage"]) for d in folders
+                for r in _csv(d / "results.csv") if r["method"] == "Diffusion-BC"]  # fmt: skip
+    assert f"| mode coverage | Diffusion-BC, 100% data | 2/2 | {np.mean(coverage):.3f} |" in (
+        page.read_text())  # fmt: skip
     unfinished = write_study(_plan(tmp_path, seeds=[0, 1, 2]), folders, tmp_path / "o2",
                              load_experiment)  # fmt: skip
     assert "not finished (2 of 3 seeds)" in unfinished.read_text()

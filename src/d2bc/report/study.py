@@ -202,6 +202,32 @@ def per_seed_lines(question: Question, rows: Sequence[dict]) -> list[str]:
     return lines
 
 
+def descriptive_lines(question: Question, rows: Sequence[dict]) -> list[str]:
+    """Every other headline number of the question's methods (its registered secondaries:
+    mode coverage, the probes' commitment, coverage and lost passes, ...): the mean over
+    seeds with a 95% t-interval over seeds, no test."""
+    methods = list(dict.fromkeys(m for c in question.comparisons for m in (c.control, c.arm)))
+    tested = {c.metric for c in question.comparisons}
+    found: dict[tuple[str, str], list[float]] = {}
+    for r in rows:
+        if r["row"] in methods and r["metric"] not in tested and r["seed"] in question.seeds:
+            found.setdefault((r["metric"], r["row"]), []).append(float(r["value"]))
+    body = []
+    for (metric, method), values in sorted(found.items(),
+                                           key=lambda kv: (kv[0][0], methods.index(kv[0][1]))):  # fmt: skip
+        v = np.array([x for x in values if np.isfinite(x)])
+        mean = float(v.mean()) if len(v) else float("nan")
+        half = (float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
+                if len(v) > 1 else float("nan"))  # fmt: skip
+        body.append([metric, method, f"{len(v)}/{len(question.seeds)}", _fmt(mean),
+                     _interval(mean - half, mean + half)])  # fmt: skip
+    if not body:
+        return []
+    return ["Secondary and descriptive (no test): the mean over seeds and its 95% t-interval "
+            "over seeds.", "", markdown_table(["metric", "method", "seeds", "mean",
+                                               "95% t-interval over seeds"], body), ""]  # fmt: skip
+
+
 def twin_check(folder: Path, twins: Sequence[tuple[str, str]]) -> list[str]:
     """Lines saying, per pair of twin runs in `folder`, whether they trained identically."""
     from d2bc.files import read_jsonl
@@ -227,7 +253,7 @@ def _fmt(x: float, digits: int = 3) -> str:
 
 
 def _interval(low: float, high: float) -> str:
-    return f"{_fmt(low)}-{_fmt(high)}" if np.isfinite(low) and np.isfinite(high) else "-"
+    return f"{_fmt(low)} to {_fmt(high)}" if np.isfinite(low) and np.isfinite(high) else "-"
 
 
 def folder_cpu(folder: Path) -> str:
@@ -286,7 +312,8 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                      f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
                      markdown_table(header, body), "",
                      *([f"- {t}" for t in twins] + [""] if twins else []),
-                     *per_seed_lines(q, headline_rows)]  # fmt: skip
+                     *per_seed_lines(q, headline_rows),
+                     *descriptive_lines(q, headline_rows)]  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "study.csv", table)
     write_csv(out / "ratios.csv", ratio_rows)
