@@ -63,6 +63,8 @@ def test_the_study_reads_kept_folders_and_answers_only_when_every_seed_is_in(tmp
                                                           + math.log(1.0699 / 0.8575)) / 2), rel=1e-3)  # fmt: skip
     assert exp["n"] == "2" and "no difference detected" in exp["verdict"]
     assert "study.md" in str(page)
+    assert (tmp_path / "out" / "figures" / "q0.png").is_file()  # the forest plot, on the page
+    assert "](figures/q0.png)" in page.read_text()
     assert f"`{KEPT / 'claw-alpha-s0'}`: ?" in page.read_text()  # kept before CPUs were
     # the data under the ratios: seed 0's distances (results.md of the kept folder)
     assert "| 0 | 1.202 | " in page.read_text() and "| 1 | 0.857 | " in page.read_text()

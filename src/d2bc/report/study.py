@@ -248,6 +248,44 @@ def twin_check(folder: Path, twins: Sequence[tuple[str, str]]) -> list[str]:
     return lines
 
 
+def plot_ratios(path: Path, question: Question, rows: Sequence[dict], ratios: Sequence[dict]):
+    """One question's forest plot: per comparison, each seed's ratio (dots), the geometric
+    mean with its 95% t-interval (bar), 1 (no effect) and the smallest powered effect."""
+    import matplotlib.ticker
+
+    from d2bc.report.figures import plt, save_figure
+
+    fig, ax = plt.subplots(figsize=(10, 0.75 * len(rows) + 1.8))
+    labels = []
+    for y, r in enumerate(reversed(rows)):
+        seeds = [math.exp(x["log_ratio"]) for x in ratios
+                 if (x["metric"], x["arm"], x["control"]) == (r["metric"], r["arm"], r["control"])]  # fmt: skip
+        ax.scatter(seeds, [y] * len(seeds), s=14, color="0.55", zorder=2)
+        if np.isfinite(r["t_low"]):
+            ax.plot([r["t_low"], r["t_high"]], [y, y], color="C0" if r["primary"] else "C1",
+                    lw=2.5, zorder=3)  # fmt: skip
+        ax.scatter([r["ratio"]], [y], marker="D", s=36, zorder=4,
+                   color="C0" if r["primary"] else "C1")  # fmt: skip
+        labels.append(
+            f"{r['arm']} / {r['control']}\n{r['metric']}  ({r['n']}/{len(question.seeds)} seeds)"
+        )
+    ax.axvline(1.0, color="k", lw=0.8)
+    for edge in (question.smallest_powered_ratio, 1 / question.smallest_powered_ratio):
+        ax.axvline(edge, color="0.6", lw=0.8, ls="--")
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    low, high = ax.get_xlim()
+    ticks = {0.1, 0.25, 0.5, 0.8, 1.0, 1.25, 2.0, 4.0, 10.0, question.smallest_powered_ratio}
+    ax.set_xticks(sorted(t for t in ticks if low <= t <= high))
+    ax.set_yticks(range(len(rows)), labels, fontsize=7)
+    ax.set_xlabel(f"ratio arm / control, log scale ({question.better} is better for the arm);\n"
+                  f"dashed: the smallest effect powered, {question.smallest_powered_ratio:g}x")  # fmt: skip
+    ax.set_title(f"{question.id}: each seed's ratio (dots); geometric mean and 95% t-interval\n"
+                 "(primary comparisons blue, secondary orange)", fontsize=9)  # fmt: skip
+    save_figure(fig, path)
+
+
 def _fmt(x: float, digits: int = 3) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
@@ -296,6 +334,8 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                                 f"(seeds {', '.join(map(str, q.seeds))})")  # fmt: skip
         headline_rows = read_headline_rows(experiment, checked)
         rows, ratios = analyse(q, headline_rows, alpha, draws)
+        figure = out / "figures" / f"{q.id.lower()}.png"
+        plot_ratios(figure, q, rows, ratios)
         table += rows
         ratio_rows += ratios
         body = [[r["metric"], r["arm"], r["control"], "primary" if r["primary"] else "secondary",
@@ -311,6 +351,7 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                      f"Seeds in: {', '.join(str(f.seed) for f in checked)} (registered: "
                      f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
                      markdown_table(header, body), "",
+                     f"![{q.id}: ratios per seed](figures/{figure.name})", "",
                      *([f"- {t}" for t in twins] + [""] if twins else []),
                      *per_seed_lines(q, headline_rows),
                      *descriptive_lines(q, headline_rows)]  # fmt: skip
