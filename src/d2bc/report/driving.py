@@ -490,7 +490,8 @@ def _rows_if_written(path: Path, columns: dict[str, type]) -> list[dict]:
 def junction_headlines(out: Path, method: str, peak: tuple[str, int]) -> list[Headline]:
     """The junction probes' numbers at a method's Town01 peak checkpoint, where `evaluate` ran
     them (`probe`, `closed_loop_probe`): the open-loop T-stem commitment (and, from probes of
-    the mode measure, coverage) on ambiguous frames per town, and how its closed-loop T-stem passes ended, both towns pooled."""
+    the mode measure, coverage) on ambiguous frames per town, and how its closed-loop T-stem
+    passes ended, both towns pooled."""
     found = []
 
     def at_peak(r: dict) -> bool:

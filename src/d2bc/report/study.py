@@ -123,6 +123,14 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return out.tolist()
 
 
+def t_half_width(values: np.ndarray) -> float:
+    """Half the width of the 95% t-interval of the mean of `values` (NaN below 2)."""
+    n = len(values)
+    if n < 2:
+        return float("nan")
+    return float(stats.t.ppf(0.975, n - 1)) * (float(values.std(ddof=1)) / math.sqrt(n))
+
+
 def paired_ratio(logs: np.ndarray, draws: int, seed: int = 0) -> dict:
     """The geometric-mean ratio of per-seed log ratios: its 95% t-interval, a percentile
     bootstrap over seeds, and the two-sided one-sample t-test's p-value (NaN below 2 seeds)."""
@@ -136,7 +144,7 @@ def paired_ratio(logs: np.ndarray, draws: int, seed: int = 0) -> dict:
         return {"n": 1, "ratio": math.exp(mean), "t_low": nan, "t_high": nan,
                 "boot_low": nan, "boot_high": nan, "p": nan}  # fmt: skip
     se = float(logs.std(ddof=1)) / math.sqrt(n)
-    half = float(stats.t.ppf(0.975, n - 1)) * se
+    half = t_half_width(logs)
     rng = np.random.default_rng(seed)
     means = logs[rng.integers(n, size=(draws, n))].mean(1)
     lo, hi = np.percentile(means, [2.5, 97.5])
@@ -188,13 +196,18 @@ def analyse(question: Question, rows: Sequence[dict], alpha: float, draws: int):
     return out, ratios
 
 
+def _methods(question: Question, metric: str | None = None) -> list[str]:
+    """The controls and arms of a question's comparisons (of one metric), each once, in order."""
+    return list(dict.fromkeys(m for c in question.comparisons if metric in (None, c.metric)
+                              for m in (c.control, c.arm)))  # fmt: skip
+
+
 def per_seed_lines(question: Question, rows: Sequence[dict]) -> list[str]:
     """Each metric's value per seed and method (the data under the ratios), one table each."""
     values = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
     lines = []
     for metric in dict.fromkeys(c.metric for c in question.comparisons):
-        methods = list(dict.fromkeys(m for c in question.comparisons if c.metric == metric
-                                     for m in (c.control, c.arm)))  # fmt: skip
+        methods = _methods(question, metric)
         seeds = [s for s in question.seeds if any((m, metric, s) in values for m in methods)]
         body = [[str(s), *(_fmt(values.get((m, metric, s), float("nan"))) for m in methods)]
                 for s in seeds]  # fmt: skip
@@ -206,7 +219,7 @@ def descriptive_lines(question: Question, rows: Sequence[dict]) -> list[str]:
     """Every other headline number of the question's methods (its registered secondaries:
     mode coverage, the probes' commitment, coverage and lost passes, ...): the mean over
     seeds with a 95% t-interval over seeds, no test."""
-    methods = list(dict.fromkeys(m for c in question.comparisons for m in (c.control, c.arm)))
+    methods = _methods(question)
     tested = {c.metric for c in question.comparisons}
     found: dict[tuple[str, str], list[float]] = {}
     for r in rows:
@@ -217,8 +230,7 @@ def descriptive_lines(question: Question, rows: Sequence[dict]) -> list[str]:
                                            key=lambda kv: (kv[0][0], methods.index(kv[0][1]))):  # fmt: skip
         v = np.array([x for x in values if np.isfinite(x)])
         mean = float(v.mean()) if len(v) else float("nan")
-        half = (float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
-                if len(v) > 1 else float("nan"))  # fmt: skip
+        half = t_half_width(v)
         body.append([metric, method, f"{len(v)}/{len(question.seeds)}", _fmt(mean),
                      _interval(mean - half, mean + half)])  # fmt: skip
     if not body:
