@@ -2,13 +2,18 @@
 # Runs a part of the pre-registered study (docs/results/study.md) seed by seed, resumably:
 #   RUNS=/work/runs bash scripts/study.sh Q0|Q1|Q3 [SEED ...]    (default: the registered seeds)
 #   RUNS=/work/runs bash scripts/study.sh all                    (Q0, then Q1, then Q3)
+#   RUNS=/work/runs bash scripts/study.sh status                 (seeds kept, running, left)
 # Each seed's folder is RUNS/study-<q>-s<S>; an interrupted seed resumes where it stopped when
 # this is run again, a finished one is skipped. Q1 runs Q2's arms too (one folder per seed).
 # Each finished seed's small copy goes to docs/results/kept/ (scripts/keep_study.py): commit it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-part=${1:?usage: scripts/study.sh Q0|Q1|Q3|all [SEED ...]}
+part=${1:?usage: scripts/study.sh Q0|Q1|Q3|all|status [SEED ...]}
 shift
+if [ "$part" = status ]; then  # read-only: what is kept, what RUNS holds, what is left
+  for p in Q0 Q1 Q3; do STUDY_LIST=1 bash "$0" "$p"; done
+  exit 0
+fi
 if [ "$part" = all ]; then  # the registered order; each part skips its finished seeds
   : "${D2BC_DATA_DIR:?set D2BC_DATA_DIR: Q1 and Q3 read the maps}"
   for p in Q0 Q1 Q3; do bash "$0" "$p"; done
@@ -18,15 +23,26 @@ RUNS=${RUNS:-runs}
 export TQDM_MININTERVAL=${TQDM_MININTERVAL:-60}
 case "$part" in
   Q0) command=(claw --preset quick); registered=(10 11 12 13 14 15 16 17 18 19 20 21) ;;
-  Q1) command=(carla-free --preset study --data-dir "${D2BC_DATA_DIR:?set D2BC_DATA_DIR}")
+  Q1) command=(carla-free --preset study --data-dir "${D2BC_DATA_DIR:-}")
       registered=(10 11 12 13 14 15 16 17 18 19 20 21) ;;
-  Q3) command=(carla-route --preset study-pilot --data-dir "${D2BC_DATA_DIR:?set D2BC_DATA_DIR}")
+  Q3) command=(carla-route --preset study-pilot --data-dir "${D2BC_DATA_DIR:-}")
       registered=(10) ;;
   *) echo "scripts/study.sh: part $part: expected Q0, Q1, Q3 or all" >&2; exit 2 ;;
 esac
 seeds=("$@")
 [ ${#seeds[@]} -gt 0 ] || seeds=("${registered[@]}")
 name=$(echo "$part" | tr 'Q' 'q')
+if [ -n "${STUDY_LIST:-}" ]; then
+  kept=() running=() left=()
+  for s in "${seeds[@]}"; do
+    if [ -d "docs/results/kept/study-$name-s$s" ]; then kept+=("$s")
+    elif [ -d "${RUNS:-runs}/study-$name-s$s" ]; then running+=("$s")
+    else left+=("$s"); fi
+  done
+  echo "$part: ${#kept[@]} of ${#seeds[@]} kept (${kept[*]:-none}); started, not kept: ${running[*]:-none}; not started: ${left[*]:-none}"
+  exit 0
+fi
+if [ "$part" != Q0 ]; then : "${D2BC_DATA_DIR:?set D2BC_DATA_DIR: $part reads the maps}"; fi
 for s in "${seeds[@]}"; do
   out="$RUNS/study-$name-s$s"
   if [ -f "$out/results.md" ] || [ -f "$out/report.md" ]; then echo "seed $s: done ($out)"; continue; fi
