@@ -4,7 +4,7 @@
 #   RUNS=/work/runs bash scripts/study.sh all                    (Q0, then Q1, then Q3)
 #   RUNS=/work/runs bash scripts/study.sh status                 (seeds kept, running, left)
 # Each seed's folder is RUNS/study-<q>-s<S>; an interrupted seed resumes where it stopped when
-# this is run again, a finished one is skipped. Q1 runs Q2's arms too (one folder per seed).
+# this is run again, a finished or kept one is skipped. Q1 runs Q2's arms too (one folder per seed).
 # Each finished seed's small copy goes to docs/results/kept/ (scripts/keep_study.py): commit it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -46,6 +46,8 @@ if [ "$part" != Q0 ]; then : "${D2BC_DATA_DIR:?set D2BC_DATA_DIR: $part reads th
 for s in "${seeds[@]}"; do
   out="$RUNS/study-$name-s$s"
   if [ -f "$out/results.md" ] || [ -f "$out/report.md" ]; then echo "seed $s: done ($out)"; continue; fi
+  # a kept seed is done even where RUNS is gone (a new machine keeps the repo, not RUNS)
+  if [ -d "docs/results/kept/study-$name-s$s" ]; then echo "seed $s: kept (docs/results/kept)"; continue; fi
   echo "seed $s: $(date -u +%FT%TZ) start"
   .venv/bin/d2bc reproduce "${command[@]}" --seed "$s" --out "$out" \
     --train-precision fp32 --inference-precision fp32
