@@ -75,6 +75,9 @@ def test_the_study_reads_kept_folders_and_answers_only_when_every_seed_is_in(tmp
     unfinished = write_study(_plan(tmp_path, seeds=[0, 1, 2]), folders, tmp_path / "o2",
                              load_experiment)  # fmt: skip
     assert "not finished (2 of 3 seeds)" in unfinished.read_text()
+    one = write_study(_plan(tmp_path, seeds=[0]), folders[:1], tmp_path / "o1", load_experiment)
+    assert "no test (fewer than 2 seeds)" in one.read_text()  # no p, so no verdict of a test
+    assert "no difference detected" not in one.read_text()
 
 
 def test_the_answers_name_the_cpu_that_ran_each_folder(tmp_path):

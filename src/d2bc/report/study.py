@@ -159,6 +159,8 @@ def verdict(q: Question, row: dict, alpha: float) -> str:
     if row["n"] < len(q.seeds):
         return f"not finished ({row['n']} of {len(q.seeds)} seeds)"
     p = row["p_holm"] if row["primary"] else row["p"]
+    if math.isnan(p):  # one seed: no t-test to decide by
+        return "no test (fewer than 2 seeds)"
     arm_better = row["ratio"] < 1 if q.better == "lower" else row["ratio"] > 1
     if not p < alpha:
         return f"no difference detected (powered for {q.smallest_powered_ratio:g}x)"
