@@ -32,10 +32,11 @@ esac
 seeds=("$@")
 [ ${#seeds[@]} -gt 0 ] || seeds=("${registered[@]}")
 name=$(echo "$part" | tr 'Q' 'q')
+kept_dir() { echo "docs/results/kept/study-$name-s$1"; }  # a seed's small committed copy
 if [ -n "${STUDY_LIST:-}" ]; then
   kept=() running=() left=()
   for s in "${seeds[@]}"; do
-    if [ -d "docs/results/kept/study-$name-s$s" ]; then kept+=("$s")
+    if [ -d "$(kept_dir "$s")" ]; then kept+=("$s")
     elif [ -d "${RUNS:-runs}/study-$name-s$s" ]; then running+=("$s")
     else left+=("$s"); fi
   done
@@ -47,7 +48,7 @@ for s in "${seeds[@]}"; do
   out="$RUNS/study-$name-s$s"
   if [ -f "$out/results.md" ] || [ -f "$out/report.md" ]; then echo "seed $s: done ($out)"; continue; fi
   # a kept seed is done even where RUNS is gone (a new machine keeps the repo, not RUNS)
-  if [ -d "docs/results/kept/study-$name-s$s" ]; then echo "seed $s: kept (docs/results/kept)"; continue; fi
+  if [ -d "$(kept_dir "$s")" ]; then echo "seed $s: kept (docs/results/kept)"; continue; fi
   echo "seed $s: $(date -u +%FT%TZ) start"
   .venv/bin/d2bc reproduce "${command[@]}" --seed "$s" --out "$out" \
     --train-precision fp32 --inference-precision fp32
