@@ -143,12 +143,11 @@ def paired_ratio(logs: np.ndarray, draws: int, seed: int = 0) -> dict:
     if n < 2:
         return {"n": 1, "ratio": math.exp(mean), "t_low": nan, "t_high": nan,
                 "boot_low": nan, "boot_high": nan, "p": nan}  # fmt: skip
-    se = float(logs.std(ddof=1)) / math.sqrt(n)
     half = t_half_width(logs)
     rng = np.random.default_rng(seed)
     means = logs[rng.integers(n, size=(draws, n))].mean(1)
     lo, hi = np.percentile(means, [2.5, 97.5])
-    p = float(stats.ttest_1samp(logs, 0.0).pvalue) if se > 0 else (0.0 if mean else 1.0)
+    p = float(stats.ttest_1samp(logs, 0.0).pvalue) if half > 0 else (0.0 if mean else 1.0)
     return {"n": n, "ratio": math.exp(mean), "t_low": math.exp(mean - half),
             "t_high": math.exp(mean + half), "boot_low": math.exp(lo), "boot_high": math.exp(hi),
             "p": p}  # fmt: skip
