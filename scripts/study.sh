@@ -6,6 +6,9 @@
 # Each seed's folder is RUNS/study-<q>-s<S>; an interrupted seed resumes where it stopped when
 # this is run again, a finished or kept one is skipped. Q1 runs Q2's arms too (one folder per seed).
 # Each finished seed's small copy goes to docs/results/kept/ (scripts/keep_study.py): commit it.
+# The whole script is one brace group ending in exit, so bash reads all of it before it runs
+# any of it: editing this file while a runner runs cannot change what that runner does.
+{
 set -euo pipefail
 cd "$(dirname "$0")/.."
 part=${1:?usage: scripts/study.sh Q0|Q1|Q3|all|status [SEED ...]}
@@ -55,3 +58,5 @@ for s in "${seeds[@]}"; do
   echo "seed $s: $(date -u +%FT%TZ) done"
   .venv/bin/python scripts/keep_study.py "$out"
 done
+exit
+}
