@@ -44,6 +44,23 @@ if [ -n "${STUDY_LIST:-}" ]; then
     else left+=("$s"); fi
   done
   echo "$part: ${#kept[@]} of ${#seeds[@]} kept (${kept[*]:-none}); started, not kept: ${running[*]:-none}; not started: ${left[*]:-none}"
+  for s in ${running[@]+"${running[@]}"}; do  # where a started seed is: epochs trained, rollouts logged
+    python3 - "${RUNS:-runs}/study-$name-s$s" <<'EOF'
+import collections, json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+runs = []
+for run in sorted(p for p in (out / "runs").glob("*") if (p / "config.json").is_file()):
+    epochs = json.loads((run / "config.json").read_text())["run"]["train"]["epochs"]
+    done = sum(1 for _ in open(run / "metrics.jsonl")) if (run / "metrics.jsonl").is_file() else 0
+    runs.append(f"{run.name} {done}/{epochs}")
+log = out / "rollouts.jsonl"
+groups = collections.Counter(json.loads(line)["group"] for line in open(log)) if log.is_file() else {}
+state = "finished, not kept" if (out / "results.md").is_file() or (out / "report.md").is_file() else "running"
+print(f"  {out.name}: {state}; epochs trained: {', '.join(runs) or 'none'}; rollouts logged: "
+      + (", ".join(f"{g} {n}" for g, n in groups.items()) or "none"))
+EOF
+  done
   exit 0
 fi
 if [ "$part" != Q0 ]; then : "${D2BC_DATA_DIR:?set D2BC_DATA_DIR: $part reads the maps}"; fi
