@@ -469,6 +469,27 @@ def test_the_authors_palette_runs_from_collection_to_rollouts(tmp_path, monkeypa
     assert json.loads((out / "experiment.json").read_text())["settings"]["bev_palette"] == "authors"
 
 
+def count_several_start_drives(monkeypatch) -> list[tuple[str, str]]:
+    """The (run, town) of every several-start evaluation from here on, as they are driven."""
+    drives, real = [], driving._Evaluator.__call__
+
+    def counted(self, ckpt, town, watch=None):
+        if self.starts is not None:
+            drives.append((ckpt.run, town))
+        return real(self, ckpt, town, watch)
+
+    monkeypatch.setattr(driving._Evaluator, "__call__", counted)
+    return drives
+
+
+def untimed_piece(path: Path) -> dict:
+    """A closed-loop piece without its wall-clock times."""
+    piece = json.loads(path.read_text())
+    for row in piece["payload"]["pooled_rows"]:
+        row.pop("rollout_s"), row.pop("probe_s")
+    return piece
+
+
 def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkeypatch, capsys):
     """The ablation's machinery at test size: variants of one method train side by side, keep
     their own names in every table and are probed in the evaluate stage."""
@@ -495,7 +516,12 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
     kept = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in files}
     assert {p.parent.parent.name for p in kept if p.suffix == ".json"} == {"probe", "closed-loop"}
     core_rows = read_csv(out / "rollouts.csv")
+    several = count_several_start_drives(monkeypatch)
     assert FREE.reproduce(tiny_args(out, "tiny-variants")) == 0
+    # Each new variant's several starts were driven once per town, watched as they went: the
+    # closed-loop probe did not drive them again.
+    assert Counter(several) == {(r, t): 1 for r in ("diffusion-2bc-cosine-0", "diffusion-bc-ema-0",
+                                                    "flow-2bc-0") for t in ("Town01", "Town02")}  # fmt: skip
     assert all((p.read_bytes(), p.stat().st_mtime_ns) == was for p, was in kept.items())
     assert [r for r in read_csv(out / "rollouts.csv") if r["run"] == core.name] == core_rows
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
@@ -523,6 +549,23 @@ def test_route_free_variants_are_trained_named_apart_and_probed(tmp_path, monkey
         assert float(r["mean_distance_m"]) == pytest.approx(
             multi[(r["run"], r["epoch"], r["town"])], abs=0.06
         )
+    # Those pieces are the ones the probe measures on rollouts of its own: without them, the
+    # stage drives every several start again (the rows are done), to the same pieces.
+    parts = out / "closed-loop" / "parts"
+    fused = {p.name: untimed_piece(p) for p in parts.glob("*.json")}
+    assert len(fused) == 4 * 2
+    shutil.rmtree(out / "closed-loop")
+    several.clear()
+    assert FREE.reproduce(tiny_args(out, "tiny-variants")) == 0
+    assert len(several) == 4 * 2
+    assert {p.name: untimed_piece(p) for p in parts.glob("*.json")} == fused
+    # ... and the rows are those of the several starts driven unwatched.
+    [ckpt] = [c for c in driving.select_checkpoints([core], None, FREE.table_names(tiny))
+              if c.epoch == 1]  # fmt: skip
+    unwatched, _ = driving._Evaluator(FREE, tiny, 0, DATA, False, starts=(1, 1))(ckpt, "Town02")
+    assert [round(r.distance, 3) for r in unwatched] == [
+        float(r["distance_m"]) for r in rows
+        if (r["group"], r["run"], r["town"]) == ("multistart", core.name, "Town02")]  # fmt: skip
     page = (out / "report.md").read_text()
     assert all(name in page for name in names)
     # `d2bc seeds` compares the several-start distance and the probes' numbers at the peak.

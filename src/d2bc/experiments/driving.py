@@ -60,7 +60,7 @@ from d2bc.errors import D2BCError
 from d2bc.evaluate import closed_loop
 from d2bc.evaluate.closed_loop import WINDOW_AFTER_M, JunctionRecorder
 from d2bc.evaluate.commands import Guidance, command_labeller
-from d2bc.evaluate.executors import make_executor
+from d2bc.evaluate.executors import LocalExecutor, make_executor
 from d2bc.evaluate.parts import Parts, piece_key
 from d2bc.evaluate.probe import (
     CATEGORIES,
@@ -452,9 +452,20 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         best = [
             by_key[keys[0]] for keys in top_checkpoints(log.select("sweep", "Town01"), 1).values()
         ]
+        watch = None  # the closed-loop probe of the several starts (a preset's option)
         if not self.route_conditioned and exp.multi_start is not None:
             several = evaluator_with(starts=exp.multi_start)
-            sweep(log, "multistart", best, towns, several, progress, executor)
+            if exp.closed_loop_probe:
+                config = ProbeConfig(samples=exp.probe_samples, seed=seed,
+                                     after_m=exp.closed_loop_after_m)  # fmt: skip
+                watch = self._several_start_watch(replace(ctx, out=out / "closed-loop"), exp,
+                                                  config, several)  # fmt: skip
+                watch.check([(c, t) for c in best for t in towns])
+            # In this process the several starts are driven once, watched as they go (each
+            # piece kept as it ends); on Ray the probe below drives them again.
+            local = watch is not None and isinstance(executor, LocalExecutor)
+            sweep(log, "multistart", best, towns, watch if local else several, progress,
+                  executor)  # fmt: skip
         for variant in exp.terminations[1:]:
             other = evaluator_with(termination=variant)
             sweep(log, f"variant-{variant}", best, towns, other, progress, executor)
@@ -472,11 +483,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             probe_ctx = replace(ctx, out=out / "probe")
             config = ProbeConfig(samples=exp.probe_samples, seed=seed)
             self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), config)
-        if exp.closed_loop_probe and not self.route_conditioned:
-            config = ProbeConfig(samples=exp.probe_samples, seed=seed,
-                                 after_m=exp.closed_loop_after_m)  # fmt: skip
-            self._watch_several_starts(replace(ctx, out=out / "closed-loop"), exp,
-                                       [(c, t) for c in best for t in towns], config)  # fmt: skip
+        if watch is not None:  # the pieces the several starts kept are read, not measured again
+            watch.write([(c, t) for c in best for t in towns])
         return log
 
     def compute_stage(
@@ -561,19 +569,20 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             raise D2BCError(f"probe --closed-loop {self.name}: the preset has no several-start "
                             "protocol (multi_start) whose rollouts it would watch")  # fmt: skip
         todo = [(c, t) for c in checkpoints for t in towns]
-        return self._watch_several_starts(ctx, exp, todo, config)
+        return self._several_start_watch(ctx, exp, config).write(todo)
 
-    def _watch_several_starts(
-        self, ctx: Context, exp: DrivingPreset, todo: list[tuple[Checkpoint, str]],
-        config: ProbeConfig,
-    ) -> Path:  # fmt: skip
-        """`watch_junctions` on the preset's several-start rollouts, into `ctx.out`."""
+    def _several_start_watch(
+        self, ctx: Context, exp: DrivingPreset, config: ProbeConfig,
+        evaluate: _Evaluator | None = None,
+    ) -> JunctionWatch:  # fmt: skip
+        """The closed-loop probe of the preset's several-start rollouts (`evaluate`'s, if
+        given), into `ctx.out`."""
         starts = exp.multi_start
-        evaluate = _Evaluator(self, exp, ctx.seed, ctx.data_dir, ctx.progress, starts=starts,
-                              precision=ctx.inference_precision)  # fmt: skip
+        evaluate = evaluate or _Evaluator(self, exp, ctx.seed, ctx.data_dir, ctx.progress,
+                                          starts=starts, precision=ctx.inference_precision)  # fmt: skip
         rollouts = f"{starts[0]} seeded starts x {starts[1]} (the preset's several-start protocol)"
-        return watch_junctions(evaluate, todo, config, ctx, ctx.out,
-                               {"rollouts": rollouts, "horizon": f"{exp.horizon} steps"})  # fmt: skip
+        return JunctionWatch(evaluate, config, ctx, ctx.out,
+                             {"rollouts": rollouts, "horizon": f"{exp.horizon} steps"})  # fmt: skip
 
     def probe_stage(
         self,
@@ -733,9 +742,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 protocol = {"rollouts": f"the guided rollouts (carla-route {args.route_preset} "
                             f"routes, not drawn; {guidance.samples} samples, ranks "
                             f"{guidance.ranks})"}  # fmt: skip
-                watch_junctions(evaluate, todo, watched, ctx,
-                                out / "closed-loop", protocol,
-                                lambda town: command_labeller(town, guidance.lookahead_m))  # fmt: skip
+                JunctionWatch(evaluate, watched, ctx, out / "closed-loop", protocol,
+                              lambda town: command_labeller(town, guidance.lookahead_m)).write(todo)  # fmt: skip
             write_csv(out / "rollouts.csv", log.rows)
             settings = {"routes": f"the carla-route {args.route_preset} preset's "
                         f"({route_exp.rollouts} per town, seed {ctx.seed}), not drawn",
@@ -762,78 +770,102 @@ def _sampler_family(ckpt: Checkpoint) -> str:
     return policy_class(read_policy_config(ckpt.path)["kind"]).sampler_family
 
 
-def _watched_piece(
-    evaluate: _Evaluator,
-    ckpt: Checkpoint,
-    town: str,
-    config: ProbeConfig,
-    ctx: Context,
-    bins: np.ndarray,
-    label_for: Callable[[Town], Callable] | None,
-) -> dict:
-    """The closed-loop probe of one checkpoint's rollouts in one town: its pass rows, its
-    pooled rows and its profile (the figure's shares per distance bin)."""
-    town_map = load_town(town, ctx.data_dir)[0]
-    label = label_for(town_map) if label_for is not None else None
-    recorder = JunctionRecorder(town_map, config, label=label)
-    results, extra = evaluate(ckpt, town, watch=recorder)
-    recorder.finish([r.ending for r in results])
-    policy = load_policy(ckpt.path, resolve_device("auto"), ctx.inference_precision)
-    result = closed_loop.measure(recorder, policy_steerer(policy, config))
-    who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
-    passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
-    distance = float(np.mean([r.distance for r in results]))
-    pooled_rows = [{**who, "scope": scope, "rollouts": len(results),
-                    "mean_distance_m": round(distance, 1),
-                    **closed_loop.summary(passes, stems, ctx.seed),
-                    "rollout_s": extra["wall_s"], "probe_s": round(result.seconds, 1)}
-                   for scope, stems in (("all", False), ("t_stems", True))]  # fmt: skip
-    return {"pass_rows": passes, "pooled_rows": pooled_rows, "shares": result.profile(bins)}
+class JunctionWatch:
+    """The closed-loop junction probe (`d2bc.evaluate.closed_loop`) of `evaluate`'s rollouts:
+    one piece per (checkpoint, town) in OUT/parts (`d2bc.evaluate.parts`), then the files
+    `d2bc.report.probe` lists under `--closed-loop`, in OUT. `protocol` says on the page which
+    rollouts were watched; `label_for(town)` gives the recorder's `label` (guide: the active
+    command). It is an evaluator too (`settings`, `__call__`): `sweep` with it records the
+    rollouts it watches, so they are driven once for both (watching draws no random numbers
+    and changes no step, so the rows are the unwatched evaluator's)."""
 
+    def __init__(
+        self,
+        evaluate: _Evaluator,
+        config: ProbeConfig,
+        ctx: Context,
+        out: Path,
+        protocol: dict,
+        label_for: Callable[[Town], Callable] | None = None,
+    ) -> None:
+        self.evaluate, self.config, self.ctx, self.out = evaluate, config, ctx, out
+        self.protocol, self.label_for = protocol, label_for
+        self.bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
+        self.parts = Parts(out / "parts", "closed-loop probe")
+        self._identity = {"probe": asdict(config), "protocol": protocol,
+                          "labelled": label_for is not None}  # fmt: skip
 
-def watch_junctions(
-    evaluate: _Evaluator,
-    todo: list[tuple[Checkpoint, str]],
-    config: ProbeConfig,
-    ctx: Context,
-    out: Path,
-    protocol: dict,
-    label_for: Callable[[Town], Callable] | None = None,
-) -> Path:
-    """The closed-loop junction probe (`d2bc.evaluate.closed_loop`) of `evaluate`'s rollouts
-    for every (checkpoint, town) of `todo`; writes the files `d2bc.report.probe` lists under
-    `--closed-loop` into `out`. `protocol` says on the page which rollouts were watched;
-    `label_for(town)` gives the recorder's `label` (guide: the active command)."""
-    out.mkdir(parents=True, exist_ok=True)
-    pooled_rows, pass_rows, profiles = [], [], []
-    bins = np.arange(-config.before_m, config.after_m + 1e-9, 1.0)
-    watched = {"probe": asdict(config), "protocol": protocol, "labelled": label_for is not None}
-    items = [(piece_key(c, t), fingerprint("closed-loop", c, t, evaluate.settings(t) | watched))
-             for c, t in todo]  # fmt: skip
-    pieces = Parts(out / "parts", "closed-loop probe").resume(
-        items, lambda i: _watched_piece(evaluate, *todo[i], config, ctx, bins, label_for)
-    )
-    bar = tqdm(zip(todo, pieces, strict=True), total=len(todo), desc="closed-loop probe",
-               disable=not ctx.progress, unit="checkpoint")  # fmt: skip
-    for (ckpt, town), piece in bar:
-        pass_rows += piece["pass_rows"]
-        pooled_rows += piece["pooled_rows"]
-        title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
-        profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
-    pass_rows = with_training_coverage(pass_rows, [c for c, _ in todo], ctx.data_dir)
-    write_csv(out / "closed_loop_pooled.csv", pooled_rows)  # the pieces are the record
-    write_csv(out / "closed_loop_passes.csv", pass_rows)
-    settings = {**protocol, "samples per frame": config.samples,
-                "window": f"{-config.before_m:g} to +{config.after_m:g} m",
-                "min_gap": config.min_gap, "band": round(config.band, 3), "seed": ctx.seed,
-                "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
-    report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles, bins,
-                               "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
-    page = out / "closed_loop.md"
-    text = report_probe.closed_loop_page(pooled_rows, closed_loop.outcome_rows(pass_rows), settings,
-                                         closed_loop.coverage_rows(pass_rows))  # fmt: skip
-    atomic_write_bytes(page, text.encode())
-    return page
+    def item(self, ckpt: Checkpoint, town: str) -> tuple[str, str]:
+        """The (key, fingerprint) of a (checkpoint, town)'s piece."""
+        settings = self.evaluate.settings(town) | self._identity
+        return piece_key(ckpt, town), fingerprint("closed-loop", ckpt, town, settings)
+
+    def check(self, todo: list[tuple[Checkpoint, str]]) -> None:
+        """Refuse, before any work, a finished piece of `todo` from other weights or settings."""
+        for ckpt, town in todo:
+            self.parts.get(*self.item(ckpt, town))
+
+    def measure(self, ckpt: Checkpoint, town: str) -> tuple[dict, list[Rollout], dict]:
+        """One checkpoint's rollouts in one town, watched: the piece (its pass rows, its
+        pooled rows and its profile, the figure's shares per distance bin), and the rollouts
+        with what the evaluator records beside them."""
+        config, ctx = self.config, self.ctx
+        town_map = load_town(town, ctx.data_dir)[0]
+        label = self.label_for(town_map) if self.label_for is not None else None
+        recorder = JunctionRecorder(town_map, config, label=label)
+        results, extra = self.evaluate(ckpt, town, watch=recorder)
+        recorder.finish([r.ending for r in results])
+        policy = load_policy(ckpt.path, resolve_device("auto"), ctx.inference_precision)
+        result = closed_loop.measure(recorder, policy_steerer(policy, config))
+        who = {"method": ckpt.method, "run": ckpt.run, "epoch": ckpt.epoch, "town": town}
+        passes = [{**who, **r} for r in closed_loop.pass_rows(recorder, result)]
+        distance = float(np.mean([r.distance for r in results]))
+        pooled_rows = [{**who, "scope": scope, "rollouts": len(results),
+                        "mean_distance_m": round(distance, 1),
+                        **closed_loop.summary(passes, stems, ctx.seed),
+                        "rollout_s": extra["wall_s"], "probe_s": round(result.seconds, 1)}
+                       for scope, stems in (("all", False), ("t_stems", True))]  # fmt: skip
+        piece = {"pass_rows": passes, "pooled_rows": pooled_rows,
+                 "shares": result.profile(self.bins)}  # fmt: skip
+        return piece, results, extra
+
+    def settings(self, town: str) -> dict:
+        return self.evaluate.settings(town)
+
+    def __call__(self, ckpt: Checkpoint, town: str) -> tuple[list[Rollout], dict]:
+        """The watched rollouts, for `sweep`; their piece is kept as they end."""
+        piece, results, extra = self.measure(ckpt, town)
+        self.parts.put(*self.item(ckpt, town), piece)
+        return results, extra
+
+    def write(self, todo: list[tuple[Checkpoint, str]]) -> Path:
+        """Every piece of `todo` (a finished one read, the others measured), then the pages."""
+        out, config, ctx = self.out, self.config, self.ctx
+        out.mkdir(parents=True, exist_ok=True)
+        pooled_rows, pass_rows, profiles = [], [], []
+        items = [self.item(c, t) for c, t in todo]
+        pieces = self.parts.resume(items, lambda i: self.measure(*todo[i])[0])
+        bar = tqdm(zip(todo, pieces, strict=True), total=len(todo), desc="closed-loop probe",
+                   disable=not ctx.progress, unit="checkpoint")  # fmt: skip
+        for (ckpt, town), piece in bar:
+            pass_rows += piece["pass_rows"]
+            pooled_rows += piece["pooled_rows"]
+            title = f"{ckpt.method} {ckpt.run} epoch {ckpt.epoch} ({town})"
+            profiles.append({"title": title, "shares": np.asarray(piece["shares"])})
+        pass_rows = with_training_coverage(pass_rows, [c for c, _ in todo], ctx.data_dir)
+        write_csv(out / "closed_loop_pooled.csv", pooled_rows)  # the pieces are the record
+        write_csv(out / "closed_loop_passes.csv", pass_rows)
+        settings = {**self.protocol, "samples per frame": config.samples,
+                    "window": f"{-config.before_m:g} to +{config.after_m:g} m",
+                    "min_gap": config.min_gap, "band": round(config.band, 3), "seed": ctx.seed,
+                    "inference precision": ctx.inference_precision or "saved"}  # fmt: skip
+        report_probe.plot_profiles(out / "figures" / "closed_loop_t_stems.png", profiles,
+                                   self.bins, "Closed-loop probe: the policy's own T-stem frames")  # fmt: skip
+        page = out / "closed_loop.md"
+        text = report_probe.closed_loop_page(pooled_rows, closed_loop.outcome_rows(pass_rows),
+                                             settings, closed_loop.coverage_rows(pass_rows))  # fmt: skip
+        atomic_write_bytes(page, text.encode())
+        return page
 
 
 DEMOS = ("demos_left", "demos_right", "demos_straight")  # `junction_coverage`'s columns
