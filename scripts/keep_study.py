@@ -22,7 +22,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 KEEP_SUFFIXES = {".csv", ".md", ".json", ".jsonl"}  # no figures: `report` redraws them
-SKIP_PARTS = {"checkpoints", "data", "videos"}
+# data/ keeps its tables (the driving seeds' demonstration coverage), never the store (.zarr)
+SKIP_PARTS = {"checkpoints", "videos"}
 
 
 def cpu() -> dict:
