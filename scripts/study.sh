@@ -73,7 +73,9 @@ for s in "${seeds[@]}"; do
   .venv/bin/d2bc reproduce "${command[@]}" --seed "$s" --out "$out" \
     --train-precision fp32 --inference-precision fp32
   echo "seed $s: $(date -u +%FT%TZ) done"
-  .venv/bin/python scripts/keep_study.py "$out"
+  # a copy that fails its check is not kept, and the next seed still runs: `status` lists
+  # this one as finished, not kept, until scripts/keep_study.py is run on it again
+  .venv/bin/python scripts/keep_study.py "$out" || echo "seed $s: NOT KEPT: fix, then run .venv/bin/python scripts/keep_study.py $out"
 done
 exit
 }
