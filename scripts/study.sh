@@ -36,16 +36,19 @@ seeds=("$@")
 [ ${#seeds[@]} -gt 0 ] || seeds=("${registered[@]}")
 name=$(echo "$part" | tr 'Q' 'q')
 kept_dir() { echo "docs/results/kept/study-$name-s$1"; }  # a seed's small committed copy
+run_dir() { echo "$RUNS/study-$name-s$1"; }                 # its full folder on this machine
+finished() { [ -f "$1/results.md" ] || [ -f "$1/report.md" ]; }  # claw's page, driving's
 if [ -n "${STUDY_LIST:-}" ]; then
   kept=() running=() left=()
   for s in "${seeds[@]}"; do
     if [ -d "$(kept_dir "$s")" ]; then kept+=("$s")
-    elif [ -d "${RUNS:-runs}/study-$name-s$s" ]; then running+=("$s")
+    elif [ -d "$(run_dir "$s")" ]; then running+=("$s")
     else left+=("$s"); fi
   done
   echo "$part: ${#kept[@]} of ${#seeds[@]} kept (${kept[*]:-none}); started, not kept: ${running[*]:-none}; not started: ${left[*]:-none}"
   for s in ${running[@]+"${running[@]}"}; do  # where a started seed is: epochs trained, rollouts logged
-    python3 - "${RUNS:-runs}/study-$name-s$s" <<'EOF'
+    out=$(run_dir "$s"); state=running; if finished "$out"; then state="finished, not kept"; fi
+    python3 - "$out" "$state" <<'EOF'
 import collections, json, sys
 from pathlib import Path
 out = Path(sys.argv[1])
@@ -56,8 +59,7 @@ for run in sorted(p for p in (out / "runs").glob("*") if (p / "config.json").is_
     runs.append(f"{run.name} {done}/{epochs}")
 log = out / "rollouts.jsonl"
 groups = collections.Counter(json.loads(line)["group"] for line in open(log)) if log.is_file() else {}
-state = "finished, not kept" if (out / "results.md").is_file() or (out / "report.md").is_file() else "running"
-print(f"  {out.name}: {state}; epochs trained: {', '.join(runs) or 'none'}; rollouts logged: "
+print(f"  {out.name}: {sys.argv[2]}; epochs trained: {', '.join(runs) or 'none'}; rollouts logged: "
       + (", ".join(f"{g} {n}" for g, n in groups.items()) or "none"))
 EOF
   done
@@ -65,8 +67,8 @@ EOF
 fi
 if [ "$part" != Q0 ]; then : "${D2BC_DATA_DIR:?set D2BC_DATA_DIR: $part reads the maps}"; fi
 for s in "${seeds[@]}"; do
-  out="$RUNS/study-$name-s$s"
-  if [ -f "$out/results.md" ] || [ -f "$out/report.md" ]; then echo "seed $s: done ($out)"; continue; fi
+  out=$(run_dir "$s")
+  if finished "$out"; then echo "seed $s: done ($out)"; continue; fi
   # a kept seed is done even where RUNS is gone (a new machine keeps the repo, not RUNS)
   if [ -d "$(kept_dir "$s")" ]; then echo "seed $s: kept (docs/results/kept)"; continue; fi
   echo "seed $s: $(date -u +%FT%TZ) start"

@@ -453,6 +453,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             by_key[keys[0]] for keys in top_checkpoints(log.select("sweep", "Town01"), 1).values()
         ]
         watch = None  # the closed-loop probe of the several starts (a preset's option)
+        watched = [(c, t) for c in best for t in towns]
         if not self.route_conditioned and exp.multi_start is not None:
             several = evaluator_with(starts=exp.multi_start)
             if exp.closed_loop_probe:
@@ -460,12 +461,10 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                                      after_m=exp.closed_loop_after_m)  # fmt: skip
                 watch = self._several_start_watch(replace(ctx, out=out / "closed-loop"), exp,
                                                   config, several)  # fmt: skip
-                watch.check([(c, t) for c in best for t in towns])
-            # In this process the several starts are driven once, watched as they go (each
-            # piece kept as it ends); on Ray the probe below drives them again.
-            local = watch is not None and isinstance(executor, LocalExecutor)
-            sweep(log, "multistart", best, towns, watch if local else several, progress,
-                  executor)  # fmt: skip
+                watch.check(watched)
+                if isinstance(executor, LocalExecutor):  # driven once, each piece kept as it
+                    several = watch  # ends; on Ray the probe below drives them again
+            sweep(log, "multistart", best, towns, several, progress, executor)
         for variant in exp.terminations[1:]:
             other = evaluator_with(termination=variant)
             sweep(log, f"variant-{variant}", best, towns, other, progress, executor)
@@ -484,7 +483,7 @@ class DrivingExperiment(Experiment[DrivingPreset]):
             config = ProbeConfig(samples=exp.probe_samples, seed=seed)
             self.probe_stage(probe_ctx, exp, runs, None, list(TOWNS), config)
         if watch is not None:  # the pieces the several starts kept are read, not measured again
-            watch.write([(c, t) for c in best for t in towns])
+            watch.write(watched)
         return log
 
     def compute_stage(
