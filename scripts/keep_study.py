@@ -1,6 +1,7 @@
 """Keep a finished study seed's small results in the repository, without weights or data.
 
     python scripts/keep_study.py RUNS/study-q0-s10 [...]     -> docs/results/kept/study-q0-s10/
+    python scripts/keep_study.py RUNS/study-q3-s10-mse-bc    -> a part of a seed (one method)
 
 Copies the result tables, pages, experiment.json and each run's metrics.jsonl and config.json
 (no *.safetensors, no *.zarr, no trainer state), adds cpu.json (the CPU that ran it: model
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -71,6 +73,14 @@ def keep(folder: Path) -> Path:
     return dest
 
 
+def _by_question_and_seed(folder: Path) -> tuple[str, int, str]:
+    """study-q1-s12 and a part, study-q3-s10-diffusion-bc, in question, seed, part order."""
+    found = re.fullmatch(r"study-(q\d+)-s(\d+)(?:-(.+))?", folder.name)
+    if found is None:
+        raise SystemExit(f"{folder}: expected a name study-qN-sS or study-qN-sS-PART")
+    return found[1], int(found[2]), found[3] or ""
+
+
 def refresh_answers() -> Path:
     """`d2bc study` over every kept study folder, into docs/results/study/so-far/."""
     from d2bc.experiments import load_experiment
@@ -78,8 +88,7 @@ def refresh_answers() -> Path:
 
     results = Path("docs/results")  # relative, so the page names the folders portably
     os.chdir(ROOT)
-    kept = sorted(results.glob("kept/study-*"), key=lambda d: (d.name.rsplit("-s", 1)[0],
-                                                                int(d.name.rsplit("-s", 1)[1])))  # fmt: skip
+    kept = sorted(results.glob("kept/study-*"), key=_by_question_and_seed)
     page = write_study(results / "study" / "plan.json", kept, results / "study" / "so-far",
                        load_experiment)  # fmt: skip
     print(f"answers so far: {page}")

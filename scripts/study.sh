@@ -5,6 +5,8 @@
 #   RUNS=/work/runs bash scripts/study.sh status                 (seeds kept, running, left)
 # Each seed's folder is RUNS/study-<q>-s<S>; an interrupted seed resumes where it stopped when
 # this is run again, a finished or kept one is skipped. Q1 runs Q2's arms too (one folder per seed).
+# Q3's pilot runs a method at a time (`--variants`, about 2 h each, so each fits a sitting),
+# each into its own folder RUNS/study-q3-s10-<method>, kept as it finishes.
 # Each finished seed's small copy goes to docs/results/kept/ (scripts/keep_study.py): commit it.
 # The whole script is one brace group ending in exit, so bash reads all of it before it runs
 # any of it: editing this file while a runner runs cannot change what that runner does.
@@ -29,23 +31,28 @@ case "$part" in
   Q1) command=(carla-free --preset study --data-dir "${D2BC_DATA_DIR:-}")
       registered=(10 11 12 13 14 15 16 17 18 19 20 21) ;;
   Q3) command=(carla-route --preset study-pilot --data-dir "${D2BC_DATA_DIR:-}")
-      registered=(10) ;;
+      registered=(10); parts=(mse-bc diffusion-bc diffusion-2bc) ;;
   *) echo "scripts/study.sh: part $part: expected Q0, Q1, Q3 or all" >&2; exit 2 ;;
 esac
 seeds=("$@")
 [ ${#seeds[@]} -gt 0 ] || seeds=("${registered[@]}")
 name=$(echo "$part" | tr 'Q' 'q')
-kept_dir() { echo "docs/results/kept/study-$name-s$1"; }  # a seed's small committed copy
+units=()  # what runs and is kept as one: a seed, or a seed's part (S-<variant>)
+for s in "${seeds[@]}"; do
+  if [ -n "${parts+x}" ]; then for v in "${parts[@]}"; do units+=("$s-$v"); done
+  else units+=("$s"); fi
+done
+kept_dir() { echo "docs/results/kept/study-$name-s$1"; }  # a unit's small committed copy
 run_dir() { echo "$RUNS/study-$name-s$1"; }                 # its full folder on this machine
 finished() { [ -f "$1/results.md" ] || [ -f "$1/report.md" ]; }  # claw's page, driving's
 if [ -n "${STUDY_LIST:-}" ]; then
   kept=() running=() left=()
-  for s in "${seeds[@]}"; do
+  for s in "${units[@]}"; do
     if [ -d "$(kept_dir "$s")" ]; then kept+=("$s")
     elif [ -d "$(run_dir "$s")" ]; then running+=("$s")
     else left+=("$s"); fi
   done
-  echo "$part: ${#kept[@]} of ${#seeds[@]} kept (${kept[*]:-none}); started, not kept: ${running[*]:-none}; not started: ${left[*]:-none}"
+  echo "$part: ${#kept[@]} of ${#units[@]} kept (${kept[*]:-none}); started, not kept: ${running[*]:-none}; not started: ${left[*]:-none}"
   for s in ${running[@]+"${running[@]}"}; do  # where a started seed is: epochs trained, rollouts logged
     out=$(run_dir "$s"); state=running; if finished "$out"; then state="finished, not kept"; fi
     python3 - "$out" "$state" <<'EOF'
@@ -66,14 +73,15 @@ EOF
   exit 0
 fi
 if [ "$part" != Q0 ]; then : "${D2BC_DATA_DIR:?set D2BC_DATA_DIR: $part reads the maps}"; fi
-for s in "${seeds[@]}"; do
+for s in "${units[@]}"; do
   out=$(run_dir "$s")
   if finished "$out"; then echo "seed $s: done ($out)"; continue; fi
   # a kept seed is done even where RUNS is gone (a new machine keeps the repo, not RUNS)
   if [ -d "$(kept_dir "$s")" ]; then echo "seed $s: kept (docs/results/kept)"; continue; fi
   echo "seed $s: $(date -u +%FT%TZ) start"
-  .venv/bin/d2bc reproduce "${command[@]}" --seed "$s" --out "$out" \
-    --train-precision fp32 --inference-precision fp32
+  variant=(); if [ "${s#*-}" != "$s" ]; then variant=(--variants "${s#*-}"); fi
+  .venv/bin/d2bc reproduce "${command[@]}" --seed "${s%%-*}" ${variant[@]+"${variant[@]}"} \
+    --out "$out" --train-precision fp32 --inference-precision fp32
   echo "seed $s: $(date -u +%FT%TZ) done"
   # a copy that fails its check is not kept, and the next seed still runs: `status` lists
   # this one as finished, not kept, until scripts/keep_study.py is run on it again

@@ -714,6 +714,50 @@ def test_route_conditioned_seeds_give_table_5_per_seed(tmp_path, monkeypatch):
     assert {h.precision for h in ROUTE.headline(folders[0])} == ran_at
 
 
+def test_the_study_pilot_runs_a_method_per_sitting_as_its_whole_would(tmp_path, monkeypatch):
+    """Q3's pilot in parts (`--variants`, one method per folder) trains what the registered
+    methods train and drives the same rollouts as one folder of all of them; `d2bc study` reads
+    the one seed's parts as its whole, each method's completion beside the paper's."""
+    from d2bc.experiments.carla_route import PRESETS
+    from d2bc.experiments.common import method_trainings, method_variants
+    from d2bc.report.study import write_study
+
+    pilot = PRESETS["study-pilot"]
+    parts = {t.run: t.config.to_dict() for t in pilot.plan(tmp_path / "s.zarr", 10)}
+    whole = {t.run: t.config.to_dict()
+             for t in method_trainings(pilot.run_config, tmp_path / "s.zarr", 1, 10)}  # fmt: skip
+    assert parts == whole and len(parts) == 3
+    assert all(c["train"]["epochs"] == 300 and c["train"]["seed"] == 10 for c in parts.values())
+    tiny = replace(tiny_route_preset(horizon=15, episode_steps=30), variants=method_variants()[:2])
+    monkeypatch.setitem(ROUTE.presets, "tiny-pilot", tiny)
+    assert ROUTE.reproduce(tiny_args(tmp_path / "whole", "tiny-pilot")) == 0
+    folders = []
+    for slug in ("mse-bc", "diffusion-bc"):
+        folders.append(tmp_path / f"study-q3-s0-{slug}")
+        args = tiny_args(folders[-1], "tiny-pilot")
+        args.variants = [slug]
+        assert ROUTE.reproduce(args) == 0
+
+    def driven(folder):
+        return sorted((r["run"], r["route"], r["distance_m"], r["completion"], r["steps"])
+                      for r in read_csv(folder / "rollouts.csv"))  # fmt: skip
+
+    assert driven(tmp_path / "whole") == sorted(driven(folders[0]) + driven(folders[1]))
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps({"alpha": 0.05, "bootstrap": 100, "questions": [{
+        "id": "Q3", "experiment": "carla-route", "preset": "tiny-pilot", "seeds": [0],
+        "metric": "Table 5 completion", "better": "higher",
+        "describe": ["MSE-BC", "Diffusion-BC"]}]}))  # fmt: skip
+    page = write_study(plan, folders, tmp_path / "study", lambda _: ROUTE).read_text()
+    assert "## Q3: carla-route --preset tiny-pilot (descriptive: no test)" in page
+    whole_values = {h.row: h.value for h in ROUTE.headline(tmp_path / "whole")
+                    if h.metric == "Table 5 completion"}  # fmt: skip
+    row = table_row(page, "0")
+    assert row[1:3] == [f"{whole_values['MSE-BC']:.3f}", f"{whole_values['Diffusion-BC']:.3f}"]
+    assert table_row(page, "the paper")[1:3] == ["0.83 ± 0.26", "1.00 ± 0.00"]
+    assert "verdict" not in page and "Seeds in: 0 (registered: 0)" in page
+
+
 @pytest.fixture(scope="module")
 def tiny_free_runs(tmp_path_factory):
     """An MSE-BC, a Diffusion-BC and a Flow-BC run of one tiny epoch on two route-free

@@ -103,8 +103,20 @@ def test_a_bad_plan_or_an_unregistered_seed_is_refused_naming_it(tmp_path):
 
 def test_the_registered_plan_loads():
     alpha, _, questions = load_plan(ROOT / "docs" / "results" / "study" / "plan.json")
-    assert alpha == 0.05 and [q.id for q in questions] == ["Q0", "Q1", "Q2"]
-    assert all(len(q.seeds) == 12 for q in questions)
+    assert alpha == 0.05 and [q.id for q in questions] == ["Q0", "Q1", "Q2", "Q3"]
+    assert all(len(q.seeds) == 12 for q in questions[:3])
+    pilot = questions[3]  # descriptive: its methods' completions, no comparison
+    assert (
+        pilot.seeds == (10,)
+        and pilot.comparisons == ()
+        and pilot.metrics == ("Table 5 completion",)
+        and pilot.describe == ("MSE-BC", "Diffusion-BC", "Diffusion-2BC")
+    )
+
+
+def test_a_descriptive_question_names_methods_and_no_arms(tmp_path):
+    with pytest.raises(D2BCError, match=r"field 'describe'.*no arms or controls beside it"):
+        load_plan(_plan(tmp_path, describe=["MSE-BC"]))  # _plan's question has arms
 
 
 def _csv(path: Path) -> list[dict]:

@@ -5,6 +5,7 @@ drawn; each model is evaluated on 10 seeded random Town01 routes, ending at an i
 the horizon. d2bc reproduce carla-route --preset quick|paper --out DIR
 """
 
+from d2bc.experiments.common import method_variants
 from d2bc.experiments.driving import DrivingExperiment, DrivingPreset, carla_quick_run, carla_run
 from d2bc.policies.alpha import AlphaSchedule
 
@@ -26,11 +27,14 @@ PRESETS = {
 }
 
 # The pre-registered study's Q3 pilot (docs/results/study.md): the paper's 300 epochs at the
-# quick preset's 64 px and encoder, one model per method, read at its last epoch alone.
+# quick preset's 64 px and encoder, one model per method, read at its last epoch alone. Its
+# methods are variants (`method_variants`: the same trainings), so that each method, about
+# 2 h on 2 cores, runs in a sitting of its own (`--variants diffusion-bc`) and is kept
+# before the next starts: the whole pilot (about 6 h) outlasts a sitting.
 PRESETS["study-pilot"] = DrivingPreset(
     "carla-route/quick", trainings=1, horizon=3000, rollouts=10, terminations=("paper",),
     overrides=("train.epochs=300", "train.checkpoint_every=50", "train.eval_every=50"),
-    sweep_epochs="last", samplers=False,
+    sweep_epochs="last", samplers=False, variants=method_variants(),
 )  # fmt: skip
 
 EXPERIMENT = DrivingExperiment("carla-route", route_conditioned=True, presets=PRESETS)

@@ -80,6 +80,14 @@ def method_trainings(
     return plan
 
 
+def method_variants() -> tuple[tuple[str, str, tuple[str, ...]], ...]:
+    """Every compared method as a preset variant (`DrivingPreset.variants`: slug, kind, no
+    overrides), so that `reproduce --variants` can train one method per sitting. A variant
+    trains what `method_trainings` trains under the same slug (the same configuration and
+    seed), so the parts of a seed are its whole, run apart."""
+    return tuple((method_slug(kind), kind, ()) for kind in compared_kinds())
+
+
 def train_or_reuse(name: str, run_dir: Path, config: RunConfig, label: str, progress: bool) -> None:
     """Keep a finished run whose recorded configuration is exactly `config`, resume an
     interrupted one (the trainer refuses a changed configuration), else train it; a finished

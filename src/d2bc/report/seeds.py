@@ -93,9 +93,12 @@ def _arm(by: str, value: Any) -> str:
     return f"{by} {value if isinstance(value, str) else json.dumps(value)}"
 
 
-def check_folders(experiment: str, dirs: Sequence[Path], by: str | None = None) -> list[SeedFolder]:
+def check_folders(
+    experiment: str, dirs: Sequence[Path], by: str | None = None, one_seed: bool = False
+) -> list[SeedFolder]:
     """The folders' records, once they are known to be seeds of one preset (before any work);
-    with `by`, seeds of presets that differ in that one setting."""
+    with `by`, seeds of presets that differ in that one setting; with `one_seed`, the parts of
+    a single seed may stand alone (a one-seed pilot run a method per sitting)."""
     if len(dirs) < 2:
         raise D2BCError(f"seeds {experiment}: give at least two output folders, one per seed "
                         f"(got {len(dirs)})")  # fmt: skip
@@ -138,7 +141,8 @@ def check_folders(experiment: str, dirs: Sequence[Path], by: str | None = None) 
     if by is not None and len({f.arm for f in folders}) < 2:
         raise D2BCError(f"--by {by!r}: every folder has {folders[0].arm}; give folders that "
                         "differ in it")  # fmt: skip
-    _check_some_variant_in_two_seeds(folders)
+    if not one_seed:
+        _check_some_variant_in_two_seeds(folders)
     return folders
 
 

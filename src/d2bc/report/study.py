@@ -8,7 +8,9 @@ their headline numbers (`Experiment.headline`) and writes
     OUT/study.md     per question and metric: each comparison's seeds so far, the geometric-
                      mean ratio with its 95% t-interval and a bootstrap over seeds, the paired
                      t-test's p-value, Holm's adjusted p over the question's primary family,
-                     the verdict; "not finished" until every registered seed is in
+                     the verdict; "not finished" until every registered seed is in; a
+                     descriptive question (a pilot: `describe` names its methods, no arms)
+                     gets its values per seed beside the paper's, and no test
     OUT/study.csv    the same, one row per comparison
     OUT/ratios.csv   one row per comparison and seed: the log ratio it adds
 
@@ -55,6 +57,8 @@ class Question:
     # (run, run): two runs of each folder that must have trained identically (an EMA twin and
     # its plain run: the same loss at every epoch), checked in every folder
     twins: tuple[tuple[str, str], ...] = ()
+    metrics: tuple[str, ...] = ()  # every metric the question reads, in the plan's order
+    describe: tuple[str, ...] = ()  # a descriptive question's methods (no comparisons)
 
 
 def _field(entry: dict, name: str, kind, where: str):
@@ -86,7 +90,15 @@ def load_plan(path: Path) -> tuple[float, int, list[Question]]:
         metrics = [metrics] if isinstance(metrics, str) else metrics
         if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
             raise D2BCError(f"{where}: field 'metric' is {metrics!r}, expected a name or a list")
-        if "controls" in q:  # one arm against several controls
+        describe = tuple(_field(q, "describe", list, where)) if "describe" in q else ()
+        if describe:  # a pilot: its methods' values, no comparison
+            if not all(isinstance(m, str) for m in describe) or any(
+                k in q for k in ("arm", "arms", "control", "controls", "secondary")
+            ):
+                raise D2BCError(f"{where}: field 'describe' is {list(describe)!r}; expected "
+                                "method names, and no arms or controls beside it")  # fmt: skip
+            pairs = []
+        elif "controls" in q:  # one arm against several controls
             pairs = [(_field(q, "arm", str, where), c) for c in _field(q, "controls", list, where)]
         else:
             control = _field(q, "control", str, where)
@@ -101,11 +113,12 @@ def load_plan(path: Path) -> tuple[float, int, list[Question]]:
         seeds = tuple(_field(q, "seeds", list, where))
         if not seeds or not all(isinstance(s, int) for s in seeds):
             raise D2BCError(f"{where}: field 'seeds' is {seeds!r}, expected a list of integers")
+        powered = (float("nan") if describe and "smallest_powered_ratio" not in q
+                   else float(_field(q, "smallest_powered_ratio", (int, float), where)))  # fmt: skip
         questions.append(Question(
             qid, _field(q, "experiment", str, where), _field(q, "preset", str, where), seeds,
-            better, bool(q.get("paper_claim", False)),
-            float(_field(q, "smallest_powered_ratio", (int, float), where)), comparisons,
-            tuple((str(a), str(b)) for a, b in q.get("twins", [])),
+            better, bool(q.get("paper_claim", False)), powered, comparisons,
+            tuple((str(a), str(b)) for a, b in q.get("twins", [])), tuple(metrics), describe,
         ))  # fmt: skip
     return alpha, draws, questions
 
@@ -198,20 +211,27 @@ def analyse(question: Question, rows: Sequence[dict], alpha: float, draws: int):
 
 
 def _methods(question: Question, metric: str | None = None) -> list[str]:
-    """The controls and arms of a question's comparisons (of one metric), each once, in order."""
+    """The controls and arms of a question's comparisons (of one metric), each once, in order;
+    a descriptive question's methods."""
+    if question.describe:
+        return list(question.describe)
     return list(dict.fromkeys(m for c in question.comparisons if metric in (None, c.metric)
                               for m in (c.control, c.arm)))  # fmt: skip
 
 
 def per_seed_lines(question: Question, rows: Sequence[dict]) -> list[str]:
-    """Each metric's value per seed and method (the data under the ratios), one table each."""
+    """Each metric's value per seed and method (the data under the ratios), one table each,
+    with the paper's value as its last row where the folders' headlines carry one."""
     values = {(r["row"], r["metric"], r["seed"]): float(r["value"]) for r in rows}
+    papers = {(r["row"], r["metric"]): r["paper"] for r in rows if r.get("paper")}
     lines = []
-    for metric in dict.fromkeys(c.metric for c in question.comparisons):
+    for metric in question.metrics:
         methods = _methods(question, metric)
         seeds = [s for s in question.seeds if any((m, metric, s) in values for m in methods)]
         body = [[str(s), *(_fmt(values.get((m, metric, s), float("nan"))) for m in methods)]
                 for s in seeds]  # fmt: skip
+        if any((m, metric) in papers for m in methods):
+            body.append(["the paper", *(papers.get((m, metric), "") for m in methods)])
         lines += [f"Per seed, {metric}:", "", markdown_table(["seed", *methods], body), ""]
     return lines
 
@@ -221,7 +241,7 @@ def descriptive_lines(question: Question, rows: Sequence[dict]) -> list[str]:
     mode coverage, the probes' commitment, coverage and lost passes, ...): the mean over
     seeds with a 95% t-interval over seeds, no test."""
     methods = _methods(question)
-    tested = {c.metric for c in question.comparisons}
+    tested = set(question.metrics)
     found: dict[tuple[str, str], list[float]] = {}
     for r in rows:
         if r["row"] in methods and r["metric"] not in tested and r["seed"] in question.seeds:
@@ -337,7 +357,9 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
             sections += [f"## {q.id}", "", "No folder yet.", ""]
             continue
         experiment = experiments(q.experiment)
-        checked = check_folders(q.experiment, folders) if len(folders) > 1 else None
+        # several folders of one seed are its parts (`reproduce --variants`, a sitting each)
+        checked = (check_folders(q.experiment, folders, one_seed=len(q.seeds) == 1)
+                   if len(folders) > 1 else None)  # fmt: skip
         if checked is None:
             record = read_json(folders[0] / "experiment.json", "record")
             checked = [SeedFolder(folders[0], int(record["seed"]), q.preset, record["settings"])]
@@ -346,6 +368,13 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                 raise D2BCError(f"{f.path}: seed {f.seed} is not registered for {q.id} "
                                 f"(seeds {', '.join(map(str, q.seeds))})")  # fmt: skip
         headline_rows = read_headline_rows(experiment, checked)
+        seeds_in = ", ".join(str(s) for s in dict.fromkeys(f.seed for f in checked))
+        if q.describe:
+            sections += [f"## {q.id}: {q.experiment} --preset {q.preset} (descriptive: no test)",
+                         "", f"Seeds in: {seeds_in} (registered: {', '.join(map(str, q.seeds))}). "
+                         f"{q.better.capitalize()} is better.", "",
+                         *per_seed_lines(q, headline_rows), *descriptive_lines(q, headline_rows)]  # fmt: skip
+            continue
         rows, ratios = analyse(q, headline_rows, alpha, draws)
         figure = out / "figures" / f"{q.id.lower()}.png"
         plot_ratios(figure, q, rows, ratios)
@@ -361,7 +390,7 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                   "p (Holm)", "verdict"]  # fmt: skip
         twins = [line for f in checked for line in twin_check(f.path, q.twins)]
         sections += [f"## {q.id}: {q.experiment} --preset {q.preset}", "",
-                     f"Seeds in: {', '.join(str(f.seed) for f in checked)} (registered: "
+                     f"Seeds in: {seeds_in} (registered: "
                      f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
                      markdown_table(header, body), "",
                      f"![{q.id}: ratios per seed](figures/{figure.name})", "",
