@@ -756,6 +756,9 @@ def test_the_study_pilot_runs_a_method_per_sitting_as_its_whole_would(tmp_path, 
     assert row[1:3] == [f"{whole_values['MSE-BC']:.3f}", f"{whole_values['Diffusion-BC']:.3f}"]
     assert table_row(page, "the paper")[1:3] == ["0.83 ± 0.26", "1.00 ± 0.00"]
     assert "verdict" not in page and "Seeds in: 0 (registered: 0)" in page
+    assert "Finished: every registered method and seed is in." in page
+    one = write_study(plan, folders[1:], tmp_path / "one", lambda _: ROUTE).read_text()
+    assert "**Not finished**: no value yet for MSE-BC (seed 0)." in one
 
 
 @pytest.fixture(scope="module")

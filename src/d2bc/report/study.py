@@ -370,9 +370,13 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
         headline_rows = read_headline_rows(experiment, checked)
         seeds_in = ", ".join(str(s) for s in dict.fromkeys(f.seed for f in checked))
         if q.describe:
+            have = {(r["row"], r["seed"]) for r in headline_rows if r["metric"] in q.metrics}
+            missing = [f"{m} (seed {s})" for s in q.seeds for m in q.describe if (m, s) not in have]
+            status = (f"**Not finished**: no value yet for {', '.join(missing)}." if missing
+                      else "Finished: every registered method and seed is in.")  # fmt: skip
             sections += [f"## {q.id}: {q.experiment} --preset {q.preset} (descriptive: no test)",
                          "", f"Seeds in: {seeds_in} (registered: {', '.join(map(str, q.seeds))}). "
-                         f"{q.better.capitalize()} is better.", "",
+                         f"{q.better.capitalize()} is better. {status}", "",
                          *per_seed_lines(q, headline_rows), *descriptive_lines(q, headline_rows)]  # fmt: skip
             continue
         rows, ratios = analyse(q, headline_rows, alpha, draws)
