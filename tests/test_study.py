@@ -40,6 +40,13 @@ def test_holm_adjusts_in_step_down_order():
     assert holm([0.5, float("nan")])[0] == pytest.approx(0.5)
 
 
+def test_a_p_value_below_four_places_is_printed_as_its_bound():
+    from d2bc.report.study import _p
+
+    assert [_p(x) for x in (3e-6, 4.9e-5, 0.01234, 1.0, float("nan"))] == [
+        "< 0.0001", "< 0.0001", "0.0123", "1.0000", "-"]  # fmt: skip
+
+
 def _plan(tmp_path, **change) -> Path:
     question = {"id": "Q0", "experiment": "claw-alpha", "preset": "quick", "seeds": [0, 1],
                 "metric": "distance to pixel centres (px)", "better": "lower",

@@ -323,6 +323,11 @@ def _fmt(x: float, digits: int = 3) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
 
 
+def _p(p: float) -> str:
+    """A p-value to 4 places; one that rounds to 0 as the bound it is under."""
+    return "< 0.0001" if np.isfinite(p) and p < 5e-5 else _fmt(p, 4)
+
+
 def _interval(low: float, high: float) -> str:
     return f"{_fmt(low)} to {_fmt(high)}" if np.isfinite(low) and np.isfinite(high) else "-"
 
@@ -368,15 +373,16 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
                 raise D2BCError(f"{f.path}: seed {f.seed} is not registered for {q.id} "
                                 f"(seeds {', '.join(map(str, q.seeds))})")  # fmt: skip
         headline_rows = read_headline_rows(experiment, checked)
-        seeds_in = ", ".join(str(s) for s in dict.fromkeys(f.seed for f in checked))
+        seeds_line = (f"Seeds in: {', '.join(str(s) for s in dict.fromkeys(f.seed for f in checked))}"
+                    f" (registered: {', '.join(map(str, q.seeds))}). "
+                    f"{q.better.capitalize()} is better.")  # fmt: skip
         if q.describe:
             have = {(r["row"], r["seed"]) for r in headline_rows if r["metric"] in q.metrics}
             missing = [f"{m} (seed {s})" for s in q.seeds for m in q.describe if (m, s) not in have]
             status = (f"**Not finished**: no value yet for {', '.join(missing)}." if missing
                       else "Finished: every registered method and seed is in.")  # fmt: skip
             sections += [f"## {q.id}: {q.experiment} --preset {q.preset} (descriptive: no test)",
-                         "", f"Seeds in: {seeds_in} (registered: {', '.join(map(str, q.seeds))}). "
-                         f"{q.better.capitalize()} is better. {status}", "",
+                         "", f"{seeds_line} {status}", "",
                          *per_seed_lines(q, headline_rows), *descriptive_lines(q, headline_rows)]  # fmt: skip
             continue
         rows, ratios = analyse(q, headline_rows, alpha, draws)
@@ -387,15 +393,13 @@ def write_study(plan_path: Path, dirs: Sequence[Path], out: Path, experiments) -
         body = [[r["metric"], r["arm"], r["control"], "primary" if r["primary"] else "secondary",
                  f"{r['n']}/{len(q.seeds)}", _fmt(r["ratio"]),
                  _interval(r["t_low"], r["t_high"]), _interval(r["boot_low"], r["boot_high"]),
-                 _fmt(r["p"], 4),
-                 _fmt(r["p_holm"], 4), r["verdict"]] for r in rows]  # fmt: skip
+                 _p(r["p"]), _p(r["p_holm"]), r["verdict"]] for r in rows]  # fmt: skip
         header = ["metric", "arm", "control", "family", "seeds", "ratio (geometric mean)",
                   "95% t-interval", "95% bootstrap over seeds", "p (paired t, logs)",
                   "p (Holm)", "verdict"]  # fmt: skip
         twins = [line for f in checked for line in twin_check(f.path, q.twins)]
         sections += [f"## {q.id}: {q.experiment} --preset {q.preset}", "",
-                     f"Seeds in: {seeds_in} (registered: "
-                     f"{', '.join(map(str, q.seeds))}). {q.better.capitalize()} is better.", "",
+                     seeds_line, "",
                      markdown_table(header, body), "",
                      f"![{q.id}: ratios per seed](figures/{figure.name})", "",
                      *([f"- {t}" for t in twins] + [""] if twins else []),
