@@ -14,7 +14,7 @@ from scipy import stats
 
 from d2bc.errors import D2BCError
 from d2bc.experiments import load_experiment
-from d2bc.report.study import holm, load_plan, paired_ratio, write_study
+from d2bc.report.study import _p, holm, load_plan, paired_ratio, write_study
 
 ROOT = Path(__file__).resolve().parents[1]
 KEPT = ROOT / "docs" / "results" / "kept"
@@ -41,8 +41,6 @@ def test_holm_adjusts_in_step_down_order():
 
 
 def test_a_p_value_below_four_places_is_printed_as_its_bound():
-    from d2bc.report.study import _p
-
     assert [_p(x) for x in (3e-6, 4.9e-5, 0.01234, 1.0, float("nan"))] == [
         "< 0.0001", "< 0.0001", "0.0123", "1.0000", "-"]  # fmt: skip
 
