@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import make_store
 from d2bc.data.dataset import StackedFrameDataset, choose_episodes, split_episodes
@@ -111,6 +112,17 @@ def test_dataset_episode_subset_and_batches(store):
     assert len(data) == 9
     seen = np.concatenate([b["obs"][:, -1, 0, 0].numpy() for b in data.batches(4)])
     assert sorted(seen.tolist()) == [0, 1, 2, 3, 4, 8, 9, 10, 11]
+
+
+@pytest.mark.parametrize(
+    "batch, ranks, sizes", [(4, 1, [4, 4]), (3, 1, [3, 3, 3]), (5, 1, [5, 4]), (3, 2, [2, 2, 2])]
+)
+def test_a_last_batch_below_the_smallest_is_dropped_and_counted(store, batch, ranks, sizes):
+    data = StackedFrameDataset(store, frame_stack=2, episodes=[0, 2])  # 9 samples
+    order = torch.Generator().manual_seed(0)
+    got = [len(b["action"]) for b in data.batches(batch, order, part=(0, ranks), smallest=2)]
+    assert got == sizes and data.num_batches(batch, ranks, smallest=2) == len(sizes)
+    assert data.num_batches(4) == 3 and len(list(data.batches(4))) == 3  # by default kept
 
 
 def test_rgb_frames_grayscale_once_or_kept_as_channels(tmp_path):

@@ -128,6 +128,21 @@ def test_alpha_per_step_moves_within_each_epoch(tmp_path, store_path):
     assert alpha_label(AlphaSchedule("exponential", update="step")) == "exponential per step"
 
 
+def test_an_epoch_of_whole_batches_and_one_sample_trains_the_regression_head(tmp_path, store_path):
+    """22 samples in batches of 3: the lone 22nd sample would give BatchNorm one value per
+    channel (torch raises); it is dropped, and the per-step alpha counts the 7 steps left."""
+    cfg = tiny_run(store_path, epochs=2)
+    cfg.train.batch_size, cfg.train.alpha.update = 3, "step"
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    loss, sizes, alphas = trainer.loss_fn, [], []
+    trainer.loss_fn = lambda batch, alpha: (
+        sizes.append(len(batch["action"])) or alphas.append(alpha) or loss(batch, alpha)
+    )
+    trainer.fit()
+    assert sizes == [3] * 14
+    assert alphas == pytest.approx([AlphaSchedule("exponential")(s / 7, 2) for s in range(14)])
+
+
 def test_validation_split_logs_val_loss(tmp_path, store_path):
     cfg = tiny_run(store_path, kind="mse_bc", epochs=1)
     cfg.data.val_fraction = 0.25

@@ -106,26 +106,30 @@ class StackedFrameDataset:
         generator: torch.Generator | None = None,
         shuffle: bool = True,
         part: tuple[int, int] = (0, 1),
+        smallest: int = 1,
     ) -> Iterator[dict[str, torch.Tensor]]:
         """One epoch of batches; the last may be smaller. Shuffled with a torch generator.
 
         `part=(rank, ranks)`: this process's contiguous share of every batch (distributed
-        training: the same order whatever the number of processes); a last batch with fewer
-        samples than processes is dropped by every process.
+        training: the same order whatever the number of processes). A last batch with fewer
+        samples than `smallest`, or than processes, is dropped by every process: training
+        passes 2, since BatchNorm cannot take statistics from one sample (torch refuses it).
         """
         rank, ranks = part
         n = len(self)
         order = torch.randperm(n, generator=generator).numpy() if shuffle else np.arange(n)
         for start in range(0, n, batch_size):
             chosen = np.sort(order[start : start + batch_size])
+            if len(chosen) < max(smallest, ranks):
+                return
             if ranks > 1:
-                if len(chosen) < ranks:
-                    return
                 chosen = np.array_split(chosen, ranks)[rank]
             yield self.get_batch(chosen)
 
-    def num_batches(self, batch_size: int) -> int:
-        return -(-len(self) // batch_size)
+    def num_batches(self, batch_size: int, ranks: int = 1, smallest: int = 1) -> int:
+        """How many batches `batches` yields with the same arguments."""
+        whole, last = divmod(len(self), batch_size)
+        return whole + (last >= max(smallest, ranks))
 
 
 def load_frames(store: EpisodeStore, grayscale: bool) -> np.ndarray:

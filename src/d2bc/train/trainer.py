@@ -51,6 +51,9 @@ from d2bc.train.loggers import Loggers, check_loggers, epoch_line
 
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
+# A last batch of one sample is dropped: BatchNorm's training statistics need two (an epoch of
+# 64 k + 1 samples otherwise stops Diffusion-2BC's regression head at its last step).
+SMALLEST_TRAIN_BATCH = 2
 
 
 def resolve_config(config: RunConfig, store: EpisodeStore) -> RunConfig:
@@ -322,7 +325,8 @@ class Trainer:
         return cfg.alpha(epoch - 1 + within, cfg.epochs)
 
     def _steps_per_epoch(self) -> int:
-        return -(-len(self.train_set) // self.config.train.batch_size)
+        batch, ranks = self.config.train.batch_size, self.world.size
+        return self.train_set.num_batches(batch, ranks, smallest=SMALLEST_TRAIN_BATCH)
 
     def _epoch_alpha(self, epoch: int) -> float:
         """alpha over `epoch`: its one value, or the mean of its steps' values."""
@@ -355,7 +359,9 @@ class Trainer:
             unit_scale=True,
         )
         shown_alpha = {"alpha": f"{alpha:.3f}"} if self.policy.uses_alpha else {}
-        batches = self.train_set.batches(cfg.batch_size, order, part=(world.rank, world.size))
+        batches = self.train_set.batches(
+            cfg.batch_size, order, part=(world.rank, world.size), smallest=SMALLEST_TRAIN_BATCH
+        )
         if self.device.type == "cuda":
             batches = _to_device(batches, self.device)
         last = self._steps_per_epoch() - 1
