@@ -112,8 +112,8 @@ class StackedFrameDataset:
 
         `part=(rank, ranks)`: this process's contiguous share of every batch (distributed
         training: the same order whatever the number of processes). A last batch with fewer
-        samples than `smallest`, or than processes, is dropped by every process: training
-        passes 2, since BatchNorm cannot take statistics from one sample (torch refuses it).
+        samples than `smallest`, or than processes, is dropped by every process (the trainer
+        passes `SMALLEST_TRAIN_BATCH`: BatchNorm cannot take statistics from one sample).
         """
         rank, ranks = part
         n = len(self)

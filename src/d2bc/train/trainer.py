@@ -52,7 +52,7 @@ from d2bc.train.loggers import Loggers, check_loggers, epoch_line
 EvaluateHook = Callable[[Policy, int, Path], dict[str, Any]]
 GPU_SYNC_EVERY = 50  # steps between host-device synchronisations on a GPU
 # A last batch of one sample is dropped: BatchNorm's training statistics need two (an epoch of
-# 64 k + 1 samples otherwise stops Diffusion-2BC's regression head at its last step).
+# whole batches and one sample otherwise stops Diffusion-2BC's regression head at its last step).
 SMALLEST_TRAIN_BATCH = 2
 
 
