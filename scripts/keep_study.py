@@ -2,6 +2,7 @@
 
     python scripts/keep_study.py RUNS/study-q0-s10 [...]     -> docs/results/kept/study-q0-s10/
     python scripts/keep_study.py RUNS/study-q3-s10-mse-bc    -> a part of a seed (one method)
+    python scripts/keep_study.py --no-answers RUNS/rq-s10    -> any other finished folder
 
 Copies the result tables, pages, experiment.json and each run's metrics.jsonl and config.json
 (no *.safetensors, no *.zarr, no trainer state), adds cpu.json (the CPU that ran it: model
@@ -96,6 +97,9 @@ def refresh_answers() -> Path:
 
 
 if __name__ == "__main__":
-    for arg in sys.argv[1:]:
+    args = sys.argv[1:]
+    answers = "--no-answers" not in args  # a folder outside the study: keep it, nothing else
+    for arg in (a for a in args if a != "--no-answers"):
         keep(Path(arg).resolve())
-    refresh_answers()
+    if answers:
+        refresh_answers()

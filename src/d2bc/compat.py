@@ -52,6 +52,21 @@ def rollout_value(row: dict[str, Any], column: str) -> Any:
     return value
 
 
+PAPER_COLUMNS = {"paper_ending": "ending", "paper_completion": "completion",
+                 "paper_route_completion": "route_completion", "paper_distance_m": "distance_m",
+                 "paper_ended_at": "ended_at"}  # fmt: skip
+
+
+def paper_value(row: dict[str, Any], column: str) -> Any:
+    """Where the paper termination variant would have ended a rollout (a `PAPER_COLUMNS`
+    column): its own column; for a row written before it existed, its main column where the
+    row ran under the paper variant (the same thing), else None (unknown)."""
+    value = row.get(column)
+    if value is not None:
+        return value
+    return row.get(PAPER_COLUMNS[column]) if rollout_value(row, "termination") == "paper" else None
+
+
 @cache
 def _saved_precision(checkpoint: Path) -> str:
     return inference_precision(checkpoint, resolve_device("auto"))

@@ -504,3 +504,7 @@ class EpisodeWriter:
 
     def discard(self) -> None:
         self._steps = {}
+
+    def keep_first(self, steps: int) -> None:
+        """Drop all but the first `steps` buffered steps (none where `steps` <= 0)."""
+        self._steps = {k: v[: max(steps, 0)] for k, v in self._steps.items()}

@@ -9,6 +9,7 @@ import numpy as np
 
 from d2bc.envs.driving.env import DrivingConfig
 from d2bc.envs.driving.junctions import junction_id
+from d2bc.envs.driving.manoeuvres import ended_at, segments
 from d2bc.envs.driving.town import Town
 from d2bc.envs.driving.vector import DrivingVectorEnv
 from d2bc.evaluate.commands import Guidance, command_decider
@@ -32,6 +33,17 @@ class Rollout:
     wrong_lane_steps: int = 0
     kerb_distance_m: float | None = None  # the distance had the kerb ended it (`collision_at`)
     end_junction: int = -1  # the junction within END_JUNCTION_M of where it ended, else -1
+    # Where the `paper` termination variant would have ended it (the same rollout up to
+    # there: `InfractionMonitor.paper_ending`); its own values where no criterion fired.
+    paper_ending: str = ""
+    paper_completion: float = 0.0
+    paper_route_completion: float = 0.0
+    paper_distance: float = 0.0
+    paper_end_xy: tuple[float, float] = (0.0, 0.0)
+    # Route-conditioned: the place along its route where it ended (`manoeuvres.PLACES`), and
+    # where the paper variant would have; "" without a route.
+    ended_at: str = ""
+    paper_ended_at: str = ""
 
 
 END_JUNCTION_M = 8.0
@@ -82,10 +94,28 @@ def rollout(
     results = []
     for i, (env, info, opts) in enumerate(zip(envs.envs, episodes.infos, options, strict=True)):
         finished = info["ending"] in ("horizon", "route_completed")
+        completion = 1.0 if finished else float(info["horizon_completion"])
+        paper = info.get("paper_end")
+        if paper is None:  # no criterion fired: the paper variant ends it as it ended
+            paper = {"ending": info["ending"], "steps": info["steps"],
+                     "distance": info["distance"], "route_completion": info["route_completion"],
+                     "x": info["x"], "y": info["y"]}  # fmt: skip
+            paper_completion = completion
+        else:
+            paper_completion = paper["steps"] / config.horizon
+        places = ("", "")
+        if "route" in opts:
+            route = opts["route"]
+            parts = segments(env.town, route)
+            places = tuple(
+                ended_at(env.town, route, rc * route.length, d, parts)
+                for rc, d in ((info["route_completion"], info["distance"]),
+                              (paper["route_completion"], paper["distance"]))
+            )  # fmt: skip
         results.append(
             Rollout(
                 distance=float(info["distance"]),
-                completion=1.0 if finished else float(info["horizon_completion"]),
+                completion=completion,
                 route_completion=float(info["route_completion"]),
                 ending=str(info["ending"]),
                 infraction=info["infraction"],
@@ -97,6 +127,13 @@ def rollout(
                 wrong_lane_steps=int(info.get("wrong_lane_steps", 0)),
                 kerb_distance_m=float(info.get("kerb_distance", info["distance"])),
                 end_junction=end_junction(env.town, env.trajectory[-1]),
+                paper_ending=str(paper["ending"]),
+                paper_completion=float(paper_completion),
+                paper_route_completion=float(paper["route_completion"]),
+                paper_distance=float(paper["distance"]),
+                paper_end_xy=(float(paper["x"]), float(paper["y"])),
+                ended_at=places[0],
+                paper_ended_at=places[1],
             )
         )
     return results, episodes.policy_seconds

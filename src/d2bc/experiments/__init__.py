@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 
 from d2bc.errors import D2BCError
 
+STAGES = ("collect", "train", "evaluate", "report")  # reproduce's order (`--until`)
+
 if TYPE_CHECKING:
     from d2bc.config import RunConfig
     from d2bc.experiments.protocol import Experiment
@@ -189,6 +191,9 @@ def add_experiment_commands(sub: argparse._SubParsersAction) -> None:
                            help="train and evaluate only these of a variants preset's runs "
                            "(e.g. --preset quick-ablation --variants mse-bc diffusion-bc-ema): "
                            "an ablation in parts, combined per seed by `d2bc seeds`")  # fmt: skip
+            p.add_argument("--until", choices=STAGES, default="report",
+                           help="stop after this stage (e.g. --until train: collect and train "
+                           "on one machine, then rerun the same command to evaluate)")  # fmt: skip
         p.add_argument("--no-progress", action="store_true", help="no progress bars")
         p.set_defaults(func=_run(stage))
     text = ("the junction probe: open-loop mode commitment of route-free driving checkpoints "

@@ -9,6 +9,7 @@ quick-ablation, quick-ablation-core, quick-flow)
 
 from dataclasses import replace
 
+from d2bc.envs.driving.demonstrations import Recovery
 from d2bc.experiments.driving import DrivingExperiment, DrivingPreset, carla_quick_run, carla_run
 from d2bc.policies.alpha import AlphaSchedule, matched_epochs
 
@@ -110,5 +111,15 @@ STUDY = tuple(v for v in ABLATION if v[0] in
               ("mse-bc", "diffusion-bc", "diffusion-2bc", "diffusion-2bc-fixed", "diffusion-2bc-ema"))  # fmt: skip
 PRESETS["study"] = replace(PRESETS["quick-ablation"], variants=STUDY, sweep_epochs="last",
                            top_k=1)  # fmt: skip
+
+# Beyond the paper: the study preset's three methods (the exponential Diffusion-2BC) trained
+# with recovery demonstrations (`envs.driving.noiser`, setting d2bc: two perturbed episodes
+# beside each of the 34 clean ones, labels the clean expert's), evaluated as the study
+# evaluates Q1. Seed 10 of it beside the kept Q1 seed 10 (the same routes and trainings
+# without recovery data) is the route-free recovery pilot (docs/results/carla-free.md).
+PRESETS["study-recovery"] = replace(
+    PRESETS["study"], recovery=Recovery("d2bc", 2),
+    variants=tuple(v for v in STUDY if v[0] in ("mse-bc", "diffusion-bc", "diffusion-2bc")),
+)  # fmt: skip
 
 EXPERIMENT = DrivingExperiment("carla-free", route_conditioned=False, presets=PRESETS)

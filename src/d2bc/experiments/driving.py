@@ -37,8 +37,12 @@ from d2bc.envs.driving.demonstrations import (
     DESIGN,
     ROUTE_FREE_COUNT,
     ROUTE_STEPS,
+    TRAINING_ROUTE,
+    Recovery,
     collect_driving,
     demonstration_config,
+    lane_offsets,
+    offset_rows,
     route_free_routes,
     store_coverage,
     store_town,
@@ -187,6 +191,18 @@ class DrivingPreset:
     # Where the collision proxy ends an episode (`infractions.py`): the roadside (buildings) or
     # the kerb; every rollout also records its kerb-line distance (`kerb_distance_m`).
     collision_at: str = "roadside"
+    # Route-conditioned: the Leaderboard Town01 route the expert drives (the paper's presets:
+    # 7, which turns only right; docs/results/routes.md tabulates them all).
+    training_route: int = TRAINING_ROUTE
+    # Recovery demonstrations (`noiser.py`): perturbed episodes beside each clean one; None:
+    # the paper's clean demonstrations alone.
+    recovery: Recovery | None = None
+    # Route-conditioned evaluation routes start at least this far (along the route) before
+    # their first junction; 0: anywhere (the paper's presets; see `evaluation_routes`).
+    eval_start_clear_m: float = 0.0
+    # Route-conditioned: each evaluated best checkpoint drives its own training route too
+    # (group own-route), telling compounding error from generalisation.
+    own_route: bool = False
 
     def __post_init__(self) -> None:
         if self.testbed not in TESTBEDS:
@@ -218,6 +234,9 @@ class DrivingPreset:
             raise D2BCError(f"bev_palette {self.bev_palette!r}: expected one of {sorted(PALETTES)}")
         if self.selection not in SELECTIONS:
             raise D2BCError(f"selection {self.selection!r}: expected one of {SELECTIONS}")
+        if not np.isfinite(self.eval_start_clear_m) or self.eval_start_clear_m < 0:
+            raise D2BCError(f"eval_start_clear_m {self.eval_start_clear_m!r}: expected a "
+                            "distance >= 0 (metres)")  # fmt: skip
         if self.sweep_epochs not in SWEEP_EPOCHS:
             raise D2BCError(f"sweep_epochs {self.sweep_epochs!r}: expected one of {SWEEP_EPOCHS}")
         if self.samplers:  # each compared sampler must run on the preset's noise schedule
@@ -263,6 +282,7 @@ def swept(checkpoints: list[Checkpoint], which: str) -> list[Checkpoint]:
 
 
 TOWNS = ("Town01", "Town02")
+OWN_ROUTE_ROLLOUTS = 3  # per swept checkpoint, on its whole training route (this project's choice)
 # name -> diffusion-config fields: the paper's DDPM, the authors' CARLA sampler, a fast DDIM.
 SAMPLERS = {
     "ddpm": {"sampler": "ddpm", "extra_steps": 0},
@@ -276,21 +296,38 @@ def resolution(exp: DrivingPreset) -> int:
 
 
 def evaluation_routes(
-    town_name: str, count: int, horizon: int, seed: int, data_dir: str | None, exclude: Route
-) -> list[Route]:
+    town_name: str, count: int, horizon: int, seed: int, data_dir: str | None, exclude: Route,
+    clear_m: float = 0.0,
+) -> list[Route]:  # fmt: skip
     """`count` seeded random Town01 routes, long enough to outlast the horizon at 6 m/s, none
-    sharing more than half its lane samples with the training route."""
+    sharing more than half its lane samples with the training route, and (`clear_m` > 0)
+    none whose first junction lies within `clear_m` metres of its start (a car starts at
+    rest; the demonstrations never start at rest before a junction). `clear_m` = 0 draws the
+    routes of earlier d2bc versions, unchanged."""
     town, _ = load_town(town_name, data_dir)
     rng = np.random.default_rng([seed, 7919])
     lo = 0.65 * horizon  # metres: 0.65 m per 0.1 s step is above the expert's top speed
     taken, routes = set(exclude.nodes), []
     while len(routes) < count:
         route = random_route(town, rng, lo, lo + 500.0)
+        if clear_m > 0 and start_clearance(town, route) < clear_m:
+            continue
         if np.mean([n in taken for n in route.nodes]) <= 0.5:
             routes.append(
                 Route(route.town, route.nodes, route.xy, route.yaw, f"eval-{len(routes)}")
             )
     return routes
+
+
+def start_clearance(town: Town, route: Route) -> float:
+    """Metres along `route` from its start to its first junction lane sample (its length
+    if it meets none)."""
+    inside = town.lanes.junction[np.asarray(route.nodes)]
+    if not inside.any():
+        return route.length
+    first = int(np.argmax(inside))
+    xy = town.lanes.xy[route.nodes[first]]
+    return float(route.cumulative[int(np.argmin(np.hypot(*(route.xy - xy).T)))])
 
 
 MULTI_START_SEPARATION_M = 60.0  # starts lie at least this far apart (this project's choice)
@@ -373,7 +410,8 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         out, seed, data_dir, progress = ctx.out, ctx.seed, ctx.data_dir, ctx.progress
         town, raster = load_town("Town01", data_dir)
         if self.route_conditioned:
-            routes, max_steps = [training_route(town, data_dir)], exp.episode_steps or ROUTE_STEPS
+            routes = [training_route(town, data_dir, exp.training_route)]
+            max_steps = exp.episode_steps or ROUTE_STEPS
         else:
             routes, max_steps = route_free_routes(town, seed, exp.demo_routes), exp.episode_steps
         config = demonstration_config(
@@ -384,9 +422,16 @@ class DrivingExperiment(Experiment[DrivingPreset]):
         meta = {"seed": seed, "experiment": self.name, "max_steps": max_steps}
         if not self.route_conditioned:
             meta["design"] = DESIGN
-        store = collect_driving(path, routes, config, max_steps, meta, progress)
+        elif exp.training_route != TRAINING_ROUTE:  # recorded where it is not the paper's
+            meta["training_route"] = exp.training_route
+        store = collect_driving(path, routes, config, max_steps, meta, progress, exp.recovery, seed)
         rows, summary = store_coverage(store, data_dir)
         write_csv(path.parent / "coverage.csv", rows)
+        if exp.recovery is not None:  # do the perturbed episodes leave the expert's line?
+            offsets = lane_offsets(store, data_dir)
+            write_csv(path.parent / "offsets.csv", offset_rows(offsets))
+            report_driving.plot_offsets(out / "figures" / "dataset_offsets.png", offsets,
+                                        f"{self.name}: demonstrations off their lane")  # fmt: skip
         if store.metadata.get("junction_coverage") != summary:
             store.update_metadata({"junction_coverage": summary})
         trajectories = [store.episode(i)["pose"][:, :2] for i in range(store.num_episodes)]
@@ -465,6 +510,9 @@ class DrivingExperiment(Experiment[DrivingPreset]):
                 if isinstance(executor, LocalExecutor):  # driven once, each piece kept as it
                     several = watch  # ends; on Ray the probe below drives them again
             sweep(log, "multistart", best, towns, several, progress, executor)
+        if self.route_conditioned and exp.own_route:  # compounding error or generalisation
+            own = evaluator_with(termination=main, own_route=True, rollouts=OWN_ROUTE_ROLLOUTS)
+            sweep(log, "own-route", checkpoints, ["Town01"], own, progress, executor)
         for variant in exp.terminations[1:]:
             other = evaluator_with(termination=variant)
             sweep(log, f"variant-{variant}", best, towns, other, progress, executor)
@@ -921,8 +969,10 @@ class _Evaluator:
         guidance: Guidance | None = None,
         hide_route: bool = False,
         films: tuple[int, str] | None = None,
+        own_route: bool = False,
     ) -> None:
         self.experiment, self.exp, self.seed = experiment, exp, seed
+        self.own_route = own_route  # route-conditioned: drive the training route itself
         # (N, folder): film the first N rollouts of each call (`evaluate.video.RolloutVideos`);
         # filming changes no rollout, so it is no part of the settings.
         self.films = films
@@ -955,10 +1005,13 @@ class _Evaluator:
     def _build_options(self, town: str) -> list[dict]:
         if self.experiment.route_conditioned:
             town01, _ = load_town("Town01", self.data_dir)
-            train_route = training_route(town01, self.data_dir)
-            routes = evaluation_routes(
-                town, self.rollouts, self.exp.horizon, self.seed, self.data_dir, train_route
-            )
+            train_route = training_route(town01, self.data_dir, self.exp.training_route)
+            if self.own_route:
+                own = Route(train_route.town, train_route.nodes, train_route.xy, train_route.yaw,
+                            f"own-{train_route.name}")  # fmt: skip
+                return [{"route": own}] * self.rollouts
+            routes = evaluation_routes(town, self.rollouts, self.exp.horizon, self.seed,
+                                       self.data_dir, train_route, self.exp.eval_start_clear_m)  # fmt: skip
             return [{"route": r} for r in routes]
         if self.starts is not None:
             count, each = self.starts
@@ -986,6 +1039,8 @@ class _Evaluator:
             settings["collision_at"] = self.exp.collision_at
         if self.hide_route:
             settings["route_shown"] = False
+        if self.own_route:
+            settings["own_route"] = True
         if self.guidance is not None:
             settings["guidance"] = asdict(self.guidance)
         if self.precision is not None:  # `sweep.fingerprint` puts it in the policy's identity

@@ -29,6 +29,7 @@ from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
 from d2bc.evaluate.executors import check_executor
 from d2bc.evaluate.video import resolve_format
+from d2bc.experiments import STAGES  # noqa: F401  (reproduce's order, `--until`)
 from d2bc.experiments.common import choose_preset, method_trainings, train_all
 from d2bc.files import atomic_write_json, one_writer
 from d2bc.policies.io import check_precision_override
@@ -60,6 +61,7 @@ class Context:
     video: int = 0  # evaluate/reproduce --video N: film the first N rollouts per checkpoint
     # reproduce --config FILE, then --set: "section.field=value" for every run it trains
     overrides: tuple[str, ...] = ()
+    until: str = "report"  # reproduce --until: the last stage it runs (STAGES)
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Context:
@@ -77,6 +79,7 @@ class Context:
             getattr(args, "train_precision", None),
             int(getattr(args, "video", 0) or 0),
             _overrides(args),
+            getattr(args, "until", None) or "report",
         )
 
 
@@ -226,8 +229,14 @@ class Experiment(ABC, Generic[P]):
         atomic_write_json(ctx.out / "experiment.json", _with_earlier_variants(ctx.out, record))
         start = time.perf_counter()
         store = self.collect_stage(ctx, exp)
+        if ctx.until == "collect":
+            return self._stopped(ctx, "collect", start)
         runs = self.train_stage(ctx, exp, store)
+        if ctx.until == "train":
+            return self._stopped(ctx, "train", start)
         self.evaluate_stage(ctx, exp, runs)
+        if ctx.until == "evaluate":
+            return self._stopped(ctx, "evaluate", start)
         page = self.report_stage(ctx)
         text = page.read_text()
         cut = text.find(self.summary_ends_at, 1)
@@ -235,6 +244,12 @@ class Experiment(ABC, Generic[P]):
         print(f"[{self.name}] finished in {time.perf_counter() - start:.0f} s")
         print(f"[{self.name}] results: " + ", ".join(map(str, self.results_files(ctx.out))))
         print(f"[{self.name}] report: {page}; figures: {ctx.out / 'figures'}")
+        return 0
+
+    def _stopped(self, ctx: Context, stage: str, start: float) -> int:
+        print(f"[{self.name}] stopped after {stage} (--until {stage}) in "
+              f"{time.perf_counter() - start:.0f} s; rerun without --until to go on: "
+              f"{ctx.out}")  # fmt: skip
         return 0
 
 

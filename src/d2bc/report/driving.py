@@ -21,12 +21,18 @@ from d2bc.envs.driving.env import load_town
 from d2bc.envs.driving.junctions import coverage_summary
 from d2bc.errors import D2BCError
 from d2bc.evaluate.checkpoints import checkpoint_table, csv_rows
-from d2bc.evaluate.driving_score import driving_score
 from d2bc.evaluate.stats import bootstrap_ci
 from d2bc.evaluate.sweep import RolloutLog, load_trajectory
 from d2bc.policies.registry import method_order
 from d2bc.report import paper_values
 from d2bc.report.figures import save_figure
+from d2bc.report.route import (
+    ended_table,
+    has_paper_columns,
+    own_route_table,
+    route_best,
+    route_table,
+)
 from d2bc.report.seeds import Headline
 from d2bc.report.tables import markdown_table, read_csv, write_csv, write_page
 from d2bc.report.training import last_generative_loss, training_section
@@ -82,6 +88,27 @@ def plot_dataset(path: Path, raster: TownRaster, trajectories: Sequence[np.ndarr
         ax.plot(px[:, 0], px[:, 1], color=cmap(i / max(len(trajectories) - 1, 1)), lw=1.2)
         ax.plot(*px[0], "o", color=cmap(i / max(len(trajectories) - 1, 1)), ms=3)
     ax.set_title(title, fontsize=9)
+    save_figure(fig, path)
+
+
+def plot_offsets(path: Path, offsets: dict[str, np.ndarray], title: str) -> None:
+    """Histograms of the demonstrations' lateral offset and heading error, clean against
+    perturbed episodes (`demonstrations.lane_offsets`)."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, name, unit in ((axes[0], "lateral_m", "lateral offset from the lane centre (m)"),
+                           (axes[1], "heading_deg", "heading error against the lane (deg)")):  # fmt: skip
+        values = [offsets.get(f"{k}_{name}", np.zeros(0)) for k in ("clean", "perturbed")]
+        hi = max((float(np.abs(v).max()) for v in values if len(v)), default=1.0)
+        bins = np.linspace(-hi, hi, 61)
+        for kind, v, colour in zip(("clean", "perturbed"), values, ("C0", "C3"), strict=True):
+            if len(v):
+                ax.hist(v, bins=bins, density=True, histtype="step", lw=1.4, color=colour,
+                        label=f"{kind} ({len(v)} steps)")  # fmt: skip
+        ax.set_yscale("log")
+        ax.set_xlabel(unit)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("density (log)")
+    fig.suptitle(title + " (outside junctions)", fontsize=10)
     save_figure(fig, path)
 
 
@@ -256,49 +283,6 @@ def collision_lines_table(table: Sequence[dict], group: str = "sweep") -> str:
 
 def _pm(values: np.ndarray) -> str:
     return f"{values.mean():.2f} ± {values.std():.2f}"
-
-
-def route_best(rows: Sequence[dict]) -> dict[str, tuple[int, dict[int, list[dict]]]]:
-    """Table 5's pick per method: the epoch with the highest mean completion (then distance,
-    then the earlier epoch), and the method's rollouts per epoch, pooled over runs and routes."""
-    picked = {}
-    for method in _methods(rows):
-        by_epoch: dict[int, list[dict]] = defaultdict(list)
-        for r in rows:
-            if r["method"] == method:
-                by_epoch[int(r["epoch"])].append(r)
-
-        def score(e: int, groups: dict = by_epoch) -> tuple[float, float, int]:
-            items = groups[e]
-            return (np.mean([float(r["completion"]) for r in items]),
-                    np.mean([float(r["distance_m"]) for r in items]), -e)  # fmt: skip
-
-        picked[method] = (max(by_epoch, key=score), dict(by_epoch))
-    return picked
-
-
-def route_table(rows: Sequence[dict]) -> tuple[str, list[dict]]:
-    """Table 5 (`route_best` per method); also the first epoch at which every rollout completed."""
-    lines, picked = [], []
-    for method, (best, by_epoch) in route_best(rows).items():
-        d = np.array([float(r["distance_m"]) for r in by_epoch[best]])
-        c = np.array([float(r["completion"]) for r in by_epoch[best]])
-        full = [
-            e for e in sorted(by_epoch) if all(float(r["completion"]) == 1.0 for r in by_epoch[e])
-        ]
-        paper = paper_values.ROUTE.get(method)
-        scores = np.array([driving_score(r)["driving_score"] for r in by_epoch[best]])
-        lines.append(
-            [method, best, _pm(d), _pm(c), f"{scores.mean():.1f} ± {scores.std():.1f}", len(d),
-             full[0] if full else "never",
-             paper and paper[0], paper and f"{paper[1]:.2f} ± {paper[2]:.2f}",
-             paper and f"{paper[3]:.2f} ± {paper[4]:.2f}"]
-        )  # fmt: skip
-        picked.append({"method": method, "epoch": best})
-    header = ["method", "epoch", "distance (m)", "completion", "driving score (LB 1.0 formula)",
-              "rollouts", "first epoch all complete",
-              "paper epoch", "paper distance", "paper completion"]  # fmt: skip
-    return markdown_table(header, lines), picked
 
 
 def _ranked(table: Sequence[dict], group: str, town: str, method: str) -> list[dict]:
@@ -559,7 +543,7 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
     lines = [
         f"# {name}",
         "",
-        *main_table_section(sweep_rows, table, route_conditioned),
+        *main_table_section(sweep_rows, table, route_conditioned, log.select("own-route")),
         *analysis_sections(log.rows, table, sweep_rows),
         *training_section(
             out, {r["run"]: r["method"] for r in log.rows}, f"{name}: training, per run"
@@ -575,24 +559,52 @@ def write_report(out: Path, name: str, route_conditioned: bool, data_dir: str | 
     return write_page(out / "report.md", lines)
 
 
-def main_table_section(sweep_rows: list[dict], table: list[dict], route_conditioned: bool):
-    """Table 5 or Table 6 with what it measures."""
+def main_table_section(sweep_rows: list[dict], table: list[dict], route_conditioned: bool,
+                       own_rows: Sequence[dict] = ()):  # fmt: skip
+    """Table 5 or Table 6 with what it measures (Table 5: with where the rollouts ended and
+    the policies on their own training route, where those ran)."""
     horizon = sweep_rows[0].get("horizon", "?")
     if route_conditioned:
-        text, _ = route_table(sweep_rows)
-        return [
+        text, picked = route_table(sweep_rows)
+        variant = rollout_value(sweep_rows[0], "termination")
+        lines = [
             "## Table 5: route-conditioned evaluation",
             "",
             f"Per method, the epoch with the highest mean completion (fraction of the {horizon}-step "
-            "horizon), pooled over its training runs and random Town01 routes; ± is the standard "
-            "deviation over those rollouts. Paper values beside (3,000-step horizon). Driving "
+            "horizon), pooled over its training runs and random Town01 routes; ± is the sample "
+            "standard deviation over those rollouts. Route completion: the share of each route "
+            "driven (a car standing still scores 0 there, but 0.30 of the horizon after 900 "
+            "blocked steps). Paper values beside (3,000-step horizon). Driving "
             "score: the CARLA Leaderboard 1.0 formula (route completion % x infraction "
             "penalty, its coefficients: `d2bc.evaluate.driving_score`) on these episodes, which "
             "end at their first infraction and meet no traffic: not a Leaderboard result.",
             "",
-            text,
-            "",
         ]
+        if has_paper_columns(sweep_rows):
+            lines += [f"The rollouts ran under the **{variant}** termination; the *paper rule* "
+                      "columns are the same rollouts cut where the paper's rule (every "
+                      "criterion ends an episode) would have ended them: both rules from one "
+                      "set of rollouts.", ""]  # fmt: skip
+        lines += [text, ""]
+        ended = ended_table(sweep_rows)
+        if ended:
+            lines += ["## Where the rollouts ended", "",
+                      "Along each route (`d2bc.envs.driving.manoeuvres`): near the start (under "
+                      "15 m driven), on a straight road, at a left or right junction turn or a "
+                      "straight crossing (8 m before its entry to 8 m past its exit), or on a "
+                      "left or right curve outside junctions.", "", f"Under the {variant} "
+                      "termination:", "", ended, ""]  # fmt: skip
+            paper = ended_table(sweep_rows, paper=True)
+            if paper:
+                lines += ["Where the paper's rule would have ended the same rollouts:", "",
+                          paper, ""]  # fmt: skip
+        own = own_route_table(own_rows, picked)
+        if own:
+            lines += ["## On its own training route", "",
+                      "Each policy on the whole route its demonstrations were recorded on: one "
+                      "that fails here fails by compounding error, not by generalising to new "
+                      "routes.", "", own, ""]  # fmt: skip
+        return lines
     return [
         "## Table 6: route-free, Town01 -> Town02",
         "",
@@ -685,6 +697,8 @@ def figures_section(out: Path, log: RolloutLog, sweep_rows: list[dict], route_co
               "![completion](figures/completion_vs_epoch.png)", ""]  # fmt: skip
     if (figures / "dataset_routes.png").is_file():
         lines += ["![dataset](figures/dataset_routes.png)", ""]
+    if (figures / "dataset_offsets.png").is_file():  # recovery demonstrations
+        lines += ["![offsets](figures/dataset_offsets.png)", ""]
     if not route_conditioned:
         selection = json.loads((out / "selection.json").read_text())
         chosen = {(m, run, e) for m, keys in selection.items() for run, e in keys}

@@ -154,6 +154,7 @@ class DrivingEnv(gym.Env):
         self.steps = 0
         self.distance = 0.0
         self.kerb_distance: float | None = None  # distance at the first kerb contact
+        self.paper_end: dict | None = None  # where the paper variant would have ended it
         self.route_index = 0
         self.trajectory = [(self.state.x, self.state.y)]
         return self._observation(), self._info(None)
@@ -169,6 +170,10 @@ class DrivingEnv(gym.Env):
         ending = self._check_ending()
         if self.kerb_distance is None and self.monitor.counts["kerb_contact"]:
             self.kerb_distance = self.distance
+        if self.paper_end is None and self.monitor.paper_ending is not None:
+            self.paper_end = {"ending": self.monitor.paper_ending, "steps": self.steps,
+                              "distance": self.distance, "route_completion":
+                              self._route_completion(), "x": self.state.x, "y": self.state.y}  # fmt: skip
         terminated = ending not in (None, "horizon")
         truncated = ending == "horizon"
         return self._observation(), moved, terminated, truncated, self._info(ending)
@@ -207,11 +212,14 @@ class DrivingEnv(gym.Env):
         st = self.state
         return self.renderer.render(st.x, st.y, st.yaw, self._route_ahead())
 
+    def _route_completion(self) -> float:
+        if self.route is None or self.route.length <= 0:
+            return 0.0
+        return float(self.route.cumulative[self.route_index] / self.route.length)
+
     def _info(self, ending: str | None) -> dict:
         st = self.state
-        completion = 0.0
-        if self.route is not None and self.route.length > 0:
-            completion = float(self.route.cumulative[self.route_index] / self.route.length)
+        completion = self._route_completion()
         return {
             "distance": self.distance,
             "route_completion": completion,
@@ -229,6 +237,8 @@ class DrivingEnv(gym.Env):
             # The distance had the kerb ended the episode (`collision_at="kerb"`): the same
             # rollout up to its first kerb contact.
             "kerb_distance": self.distance if self.kerb_distance is None else self.kerb_distance,
+            # None until a criterion fires that the paper variant ends on (`paper_ending`).
+            "paper_end": self.paper_end,
         }
 
     def render(self):

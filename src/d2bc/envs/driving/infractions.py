@@ -203,6 +203,10 @@ class InfractionMonitor:
         self.wrong_lane_steps = 0
         # Steps each criterion was active, whether or not it ended the episode.
         self.counts = {"outside_lane": 0, "wrong_lane": 0, "kerb_contact": 0}
+        # The first criterion the `paper` variant would have ended the episode on (every
+        # criterion ends it there), whichever variant runs: the criteria's state does not
+        # depend on the variant, so the rollout is the paper variant's up to that step.
+        self.paper_ending: str | None = None
 
     def check(self, state: VehicleState, route_lateral: float | None) -> str | None:
         cfg = self.config
@@ -243,6 +247,8 @@ class InfractionMonitor:
         self.slow_steps = self.slow_steps + 1 if state.speed < cfg.blocked_speed else 0
         if self.slow_steps >= cfg.blocked_seconds * CONTROL_HZ:
             ended.append("blocked")
+        if ended and self.paper_ending is None:
+            self.paper_ending = ended[0]
         for criterion in ended:
             if cfg.terminates(criterion):
                 return criterion
