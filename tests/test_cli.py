@@ -36,8 +36,8 @@ def test_unknown_preset_is_refused_before_any_work(experiment, tmp_path, capsys)
     presets = {
         "claw": "['paper', 'quick', 'quick-90', 'quick-flow']",
         "carracing": "['paper', 'quick']",
-        "carla-free": "['medium', 'paper', 'quick', 'quick-ablation', 'quick-ablation-core', 'quick-authors-palette', 'quick-flow', 'study']",
-        "carla-route": "['medium', 'paper', 'quick', 'study-pilot']",
+        "carla-free": "['medium', 'paper', 'quick', 'quick-ablation', 'quick-ablation-core', 'quick-authors-palette', 'quick-flow', 'study', 'study-recovery']",
+        "carla-route": "['medium', 'paper', 'quick', 'recovery-pilot', 'recovery-quick', 'study-pilot']",
     }.get(experiment, "['medium', 'paper', 'quick']")
     assert f"{experiment} preset 'huge' is unknown: expected one of {presets}" in (
         capsys.readouterr().err
