@@ -78,3 +78,19 @@ def test_help_lists_every_preset(command, capsys, monkeypatch):
         wanted = [f"{name}: {', '.join(load_experiment(name).presets)}" for name in EXPERIMENTS]
     missing = [w for w in wanted if "".join(w.split()) not in text]
     assert not missing, f"`d2bc {command} --help` does not list {missing}"
+
+
+def test_a_flag_and_a_set_of_the_same_field_must_agree(tmp_path, capsys):
+    store = tmp_path / "missing.zarr"
+    argv = ["train", str(store), "--preset", "claw/quick", "--out", str(tmp_path / "run"),
+            "--policy", "mse_bc", "--set", "policy.kind=flow_2bc"]  # fmt: skip
+    assert main(argv) == 2
+    assert "--policy mse_bc and --set policy.kind=flow_2bc disagree" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_batch_needs_at_least_one_sample(tmp_path, capsys):
+    argv = ["train", str(tmp_path / "s.zarr"), "--preset", "claw/quick", "--out",
+            str(tmp_path / "run"), "--set", "train.batch_size=-5"]  # fmt: skip
+    assert main(argv) == 2
+    assert "train.batch_size = -5 is invalid: expected an integer >= 1" in capsys.readouterr().err

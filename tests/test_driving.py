@@ -332,3 +332,10 @@ def test_drive_with_a_saved_policy_builds_its_stacked_input(tmp_path):
     assert code == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert 1 <= summary["steps"] <= 12 and summary["policy"].endswith("policy")
+    # a run folder (as the README says) drives its final policy, policy/
+    save_policy(build_policy(config), tmp_path / "run" / "policy", observation=spec)
+    code = main(["drive", "--policy", str(tmp_path / "run"), "--town", "Town01", "--max-steps", "5",
+                 "--data-dir", DATA, "--out", str(tmp_path / "out-run"), "--no-progress"])  # fmt: skip
+    assert code == 0
+    summary = json.loads((tmp_path / "out-run" / "summary.json").read_text())
+    assert summary["policy"] == str(tmp_path / "run" / "policy")

@@ -94,7 +94,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     ):
         value = getattr(args, flag)
         if value is not None:
-            overrides.append(f"{key}={json.dumps(value) if not isinstance(value, str) else value}")
+            text = json.dumps(value) if not isinstance(value, str) else value
+            # a --set of the same field must agree; a --config value yields to the flag
+            given = [o.partition("=")[2].strip() for o in args.overrides
+                     if o.partition("=")[0].strip() == key]  # fmt: skip
+            if any(_parsed(g) != value for g in given):
+                raise D2BCError(f"train: --{flag} {text} and --set {key}={given[-1]} disagree; "
+                                "give one")  # fmt: skip
+            overrides.append(f"{key}={text}")
     if args.store and any(o.partition("=")[0].strip() == "data.store" for o in overrides):
         raise D2BCError(f"train: the store is given twice ({args.store!r} and --set data.store); "
                         "give it once, as the positional argument")  # fmt: skip
@@ -153,6 +160,14 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
         help="read every chunk of a store / load every weights file of a run (slow)",
     )
     p.set_defaults(func=_cmd_info)
+
+
+def _parsed(text: str) -> Any:
+    """An override's value as `--set` reads it: JSON where it parses, else the string."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def describe_path(path: Path, check: bool = False) -> dict[str, Any]:
@@ -273,11 +288,13 @@ def _add_drive(sub: argparse._SubParsersAction) -> None:
         help="drive one rollout in the embedded CARLA-map simulator, save a GIF and a summary",
         description=(
             "Drive the PID expert or a trained policy on Town01 / Town02 and write "
-            "OUT/rollout.gif (the BEV beside a map inset with the trajectory) and "
+            "OUT/rollout.mp4 or rollout.gif (--video; the BEV beside a map inset with the "
+            "trajectory) and "
             "OUT/summary.json (distance, completion, ending, trajectory)."
         ),
     )
-    p.add_argument("--policy", default="expert", help="'expert' or a saved policy folder")
+    p.add_argument("--policy", default="expert",
+                   help="'expert', a finished run folder, or a saved policy or checkpoint folder")  # fmt: skip
     p.add_argument("--town", default="Town01", choices=["Town01", "Town02"])
     p.add_argument("--route", default="leaderboard:0", help="'leaderboard:N' or 'random'")
     p.add_argument("--route-free", action="store_true", help="no route channel, relaxed rules")

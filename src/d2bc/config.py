@@ -71,8 +71,8 @@ MAX_BATCH = 2**20  # a million samples: beyond any machine's memory at these ima
 class TrainConfig:
     """Optimisation, schedules, checkpointing and speed options (paper Table S3 defaults)."""
 
-    epochs: int = 300
-    batch_size: int = 32
+    epochs: int = field(default=300, metadata={"minimum": 1})
+    batch_size: int = field(default=32, metadata={"minimum": 1})  # a batch holds a sample
     lr: float = 1e-4
     lr_schedule: str = "fixed"
     weight_decay: float = 0.0

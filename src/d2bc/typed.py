@@ -47,6 +47,15 @@ def from_dict(cls: type, data: Any, source: str, complete: bool = False) -> Any:
     if complete and missing:
         raise D2BCError(f"{source}: missing field(s) {missing} of {cls.__name__}")
     hints = typing.get_type_hints(cls)
+    for name, value in data.items():  # a field's own smallest whole number, said before the rule
+        low = fields[name].metadata.get("minimum")
+        if (
+            low is not None
+            and isinstance(value, int)
+            and not isinstance(value, bool)
+            and value < low
+        ):
+            raise D2BCError(f"{source}.{name} = {value!r} is invalid: expected an integer >= {low}")
     kwargs = {
         name: _typed(value, hints[name], f"{source}.{name}", complete)
         for name, value in data.items()
