@@ -13,23 +13,41 @@ timestamp) -> carla.VehicleControl`, `destroy()`, and the module's `get_entry_po
 the leaderboard package importable the agent derives from its class; without it (here, and in
 the tests) from a stand-in with the same methods.
 
-Each step the agent does what the embedded simulator does for its own rollouts, with the same
-code: it localises the car (from the Leaderboard's GNSS and IMU readings, converted with the
-town's geo-reference as CARLA's GNSS sensor converts them; or, where the Leaderboard's
-`CarlaDataProvider` holds the hero vehicle, from its transform), follows its progress along the
-route (`routes.advance`, the route rebuilt on the town's lane graph from the plan's waypoints by
-`routes.route_through`, as d2bc builds Leaderboard routes from their XML), renders the bird's-
-eye view from the town's map at the policy's resolution and palette (`bev.BEVRenderer`, the
-route drawn for a route-conditioned policy), stacks frames as the policy trained
-(`Policy.select_action`) and returns its (steer, throttle) as a `carla.VehicleControl` with no
-brake, as the embedded vehicle model takes it.
+Each policy step the agent does what the embedded simulator does for its own rollouts, with the
+same code: it localises the car (from the Leaderboard's GNSS and IMU readings, converted with
+the town's geo-reference as CARLA's GNSS sensor converts them; the hero vehicle's true
+transform only behind the explicit switch `"privileged_pose": true`, which a Leaderboard
+submission may not use), follows its progress along the route (`routes.advance`, the route
+rebuilt on the town's lane graph from the plan by `routes.route_from_plan`, which takes the
+Leaderboard's dense, downsampled plan as well as a route file's waypoints), renders the
+bird's-eye view from the town's map at the policy's resolution and palette
+(`bev.BEVRenderer`, the route drawn for a route-conditioned policy), stacks frames as the
+policy trained (`Policy.select_action`) and returns its (steer, throttle) as a
+`carla.VehicleControl`.
+
+Timing. Leaderboard 1.0 ticks the world at 20 Hz (`frame_rate = 20.0`); the policies were
+trained at 10 Hz with a stack of 4 frames 0.1 s apart. The agent acts at the policy's control
+rate from the simulation `timestamp` (`"control_hz"`, default 10) and holds its control
+between, so each stacked frame is one policy step apart in simulation time, as in training.
+
+Brake. The paper's action is (steer, throttle), so the control's brake is always 0: the car
+slows only by coasting (throttle 0, brake 0 in CARLA; the embedded vehicle model's engine
+braking and resistance, `envs.driving.vehicle`). It cannot stop hard for traffic.
+
+The town is recognised from the server's OpenDRIVE string by its parsed header (extents) and
+road count, or named with `"town"` in the configuration.
 
 What `tests/test_leaderboard_agent.py` verifies, the embedded simulator playing the server:
-for a saved policy on a Leaderboard route, every control the agent returns equals the action
-of the embedded rollout of the same policy, seed and route, step for step. What it does not
-verify: CARLA's physics (the embedded kinematic model replaces it), its sensors' noise and
-timing (the readings are exact), the Leaderboard's own route interpolation (its plan is here
-the route file's waypoints), traffic, lights and the Leaderboard's infraction criteria.
+(1) for a saved policy on a Leaderboard route, the agent called at 20 Hz ticks with GNSS and
+IMU readings (no ground truth) and the plan as the Leaderboard hands it over (the route
+interpolated to about 1 m, then `downsample_route`'s points) acts every second tick and holds
+its control between, and every control it acts with equals the action of the embedded
+rollout of the same policy, seed and route, step for step; (2) the route it rebuilds from
+plans at 1 m, the Leaderboard's downsampling and 50 m is the route itself; (3) the town is
+found from the OpenDRIVE string, and a foreign one is refused naming what was seen. What it
+does not verify: CARLA's physics (the embedded kinematic model replaces it), its sensors'
+noise and timing beyond the tick rate, the Leaderboard's own route planner (the plan here is
+d2bc's route, interpolated), traffic, lights and the Leaderboard's infraction criteria.
 """
 
 from __future__ import annotations
@@ -43,7 +61,8 @@ import numpy as np
 
 from d2bc.envs.driving.bev import BEVConfig, BEVRenderer
 from d2bc.envs.driving.env import display_raster, load_town, palette_of
-from d2bc.envs.driving.routes import Route, advance, ahead_of, route_through
+from d2bc.envs.driving.infractions import CONTROL_HZ
+from d2bc.envs.driving.routes import Route, advance, ahead_of, route_from_plan
 from d2bc.errors import D2BCError
 
 EARTH_RADIUS_M = 6378137.0  # CARLA's GNSS (LibCarla geom/GeoLocation): WGS84 equatorial radius
@@ -133,6 +152,12 @@ class D2BCAgent(AutonomousAgent):
         self.seed = int(conf.get("seed", 0))
         self.route_ahead_m = float(conf.get("route_ahead_m", 60.0))  # DrivingConfig's default
         self.town_name = conf.get("town")
+        self.control_hz = float(conf.get("control_hz", CONTROL_HZ))  # the policy's rate
+        self.privileged = bool(conf.get("privileged_pose", False))  # ground truth: never submit
+        if not (math.isfinite(self.control_hz) and self.control_hz > 0):
+            raise D2BCError(f"{path}: control_hz = {self.control_hz!r}: expected a rate > 0 (Hz)")
+        self.next_act: float | None = None  # simulation time of the next policy step
+        self.held = None  # the control held between policy steps
         self.route: Route | None = None
         self.index = 0
         self.renderer = None
@@ -163,14 +188,14 @@ class D2BCAgent(AutonomousAgent):
             raise D2BCError("D2BCAgent: a route-conditioned policy needs the route "
                             "(set_global_plan with at least two waypoints)")  # fmt: skip
         if len(plan) >= 2:
-            self.route = route_through(town, [_waypoint(t) for t, _ in plan], name="leaderboard")
+            self.route = route_from_plan(town, [_waypoint(t) for t, _ in plan], name="leaderboard")
         bev = BEVConfig(palette=palette_of(self.spec.env_id)).scaled(self.spec.size)
         self.renderer = BEVRenderer(display_raster(town.name, self.data_dir, bev.ppm), bev)
 
     def localise(self, input_data: dict) -> tuple[float, float, float]:
-        """(x, y, yaw) of the car: the hero vehicle's transform where the Leaderboard's
-        CarlaDataProvider holds one, else the GNSS and IMU readings."""
-        hero = _hero_vehicle()
+        """(x, y, yaw) of the car from the GNSS and IMU readings; with `privileged_pose` the
+        hero vehicle's transform where the Leaderboard's CarlaDataProvider holds one."""
+        hero = _hero_vehicle() if self.privileged else None
         if hero is not None:
             t = hero.get_transform()
             return t.location.x, t.location.y, math.radians(t.rotation.yaw)
@@ -180,6 +205,18 @@ class D2BCAgent(AutonomousAgent):
         return x, y, compass_to_yaw(0.0 if math.isnan(compass) else compass)
 
     def run_step(self, input_data: dict, timestamp: float):
+        """The control for this tick: a new policy step once per 1 / control_hz seconds of
+        simulation time, the held control on the ticks between."""
+        if self.held is not None and timestamp < self.next_act - 1e-6:
+            return self.held
+        period = 1.0 / self.control_hz
+        self.next_act = timestamp + period if self.next_act is None else self.next_act + period
+        while self.next_act <= timestamp + 1e-6:  # ticks were skipped: back on the grid
+            self.next_act += period
+        self.held = self._act(input_data)
+        return self.held
+
+    def _act(self, input_data: dict):
         if self.renderer is None:
             self._start(input_data)
         x, y, yaw = self.localise(input_data)
@@ -195,6 +232,7 @@ class D2BCAgent(AutonomousAgent):
     def destroy(self) -> None:
         self.renderer = None
         self.route = None
+        self.next_act = self.held = None
 
 
 def _waypoint(transform) -> tuple[float, float, float]:
@@ -216,11 +254,28 @@ def _control(steer: float, throttle: float):
     return carla.VehicleControl(throttle=throttle, steer=steer, brake=0.0)
 
 
+def opendrive_signature(opendrive: str) -> tuple:
+    """What identifies a town's OpenDRIVE map whatever its formatting: the header's extents
+    (north, south, east, west, rounded to 1 cm) and the number of roads."""
+    import re
+
+    header = re.search(r"<header\b([^>]*)>", opendrive)
+    attrs = dict(re.findall(r'(\w+)="([^"]*)"', header[1])) if header else {}
+    try:
+        extents = tuple(round(float(attrs[k]), 2) for k in ("north", "south", "east", "west"))
+    except (KeyError, ValueError):
+        extents = ()
+    return extents, len(re.findall(r"<road\b", opendrive))
+
+
 def _match_town(opendrive: str, data_dir: str | None) -> str:
     from d2bc.envs.driving.assets import resolve_asset
 
+    seen = opendrive_signature(opendrive)
     for name in ("Town01", "Town02"):
-        if Path(resolve_asset(name, data_dir=data_dir)).read_text() == opendrive:
+        if opendrive_signature(Path(resolve_asset(name, data_dir=data_dir)).read_text()) == seen:
             return name
-    raise D2BCError("D2BCAgent: the server's OpenDRIVE map is none of d2bc's towns (Town01, "
-                    "Town02); give \"town\" in the agent configuration")  # fmt: skip
+    extents, roads = seen
+    raise D2BCError(f"D2BCAgent: the server's OpenDRIVE map (header extents {extents or 'none'}, "
+                    f"{roads} roads) is none of d2bc's towns (Town01, Town02); give \"town\" in "
+                    "the agent configuration")  # fmt: skip

@@ -75,6 +75,67 @@ def route_through(town: Town, waypoints: list[tuple[float, float, float]], name:
     return route_from_nodes(town, nodes, name)
 
 
+LOOP_NEAR_M = 10.0  # a plan point this close to the last kept one ...
+LOOP_FACTOR = 2.0  # ... whose lane-graph path is longer than this x the gap + LOOP_SLACK_M
+LOOP_SLACK_M = 20.0  # is behind it or on an overlapping lane: a loop, not a route
+
+
+def route_from_plan(
+    town: Town, waypoints: list[tuple[float, float, float]], name: str = ""
+) -> Route:
+    """A route through a plan of any density: the Leaderboard's global plan (dense, about
+    1 m, then downsampled) as well as a route file's sparse waypoints.
+
+    `route_through` anchors each point at its nearest lane sample; Town01 and Town02 hold
+    lanes sampled twice at the same place (coincident chains of the lane graph), and an
+    anchor on the other chain is reached only around a block, so a plan fed back grew
+    2.7-190x too long. Here each point is anchored, among the samples as near as its
+    nearest (within 0.5 m) heading its way, at the one the route so far reaches soonest
+    along the lane graph. Points inside junctions are skipped (their lanes overlap; the way
+    between the lanes before and after is the way through), and so is a point the route
+    reaches only by a path longer than LOOP_FACTOR x its distance + LOOP_SLACK_M while it
+    lies within LOOP_NEAR_M (behind the last one: a dense plan's rounding, not a route)."""
+    import networkx as nx
+
+    if len(waypoints) < 2:
+        raise D2BCError(f"route {name!r}: needs at least two waypoints")
+    keep = [i for i, (x, y, yaw) in enumerate(waypoints)
+            if i in (0, len(waypoints) - 1) or not town.lanes.junction[town.nearest_node(x, y, yaw)]]  # fmt: skip
+    points = [waypoints[i] for i in keep]
+    sources = _anchors(town, *points[0])  # coincident samples: whichever leads on is the route
+    nodes = [sources[0]]
+    last_xy = np.asarray(points[0][:2], np.float64)
+    for x, y, yaw in points[1:]:
+        options = _anchors(town, x, y, yaw)
+        gap = float(np.hypot(x - last_xy[0], y - last_xy[1]))
+        cutoff = LOOP_FACTOR * gap + LOOP_SLACK_M
+        lengths, paths = nx.multi_source_dijkstra(town.graph, set(sources), cutoff=cutoff,
+                                                  weight="length")  # fmt: skip
+        reached = [c for c in options if c in lengths]
+        if not reached and gap < LOOP_NEAR_M:
+            continue  # a loop: skip the point
+        if not reached:  # a sparse plan whose points are far apart along the lanes
+            lengths, paths = nx.multi_source_dijkstra(town.graph, set(sources), weight="length")
+            reached = [c for c in options if c in lengths]
+            if not reached:
+                raise D2BCError(f"{town.name}: route {name!r} has no way from ({last_xy[0]:.1f}, "
+                                f"{last_xy[1]:.1f}) to ({x:.1f}, {y:.1f})")  # fmt: skip
+        path = paths[min(reached, key=lengths.__getitem__)]
+        nodes[-1] = path[0]  # the source it left from: the last point's coincident sample
+        nodes += path[1:]
+        sources, last_xy = [path[-1]] + [c for c in options if c != path[-1]], np.array([x, y])
+    return route_from_nodes(town, nodes, name)
+
+
+def _anchors(town: Town, x: float, y: float, yaw: float, tolerance_m: float = 0.5) -> list[int]:
+    """The lane samples heading within 90 deg of `yaw` as near (x, y) as its nearest one."""
+    nearest = town.nearest_node(x, y, yaw)  # refuses a point far from any lane, naming it
+    lanes = town.lanes
+    best = float(np.hypot(*(lanes.xy[nearest] - (x, y))))
+    near = np.flatnonzero(np.hypot(*(lanes.xy - (x, y)).T) <= best + tolerance_m)
+    return [int(n) for n in near if np.cos(lanes.yaw[n] - yaw) > 0] or [nearest]
+
+
 def parse_leaderboard_routes(path: str | Path, town: str | None = None) -> list[dict]:
     """[{id, town, waypoints: [(x, y, yaw_radians)]}] from a Leaderboard 1.0 routes XML file."""
     path = Path(path)
