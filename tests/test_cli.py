@@ -94,3 +94,26 @@ def test_a_batch_needs_at_least_one_sample(tmp_path, capsys):
             str(tmp_path / "run"), "--set", "train.batch_size=-5"]  # fmt: skip
     assert main(argv) == 2
     assert "train.batch_size = -5 is invalid: expected an integer >= 1" in capsys.readouterr().err
+
+
+def test_the_help_names_are_the_registries():
+    """`d2bc.names` lists what the help prints without importing it: it must be what the
+    registries hold (a new policy or preset is added there too)."""
+    from d2bc import names
+    from d2bc.policies import policy_kinds
+
+    assert set(names.POLICY_KINDS) <= set(policy_kinds())
+    assert sorted(names.RUN_PRESETS) == sorted(run_presets())
+    assert {n: tuple(load_experiment(n).presets) for n in EXPERIMENTS} == names.EXPERIMENT_PRESETS
+
+
+@pytest.mark.parametrize("command", ["train", "collect", "reproduce", "probe"])
+def test_a_subcommands_help_imports_no_torch(command):
+    import subprocess
+
+    code = ("import sys; sys.argv = ['d2bc', '" + command + "', '--help']\n"
+            "from d2bc.cli import main\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n"
+            "print('torch' in sys.modules, 'd2bc.experiments.claw' in sys.modules)")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "False False", out.stdout[-300:]

@@ -74,7 +74,9 @@ def experiment_preset_help(text: str) -> str:
     """`text`, followed when help is printed by every experiment's presets."""
     if not _asking_for_help():
         return text
-    each = [f"{n}: {', '.join(load_experiment(n).presets)}" for n in sorted(EXPERIMENTS)]
+    from d2bc.names import EXPERIMENT_PRESETS
+
+    each = [f"{n}: {', '.join(EXPERIMENT_PRESETS[n])}" for n in sorted(EXPERIMENTS)]
     return f"{text} ({'; '.join(each)})"
 
 
@@ -82,15 +84,20 @@ def policy_kind_help() -> str:
     """What `d2bc train --policy` takes; when help is printed, every registered kind."""
     if not _asking_for_help():
         return "policy kind, e.g. diffusion_2bc (`d2bc train --help` lists them)"
-    from d2bc.policies import policy_kinds  # imports torch: only for help
+    from d2bc.names import POLICY_KINDS, plugin_policy_names  # no torch: help stays fast
 
-    return f"policy kind: one of {', '.join(policy_kinds())} (with plugins: theirs too)"
+    plugins = plugin_policy_names()
+    extra = f"; plugins' entry points: {', '.join(plugins)}" if plugins else ""
+    return (f"policy kind: one of {', '.join(POLICY_KINDS)} (and those of $D2BC_PLUGINS "
+            f"modules{extra})")  # fmt: skip
 
 
 def run_preset_help() -> str:
     """What `d2bc train --preset` takes; when help is printed, every run configuration."""
+    from d2bc.names import RUN_PRESETS  # the names alone: no experiment is imported
+
     text = "run configuration, EXPERIMENT/NAME"
-    return f"{text}: one of {', '.join(sorted(run_presets()))}" if _asking_for_help() else (
+    return f"{text}: one of {', '.join(RUN_PRESETS)}" if _asking_for_help() else (
         f"{text}, e.g. claw/quick")  # fmt: skip
 
 

@@ -16,8 +16,8 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from d2bc.errors import D2BCError
+from d2bc.names import PLUGIN_GROUP  # entry points of installed packages that register policies
 
-PLUGIN_GROUP = "d2bc.policies"  # entry points of installed packages that register policies
 PLUGIN_ENV = "D2BC_PLUGINS"  # or: comma-separated module names to import
 
 _REGISTRY: dict[str, Any] = {}  # kind -> policy class, in registration order
