@@ -121,6 +121,13 @@ def test_a_minari_dataset_from_its_data_collector_imports_and_round_trips(tmp_pa
     again = import_store("minari", str(tmp_path / "out" / "d2bc" / "back-v0"), tmp_path / "b")
     np.testing.assert_array_equal(again.read("obs"), store.read("obs"))
     np.testing.assert_array_equal(again.read("action"), store.read("action"))
+    # a relative --out (its path was doubled), and a malformed id refused before any write
+    monkeypatch.chdir(tmp_path)
+    assert main(["export", "minari", "a.zarr", "--out", "rel", "--dataset-id", "d2bc/rel-v0"]) == 0
+    relative = import_store("minari", str(tmp_path / "rel" / "d2bc" / "rel-v0"), tmp_path / "c")
+    np.testing.assert_array_equal(relative.read("action"), store.read("action"))
+    assert main(["export", "minari", "a.zarr", "--out", "bad", "--dataset-id", "bad id"]) == 2
+    assert not (tmp_path / "bad").exists()
 
 
 def test_bad_sources_are_refused_in_one_line_naming_the_file(tmp_path):

@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -358,9 +359,16 @@ def export_minari(store: EpisodeStore, out: Path, dataset_id: str) -> Path:
     try:
         import minari
         from minari.data_collector import EpisodeBuffer
+        from minari.dataset.minari_dataset import parse_dataset_id
     except ImportError as exc:
         raise D2BCError("the minari format needs the minari package: pip install "
                         "'d2bc[minari]'") from exc  # fmt: skip
+    try:  # Minari's own rule for an id, before anything is written
+        parse_dataset_id(dataset_id)
+    except ValueError as exc:
+        raise D2BCError(f"--dataset-id {dataset_id!r}: {str(exc).splitlines()[0]}") from None
+    # Minari joins MINARI_DATASETS_PATH with the dataset's own paths: relative, it doubled
+    out = Path(out).resolve()
     target = out / dataset_id
     if target.exists():
         raise D2BCError(f"{target}: already exists; export writes a new dataset")
@@ -382,6 +390,7 @@ def export_minari(store: EpisodeStore, out: Path, dataset_id: str) -> Path:
         ))  # fmt: skip
     previous = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(out)
+    made = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
         minari.create_dataset_from_buffers(
@@ -389,6 +398,11 @@ def export_minari(store: EpisodeStore, out: Path, dataset_id: str) -> Path:
             algorithm_name="d2bc export", description=f"exported by d2bc from {store.path}",
             author="d2bc", author_email="-", code_permalink="-", jpeg_encoding=False,
         )  # fmt: skip
+    except BaseException:  # no half-written dataset blocks the retry
+        shutil.rmtree(target, ignore_errors=True)
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     finally:
         if previous is None:
             os.environ.pop("MINARI_DATASETS_PATH", None)
