@@ -165,3 +165,56 @@ def test_train_on_an_imported_store_with_the_imported_preset(tmp_path, capsys):
     policy.reset(seed=0)
     action = policy.select_action(FRAMES[0])
     assert action.shape == (2,) and np.all(action >= ACTIONS.min(0) - 1e-6)
+
+
+def _robomimic(path, lengths=(5, 4), libver="latest"):
+    import h5py
+
+    with h5py.File(path, "w", libver=libver) as f:
+        for d, n in enumerate(lengths):
+            g = f.create_group(f"data/demo_{d}")
+            g.create_dataset("obs/agentview_image", data=np.full((n, 8, 8, 3), 7, np.uint8))
+            g.create_dataset("actions", data=np.zeros((n, 2), np.float32))
+
+
+def test_robomimic_edges_are_one_line_naming_the_file_and_demo(tmp_path):
+    pytest.importorskip("h5py")
+    _robomimic(tmp_path / "empty.hdf5", lengths=(5, 0))
+    with pytest.raises(D2BCError, match=r"empty.hdf5/data/demo_1/obs/agentview_image: an episode "
+                                         r"with no steps"):  # fmt: skip
+        import_store("robomimic", str(tmp_path / "empty.hdf5"), tmp_path / "e.zarr")
+    assert not (tmp_path / "e.zarr").exists()  # nothing written: a retry is not blocked
+    _robomimic(tmp_path / "r.hdf5")
+    data = bytearray((tmp_path / "r.hdf5").read_bytes())
+    last = data.rfind(b"OHDR")  # the last object's header: demo_1's actions
+    data[last + 6 : last + 8] = b"\xff\xff"
+    (tmp_path / "damaged.hdf5").write_bytes(bytes(data))
+    with pytest.raises(D2BCError, match=r"damaged.hdf5/data/demo_1: unreadable \(.*\); the file "
+                                         r"is damaged"):  # fmt: skip
+        import_store("robomimic", str(tmp_path / "damaged.hdf5"), tmp_path / "d.zarr")
+    assert not (tmp_path / "d.zarr").exists()
+    _diffusion_policy_buffer(tmp_path / "dp.zarr", 2)
+    with pytest.raises(D2BCError) as caught:
+        import_store("robomimic", str(tmp_path / "dp.zarr"), tmp_path / "z.zarr")
+    assert "not an HDF5 file (a folder)" in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_the_image_scale_is_decided_once_per_dataset(tmp_path):
+    import zarr
+
+    def buffer(path, second):
+        root = zarr.open_group(str(path), mode="w", zarr_format=2)
+        first = np.linspace(0, 255, 4 * 8 * 8 * 3).reshape(4, 8, 8, 3).astype(np.float32)
+        root.create_array("data/img", data=np.concatenate([first, second]))
+        root.create_array("data/action", data=np.zeros((8, 2), np.float32))
+        root.create_array("meta/episode_ends", data=np.array([4, 8], np.int64))
+
+    dark = np.random.default_rng(0).integers(0, 2, (4, 8, 8, 3)).astype(np.float32)  # 0 or 1
+    buffer(tmp_path / "dark.zarr", dark)
+    store = import_store("diffusion-policy", str(tmp_path / "dark.zarr"), tmp_path / "a.zarr")
+    np.testing.assert_array_equal(store.read("obs")[4:], dark.astype(np.uint8))  # not 0/255
+    buffer(tmp_path / "mixed.zarr", dark * 0.5)  # fractional: an episode in [0, 1]
+    with pytest.raises(D2BCError, match=r"mixed.zarr/data/img episode 1: images in \[0, 1\] "
+                                         r"while others reach 255"):  # fmt: skip
+        import_store("diffusion-policy", str(tmp_path / "mixed.zarr"), tmp_path / "b.zarr")
+    assert not (tmp_path / "b.zarr").exists()

@@ -61,21 +61,54 @@ class Source:
     described: dict  # metadata.imported_from
 
 
-def as_frames(values: np.ndarray, where: str) -> np.ndarray:
-    """uint8 frames from a source's images (uint8 as they are; float in [0, 255] rounded,
-    in [0, 1] scaled)."""
+@dataclass
+class RawFrames:
+    """One episode's images as the source holds them; `uint8_frames` converts a whole
+    dataset at once, so that one scale holds for all of its episodes."""
+
+    values: np.ndarray
+    where: str  # the file and episode, for errors
+
+
+def raw_frames(values, where: str) -> RawFrames:
     values = np.asarray(values)
-    if values.dtype == np.uint8:
-        return values
-    if not np.issubdtype(values.dtype, np.floating) and not np.issubdtype(values.dtype, np.integer):
+    if not (values.dtype == np.uint8 or np.issubdtype(values.dtype, np.floating)
+            or np.issubdtype(values.dtype, np.integer)):  # fmt: skip
         raise D2BCError(f"{where}: images of dtype {values.dtype}; expected uint8 or float")
-    values = values.astype(np.float64)
-    if values.size and (values.min() < 0 or values.max() > 255):
-        raise D2BCError(f"{where}: image values in [{values.min():g}, {values.max():g}]; "
-                        "expected [0, 1] or [0, 255]")  # fmt: skip
-    if values.size and values.max() <= 1.0:
-        values = values * 255.0
-    return np.clip(np.rint(values), 0, 255).astype(np.uint8)
+    return RawFrames(values, where)
+
+
+def uint8_frames(
+    episodes: list[tuple[RawFrames, np.ndarray]],
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """uint8 frames for every episode: uint8 as they are; other numbers in [0, 255] rounded,
+    or scaled from [0, 1] when the whole dataset lies in [0, 1]. The scale is decided once
+    for the dataset (per episode, a dark episode of 0-255 floats whose pixels are 0 or 1 was
+    scaled to 0/255 while the others were not); a dataset mixing uint8 with other images,
+    or episodes in [0, 1] (fractional values) with others in [0, 255], is refused."""
+    other = [r for r, _ in episodes if r.values.dtype != np.uint8]
+    if not other:
+        return [(r.values, a) for r, a in episodes]
+    if len(other) != len(episodes):
+        first = next(r for r, _ in episodes if r.values.dtype == np.uint8)
+        raise D2BCError(f"{other[0].where}: {other[0].values.dtype} images, but {first.where} "
+                        "holds uint8 ones; expected one image type for the whole dataset")  # fmt: skip
+    sized = [r for r in other if r.values.size]
+    lo = min((float(r.values.min()) for r in sized), default=0.0)
+    hi = max((float(r.values.max()) for r in sized), default=0.0)
+    if lo < 0 or hi > 255:
+        where = next(r.where for r in sized if r.values.min() < 0 or r.values.max() > 255)
+        raise D2BCError(f"{where}: image values in [{lo:g}, {hi:g}]; expected [0, 1] or [0, 255]")
+    unit = hi <= 1.0
+    if not unit:
+        for r in sized:
+            v = r.values
+            if v.max() <= 1.0 and np.any((v > 0) & (v < 1)):
+                raise D2BCError(f"{r.where}: images in [0, 1] while others reach {hi:g}; "
+                                "expected one scale, [0, 1] or [0, 255], for the whole dataset")  # fmt: skip
+    scale = 255.0 if unit else 1.0
+    return [(np.clip(np.rint(r.values.astype(np.float64) * scale), 0, 255).astype(np.uint8), a)
+            for r, a in episodes]  # fmt: skip
 
 
 def _check_frames(shape: tuple[int, ...], where: str) -> None:
@@ -121,9 +154,9 @@ def read_diffusion_policy(path: Path, obs_key: str | None, action_key: str) -> S
                         f"names {int(ends[-1])}")  # fmt: skip
 
     def episodes():
-        for start, end in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True):
-            where = f"{path}/data/{obs_key}"
-            yield (as_frames(images[start:end], where),
+        for k, (start, end) in enumerate(zip(np.concatenate([[0], ends[:-1]]), ends, strict=True)):
+            where = f"{path}/data/{obs_key} episode {k}"
+            yield (raw_frames(images[start:end], where),
                    _actions(actions[start:end], f"{path}/data/{action_key}", end - start))  # fmt: skip
 
     attrs = dict(root.attrs)
@@ -157,8 +190,10 @@ def read_robomimic(path: Path, obs_key: str | None, action_key: str) -> Source:
 
     try:
         f = h5py.File(path, "r")
-    except OSError as exc:
-        raise D2BCError(f"{path}: not an HDF5 file ({exc})") from exc
+    except OSError as exc:  # h5py's message spans lines: one line, as every error here
+        what = "a folder" if path.is_dir() else " ".join(str(exc).split())
+        raise D2BCError(f"{path}: not an HDF5 file ({what}); robomimic datasets are .hdf5 "
+                        "files") from None  # fmt: skip
     if "data" not in f or not any(k.startswith("demo") for k in f["data"]):
         f.close()
         raise D2BCError(f"{path}: no data/demo_* groups; expected robomimic's layout "
@@ -189,9 +224,14 @@ def read_robomimic(path: Path, obs_key: str | None, action_key: str) -> Source:
         try:
             for demo in demos:
                 group = f["data"][demo]
-                frames = as_frames(group["obs"][obs_key][:], f"{path}/data/{demo}/obs/{obs_key}")
-                yield frames, _actions(group[action_key][:], f"{path}/data/{demo}/{action_key}",
-                                       len(frames))  # fmt: skip
+                try:
+                    images, actions = group["obs"][obs_key][:], group[action_key][:]
+                except (KeyError, OSError, RuntimeError) as exc:  # a damaged object header
+                    raise D2BCError(f"{path}/data/{demo}: unreadable ({' '.join(str(exc).split())}"
+                                    "); the file is damaged") from None  # fmt: skip
+                frames = raw_frames(images, f"{path}/data/{demo}/obs/{obs_key}")
+                yield frames, _actions(actions, f"{path}/data/{demo}/{action_key}",
+                                       len(frames.values))  # fmt: skip
         finally:
             f.close()
 
@@ -249,7 +289,7 @@ def read_minari(source: str, obs_key: str | None, action_key: str) -> Source:
         for episode in dataset.iterate_episodes():
             obs = episode.observations[obs_key] if obs_key else episode.observations
             steps = len(episode.actions)
-            frames = as_frames(np.asarray(obs)[:steps], f"{where} episode {episode.id}")
+            frames = raw_frames(np.asarray(obs)[:steps], f"{where} episode {episode.id}")
             yield frames, _actions(np.asarray(episode.actions).reshape(steps, -1),
                                    f"{where} episode {episode.id}", steps)  # fmt: skip
 
@@ -281,7 +321,11 @@ def import_store(
     if fmt == "robomimic" and action_key == "action":
         action_key = "actions"  # robomimic's name
     found = READERS[fmt](Path(source) if fmt != "minari" else source, obs_key, action_key)
-    episodes = list(found.episodes)  # checked whole before the store exists
+    raw = list(found.episodes)  # checked whole before the store exists
+    empty = [r.where for r, a in raw if len(a) == 0]
+    if empty:
+        raise D2BCError(f"{empty[0]}: an episode with no steps; expected at least one")
+    episodes = uint8_frames(raw)
     if not episodes:
         raise D2BCError(f"{source}: no episodes")
     for frames, actions in episodes:
