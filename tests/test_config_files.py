@@ -74,3 +74,17 @@ def test_reproduce_takes_set_and_config_and_records_them(tmp_path, capsys):
     assert main(["reproduce", "claw", "--out", str(tmp_path / "o"), "--set",
                  "policy.obs_shape=[1,2,3]"]) == 2  # fmt: skip
     assert not (tmp_path / "o").exists()
+
+
+def test_print_config_shows_what_the_store_decides(tmp_path, capsys):
+    """For an imported 7-D, 32x32 store, --print-config prints the store's input shape and
+    action space, not the preset's placeholders (3 x 96 x 96, steer/throttle)."""
+    import json
+
+    from conftest import make_store
+    from d2bc.cli import main
+
+    store = make_store(tmp_path / "s.zarr", frame_shape=(32, 32), action_dim=7)
+    assert main(["train", str(store.path), "--preset", "imported/quick", "--print-config"]) == 0
+    policy = json.loads(capsys.readouterr().out)["policy"]
+    assert policy["action_dim"] == 7 and list(policy["obs_shape"])[-2:] == [32, 32]

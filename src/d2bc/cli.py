@@ -121,7 +121,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
             "covers instead of the declared bounds, --set data.normalize=data"
         )
     config = config.with_overrides(overrides).validate()
-    if args.print_config:  # the store still decides the input shape and action space
+    if args.print_config:  # what the run will use: with the store, its shape and actions
+        if config.data.store and Path(config.data.store).exists():
+            from d2bc.data.store import EpisodeStore
+            from d2bc.train.trainer import resolve_config
+
+            config = resolve_config(config, EpisodeStore.open(config.data.store))
+        else:
+            print("note: no store given (or not found): the input shape and action space "
+                  "below are the preset's placeholders; the store decides them", file=sys.stderr)  # fmt: skip
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     if args.nproc is not None and "WORLD_SIZE" not in os.environ:
