@@ -443,3 +443,42 @@ def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_run_resumes(tmp_pat
     assert not any(p.name.startswith(".") for p in run.rglob("*"))  # no torn temporary file
     assert main(["train", "--out", str(run), "--resume", "--no-progress"]) == 0
     assert _epochs(run) == [1, 2, 3]
+
+
+FULL_AT_FIRST = """
+import resource, sys
+sys.path.insert(0, {tests!r})
+import d2bc.train.trainer as trainer
+from d2bc.cli import main
+
+original = trainer.save_policy
+
+
+def fill_the_disk_then_save(*args, **kwargs):  # the first checkpoint, before any state
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1024, resource.RLIM_INFINITY))
+    return original(*args, **kwargs)
+
+
+trainer.save_policy = fill_the_disk_then_save
+sys.exit(main(["train", {store!r}, "--preset", "claw/quick", "--policy", "mse_bc", "--out",
+               {run!r}, "--set", "data.frame_stack=2", "--set", "train.checkpoint_every=1",
+               "--set", "train.epochs=2", "--set", "train.batch_size=4", "--no-progress"]))
+"""
+
+
+def test_a_full_disk_before_any_state_names_what_works(tmp_path, store_path):
+    """At the first checkpoint no trainer state exists: the line says to run the same
+    command again, not --resume (which would find nothing to resume from)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    run = tmp_path / "run"
+    script = FULL_AT_FIRST.format(tests=str(Path(__file__).parent), store=str(store_path),
+                                  run=str(run))  # fmt: skip
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=300)  # fmt: skip
+    assert result.returncode == 2, result.stderr[-2000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert "epoch_0001" in last and "run the same command again" in last, last
+    assert "continue with `d2bc train --resume" not in last

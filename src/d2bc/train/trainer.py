@@ -10,6 +10,7 @@ exactly as an uninterrupted one would.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import platform
@@ -161,14 +162,33 @@ class Trainer:
             "ema": self.ema.state_dict() if self.ema else None,
         }
 
+    def _how_to_go_on(self) -> str:
+        """What continues this run after a failed write: --resume once a trainer state is
+        saved; before the first one (the first epoch) only the original command."""
+        if self.run.state_file.is_file():
+            return f"free space, then continue with `d2bc train --resume --out {self.run_dir}`"
+        return ("free space, then run the same command again (no trainer state was saved yet, "
+                "so --resume has nothing to continue)")  # fmt: skip
+
+    @contextlib.contextmanager
+    def _saving(self):
+        """A checkpoint or policy write that fails says how this run goes on."""
+        try:
+            yield
+        except D2BCError as exc:
+            raise D2BCError(f"{str(exc).split('; nothing of it was kept')[0]}; nothing of it "
+                            f"was kept: {self._how_to_go_on()}") from exc  # fmt: skip
+
     def _save_state(self) -> None:
+        had = self.run.state_file.is_file()
         try:
             with atomic_path(self.run.state_file) as tmp:
                 torch.save(self._state(), tmp)
         except (OSError, RuntimeError) as exc:  # torch reports a failed write as RuntimeError
+            kept = "the previous state is intact" if had else "no state was written"
             raise D2BCError(
-                f"{self.run.state_file}: could not be written ({exc}); the previous state is "
-                "intact: free space, then continue with --resume"
+                f"{self.run.state_file}: could not be written ({exc}); {kept}: "
+                f"{self._how_to_go_on()}"
             ) from exc
 
     def _load_state(self) -> None:
@@ -277,13 +297,14 @@ class Trainer:
             if self.val_set is not None:
                 row["val_loss"] = self._validation_loss(epoch)
             if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
-                ckpt = save_policy(
-                    self.policy,
-                    self.run.checkpoint(epoch),
-                    {"epoch": epoch, **row},
-                    self._observation_spec(),
-                    self.ema.shadow if self.ema else None,
-                )
+                with self._saving():
+                    ckpt = save_policy(
+                        self.policy,
+                        self.run.checkpoint(epoch),
+                        {"epoch": epoch, **row},
+                        self._observation_spec(),
+                        self.ema.shadow if self.ema else None,
+                    )
                 if self.evaluate and cfg.eval_every and epoch % cfg.eval_every == 0:
                     row.update(self.evaluate(self.policy, epoch, ckpt))
             # The metrics line first: a kill before the state is saved makes resume redo this
@@ -294,13 +315,14 @@ class Trainer:
         if self._loggers is not None:
             self._loggers.close()
         if main:
-            save_policy(
-                self.policy,
-                self.run.policy_dir,
-                {"epoch": self.epoch},
-                self._observation_spec(),
-                self.ema.shadow if self.ema else None,
-            )
+            with self._saving():
+                save_policy(
+                    self.policy,
+                    self.run.policy_dir,
+                    {"epoch": self.epoch},
+                    self._observation_spec(),
+                    self.ema.shadow if self.ema else None,
+                )
         distributed.barrier(self.world)
         return self.run.policy_dir
 
