@@ -7,7 +7,10 @@ cli -> experiments -> report -> evaluate -> train -> compat -> runs, config -> e
 from __future__ import annotations
 
 import ast
+import os
 from pathlib import Path
+
+import pytest
 
 import d2bc
 
@@ -68,5 +71,34 @@ def test_the_compiled_chain_caches_where_this_user_can_write(tmp_path, monkeypat
     assert numba_cache_dir(module, home, lambda p: p == home.parent) is None  # home writable
     chosen = numba_cache_dir(module, home, lambda p: False)
     assert chosen is not None and chosen.name.startswith("d2bc-numba-")
-    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
-    assert numba_cache_dir(module, home, lambda p: False) is None
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine" / "numba"))
+    assert numba_cache_dir(module, home, lambda p: p == tmp_path) is None  # creatable: kept
+    unwritable = numba_cache_dir(module, home, lambda p: p != tmp_path)  # set, not writable
+    assert unwritable is not None and unwritable.name.startswith("d2bc-numba-")
+
+
+def test_an_unprivileged_user_with_an_unwritable_numba_cache_compiles(tmp_path):
+    """As `nobody`, with NUMBA_CACHE_DIR set to a folder only root may write: the denoiser
+    still compiles (numba used to die: "cannot cache function ...: no locator available").
+    Skipped where this machine cannot run the interpreter as another user."""
+    import shutil
+    import subprocess
+    import sys
+
+    setpriv = shutil.which("setpriv")
+    if setpriv is None or os.geteuid() != 0:
+        pytest.skip("needs root and setpriv to run as nobody")
+    as_nobody = [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
+    probe = subprocess.run([*as_nobody, sys.executable, "-c", "import torch"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip("nobody cannot run this interpreter and its packages here")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o755)
+    code = ("from d2bc.policies import denoiser_cpu as d; import os; "
+            "print(os.environ['NUMBA_CACHE_DIR'])")  # fmt: skip
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(locked), "HOME": "/nonexistent"}
+    out = subprocess.run([*as_nobody, sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, cwd="/")  # fmt: skip
+    assert out.returncode == 0, out.stderr[-1500:]
+    assert "d2bc-numba-65534" in out.stdout

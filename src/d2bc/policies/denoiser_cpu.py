@@ -40,12 +40,17 @@ def numba_cache_dir(
     module (`__pycache__`), else the user's cache (~/.cache/numba). A read-only install run by
     a user without a writable home has neither, and numba then refuses to compile ("cannot
     cache function: no locator available"): a folder of this user's in the temporary
-    directory instead."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return None
-    for folder in (module_dir / "__pycache__", user_cache / "numba"):
-        while not folder.exists() and folder.parent != folder:  # numba creates what is missing
-            folder = folder.parent
+    directory instead. A NUMBA_CACHE_DIR that is set is kept where this user can write there
+    (or create it), and replaced by that folder where not (numba would refuse as above)."""
+    configured = os.environ.get("NUMBA_CACHE_DIR")
+    candidates = [Path(configured)] if configured else [module_dir / "__pycache__",
+                                                        user_cache / "numba"]  # fmt: skip
+    for folder in candidates:
+        try:
+            while not folder.exists() and folder.parent != folder:  # numba creates the rest
+                folder = folder.parent
+        except OSError:  # a parent this user may not even look into
+            continue
         if writable(folder):
             return None
     return Path(tempfile.gettempdir()) / f"d2bc-numba-{os.getuid() if hasattr(os, 'getuid') else 0}"
