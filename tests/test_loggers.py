@@ -54,6 +54,11 @@ def test_weights_and_biases_offline_records_the_epochs(tmp_path, store_path, mon
     train(tiny_run(store_path, epochs=2, wandb=True), run, progress=False)
     offline = list((run / "wandb").glob("offline-run-*/run-*.wandb"))
     assert len(offline) == 1 and offline[0].stat().st_size > 0
+    # WANDB_DIR, where set, is followed: W&B's files go there, not into the run folder
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path / "elsewhere"))
+    train(tiny_run(store_path, epochs=1, wandb=True), tmp_path / "run2", progress=False)
+    assert list((tmp_path / "elsewhere" / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert not (tmp_path / "run2" / "wandb").exists()
 
 
 def test_a_logger_that_cannot_start_leaves_nothing_behind(tmp_path, store_path, monkeypatch):  # noqa: F811

@@ -75,9 +75,13 @@ class Loggers:
 
             run_id = hashlib.sha256(str(run_dir.resolve()).encode()).hexdigest()[:16]
             self._wandb = wandb.init(
-                project=os.environ.get("WANDB_PROJECT", "d2bc"), id=run_id, resume="allow",
-                name=run_dir.name, dir=str(run_dir), config=config,
-            )  # fmt: skip
+                project=os.environ.get("WANDB_PROJECT", "d2bc"),
+                id=run_id,
+                resume="allow",
+                name=run_dir.name,
+                dir=os.environ.get("WANDB_DIR") or str(run_dir),
+                config=config,
+            )  # fmt: skip (WANDB_DIR, where set, is where the user keeps W&B's files)
 
     def log(self, row: dict[str, Any]) -> None:
         numbers = {k: v for k, v in row.items()
