@@ -677,7 +677,8 @@ def test_route_conditioned_end_to_end(tmp_path, monkeypatch):
     for video in videos:
         run = video.name.split("-epoch_")[0]
         reader = imageio_ffmpeg.read_frames(str(video))
-        next(reader)
+        meta = next(reader)
+        assert min(meta["size"]) >= 384  # watchable, whatever the policy's resolution
         assert sum(1 for _ in reader) == int(first[run]["steps"])
     assert main(["evaluate", "claw", runs[0], "--video", "1", "--out", str(tmp_path / "c")]) == 2
 

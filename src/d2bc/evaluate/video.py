@@ -107,10 +107,21 @@ def _gif(path: Path, fps: float, total: int | None) -> Iterator[Callable[[np.nda
                    duration=round(1000 * stride / fps), loop=0, optimize=True)  # fmt: skip
 
 
+WATCHABLE_PX = 384  # films are enlarged (nearest neighbour) to at least this height
+
+
+def enlarged(frame: np.ndarray, at_least: int = WATCHABLE_PX) -> np.ndarray:
+    """`frame` (H, W, C) repeated an integer number of times along both axes to at least
+    `at_least` pixels high: a 48 px BEV becomes 384 px, each pixel kept sharp."""
+    zoom = max(1, -(-at_least // frame.shape[0]))
+    return frame if zoom == 1 else np.repeat(np.repeat(frame, zoom, 0), zoom, 1)
+
+
 class RolloutVideos:
     """A `rollouts.rollout(watch=...)` hook that films the first `count` cars of a vector of
     rollouts, each from its first step until it ends, into `folder/<name>-<i>.<kind>` (the
-    frames the environment renders; watching changes nothing in the rollouts)."""
+    frames the environment renders, at the policy's resolution, enlarged to WATCHABLE_PX so a
+    person can watch them; watching changes nothing in the rollouts)."""
 
     def __init__(self, folder: Path, name: str, count: int, kind: str = "auto") -> None:
         self.folder, self.name, self.count = folder, name, count
@@ -132,7 +143,7 @@ class RolloutVideos:
                 path = self.folder / f"{self.name}-{i}.{self.kind}"
                 self.paths.append(path)
                 self._writers[i] = self._stack.enter_context(video_writer(path, self.kind))
-            self._writers[i](frames[i])
+            self._writers[i](enlarged(frames[i]))
             if done[i]:
                 self._ended.add(i)
 
