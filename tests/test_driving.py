@@ -339,3 +339,9 @@ def test_drive_with_a_saved_policy_builds_its_stacked_input(tmp_path):
     assert code == 0
     summary = json.loads((tmp_path / "out-run" / "summary.json").read_text())
     assert summary["policy"] == str(tmp_path / "run" / "policy")
+    # a policy whose observation does not fit its network: refused, nothing written
+    wrong = ObservationSpec(4, True, "current", "d2bc/BEVDriving-Town01-Route-v0", (4, 32, 32))
+    save_policy(build_policy(config), tmp_path / "wrong", observation=wrong)
+    code = main(["drive", "--policy", str(tmp_path / "wrong"), "--max-steps", "5",
+                 "--data-dir", DATA, "--out", str(tmp_path / "out-wrong"), "--no-progress"])  # fmt: skip
+    assert code == 2 and not (tmp_path / "out-wrong").exists()

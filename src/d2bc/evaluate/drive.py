@@ -110,6 +110,10 @@ def drive(
             raise D2BCError(f"{policy}: trained on {spec.env_id!r}, not on the driving BEV")
         device = resolve_device("auto")
         model = load_policy(policy, device, inference_precision)
+        if tuple(spec.shape_chw) != tuple(model.config.obs_shape):  # before anything is written
+            raise D2BCError(f"{policy}: its observation builds inputs of shape "
+                            f"{tuple(spec.shape_chw)}, its network takes "
+                            f"{tuple(model.config.obs_shape)}; the policy folder is inconsistent")  # fmt: skip
         precision = precision_name(model.config.inference_precision, device)
     config = DrivingConfig(
         town=town,
