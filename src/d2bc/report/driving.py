@@ -413,6 +413,13 @@ def headline(out: Path, route_conditioned: bool) -> list[Headline]:
                          float(np.mean([float(r["completion"]) for r in items])),
                          f"{p[3]:.2f} ± {p[4]:.2f}" if p else ""),
             ]  # fmt: skip
+            if has_paper_columns(items):  # another variant ran: the paper rule's, same rollouts
+                found += [
+                    Headline(method, "Table 5 completion, paper rule",
+                             float(np.mean([float(r["paper_completion"]) for r in items]))),
+                    Headline(method, "Table 5 route completion",
+                             float(np.mean([float(r["route_completion"]) for r in items]))),
+                ]  # fmt: skip
         else:
             p = paper_values.FREE.get(method)
             for town, group, index in (("Town01", "sweep", 0), ("Town02", "transfer", 2)):
