@@ -61,6 +61,11 @@ def test_a_diffusion_policy_replay_buffer_imports_and_round_trips(tmp_path, zarr
     np.testing.assert_array_equal(again.read("obs"), first.read("obs"))
     np.testing.assert_array_equal(again.read("action"), first.read("action"))
     assert again.episode_ends.tolist() == first.episode_ends.tolist()
+    # the buffer's other per-step array (its 5-D state) is carried, as float32, both ways
+    source = zarr.open_group(str(tmp_path / "replay.zarr"), mode="r")["data/state"][:]
+    np.testing.assert_array_equal(first.read("state"), source.astype(np.float32))
+    np.testing.assert_array_equal(back["data/state"][:], first.read("state"))
+    np.testing.assert_array_equal(again.read("state"), first.read("state"))
 
 
 def test_training_on_a_replay_buffer_points_to_the_importer(tmp_path):
@@ -121,6 +126,16 @@ def test_a_minari_dataset_from_its_data_collector_imports_and_round_trips(tmp_pa
     again = import_store("minari", str(tmp_path / "out" / "d2bc" / "back-v0"), tmp_path / "b")
     np.testing.assert_array_equal(again.read("obs"), store.read("obs"))
     np.testing.assert_array_equal(again.read("action"), store.read("action"))
+    # rewards, terminations, truncations and the environment spec come back as they were
+    import minari
+
+    source = minari.load_dataset("d2bc/carracing-random-v0")
+    rewards = np.concatenate([e.rewards for e in source.iterate_episodes()]).astype(np.float32)
+    assert np.any(rewards != 0)
+    np.testing.assert_array_equal(store.read("reward"), rewards)
+    for name in ("reward", "terminated", "truncated"):
+        np.testing.assert_array_equal(again.read(name), store.read(name))
+    assert again.spec.env_id == "CarRacing-v3" and again.metadata["imported_from"]["env_spec"]
     # a relative --out (its path was doubled), and a malformed id refused before any write
     monkeypatch.chdir(tmp_path)
     assert main(["export", "minari", "a.zarr", "--out", "rel", "--dataset-id", "d2bc/rel-v0"]) == 0
@@ -218,3 +233,23 @@ def test_the_image_scale_is_decided_once_per_dataset(tmp_path):
                                          r"while others reach 255"):  # fmt: skip
         import_store("diffusion-policy", str(tmp_path / "mixed.zarr"), tmp_path / "b.zarr")
     assert not (tmp_path / "b.zarr").exists()
+
+
+def test_robomimic_rewards_and_dones_are_carried(tmp_path, capsys):
+    h5py = pytest.importorskip("h5py")
+    with h5py.File(tmp_path / "r.hdf5", "w") as f:
+        for d, n in enumerate((3, 4)):
+            g = f.create_group(f"data/demo_{d}")
+            g.create_dataset("obs/agentview_image", data=np.zeros((n, 8, 8, 3), np.uint8))
+            g.create_dataset("actions", data=np.zeros((n, 2), np.float32))
+            g.create_dataset("rewards", data=np.arange(n, dtype=np.float64))
+            g.create_dataset("dones", data=(np.arange(n) == n - 1).astype(np.int64))
+    store = import_store("robomimic", str(tmp_path / "r.hdf5"), tmp_path / "s.zarr")
+    np.testing.assert_array_equal(store.read("reward"), [0, 1, 2, 0, 1, 2, 3])
+    np.testing.assert_array_equal(store.read("done"), [0, 0, 1, 0, 0, 0, 1])
+    assert main(["export", "diffusion-policy", str(tmp_path / "s.zarr"), "--out",
+                 str(tmp_path / "dp.zarr")]) == 0  # fmt: skip
+    import zarr
+
+    np.testing.assert_array_equal(zarr.open_group(str(tmp_path / "dp.zarr"), mode="r")["data/reward"][:],
+                                  store.read("reward"))  # fmt: skip

@@ -385,10 +385,11 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from d2bc.data.formats import export_diffusion_policy, export_minari
+    from d2bc.data.formats import export_cannot_carry, export_diffusion_policy, export_minari
     from d2bc.data.store import EpisodeStore
 
     store = EpisodeStore.open(args.store)
+    lost = export_cannot_carry(store, args.format)
     if args.format == "minari":
         if not args.dataset_id:
             raise D2BCError("export minari: give --dataset-id, e.g. me/carracing-v0")
@@ -396,6 +397,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     else:
         written = export_diffusion_policy(store, Path(args.out), args.zarr_format)
     print(f"export: {store.num_episodes} episodes, {store.num_steps} steps -> {written}")
+    if lost:
+        print(f"export: not carried: {'; '.join(lost)}")
     return 0
 
 

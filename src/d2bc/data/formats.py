@@ -35,7 +35,7 @@ import json
 import os
 import shutil
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +57,9 @@ class Source:
     frame_shape: tuple[int, ...]  # (H, W) or (H, W, C)
     action_dim: int
     bounds: tuple[np.ndarray, np.ndarray] | None  # the source's declared finite bounds
-    episodes: Iterator[tuple[np.ndarray, np.ndarray]]  # (frames, actions) per episode
+    episodes: Iterator[tuple]  # (frames, actions, extras: {name: (T, ...)}) per episode
     described: dict  # metadata.imported_from
+    extras: dict[str, tuple[int, ...]] = field(default_factory=dict)  # carried per step
 
 
 @dataclass
@@ -86,11 +87,11 @@ def uint8_frames(
     for the dataset (per episode, a dark episode of 0-255 floats whose pixels are 0 or 1 was
     scaled to 0/255 while the others were not); a dataset mixing uint8 with other images,
     or episodes in [0, 1] (fractional values) with others in [0, 255], is refused."""
-    other = [r for r, _ in episodes if r.values.dtype != np.uint8]
+    other = [r for r, *_ in episodes if r.values.dtype != np.uint8]
     if not other:
-        return [(r.values, a) for r, a in episodes]
+        return [(r.values, *rest) for r, *rest in episodes]
     if len(other) != len(episodes):
-        first = next(r for r, _ in episodes if r.values.dtype == np.uint8)
+        first = next(r for r, *_ in episodes if r.values.dtype == np.uint8)
         raise D2BCError(f"{other[0].where}: {other[0].values.dtype} images, but {first.where} "
                         "holds uint8 ones; expected one image type for the whole dataset")  # fmt: skip
     sized = [r for r in other if r.values.size]
@@ -107,8 +108,8 @@ def uint8_frames(
                 raise D2BCError(f"{r.where}: images in [0, 1] while others reach {hi:g}; "
                                 "expected one scale, [0, 1] or [0, 255], for the whole dataset")  # fmt: skip
     scale = 255.0 if unit else 1.0
-    return [(np.clip(np.rint(r.values.astype(np.float64) * scale), 0, 255).astype(np.uint8), a)
-            for r, a in episodes]  # fmt: skip
+    return [(np.clip(np.rint(r.values.astype(np.float64) * scale), 0, 255).astype(np.uint8), *rest)
+            for r, *rest in episodes]  # fmt: skip
 
 
 def _check_frames(shape: tuple[int, ...], where: str) -> None:
@@ -153,11 +154,17 @@ def read_diffusion_policy(path: Path, obs_key: str | None, action_key: str) -> S
         raise D2BCError(f"{path}: data/{action_key} has {actions.shape[0]} steps; episode_ends "
                         f"names {int(ends[-1])}")  # fmt: skip
 
+    # the other per-step arrays (state, keypoints, ...): carried as extras; further image
+    # arrays (a second camera) are not (one image key a store)
+    others = {k: root["data"][k] for k in sorted(keys - {obs_key, action_key})
+              if root["data"][k].shape[:1] == (images.shape[0],) and len(root["data"][k].shape) <= 2}  # fmt: skip
+
     def episodes():
         for k, (start, end) in enumerate(zip(np.concatenate([[0], ends[:-1]]), ends, strict=True)):
             where = f"{path}/data/{obs_key} episode {k}"
             yield (raw_frames(images[start:end], where),
-                   _actions(actions[start:end], f"{path}/data/{action_key}", end - start))  # fmt: skip
+                   _actions(actions[start:end], f"{path}/data/{action_key}", end - start),
+                   {name: np.asarray(a[start:end], np.float32) for name, a in others.items()})  # fmt: skip
 
     attrs = dict(root.attrs)
     return Source(
@@ -165,6 +172,7 @@ def read_diffusion_policy(path: Path, obs_key: str | None, action_key: str) -> S
         int(np.prod(actions.shape[1:])) if len(actions.shape) > 1 else 1, None, episodes(),
         {"format": "diffusion-policy", "source": str(path), "obs_key": obs_key,
          "action_key": action_key, "zarr_format": _zarr_format(root)},
+        {name: tuple(a.shape[1:]) for name, a in others.items()},
     )  # fmt: skip
 
 
@@ -185,6 +193,9 @@ def _image_key(path: Path, shapes: dict[str, tuple]) -> str:
 
 
 # ----------------------------------------------------------------------- robomimic (HDF5)
+ROBOMIMIC_EXTRAS = {"rewards": "reward", "dones": "done"}  # its per-step arrays -> extras
+
+
 def read_robomimic(path: Path, obs_key: str | None, action_key: str) -> Source:
     import h5py
 
@@ -219,6 +230,7 @@ def read_robomimic(path: Path, obs_key: str | None, action_key: str) -> Source:
         with contextlib.suppress(ValueError, KeyError, TypeError):
             env_id = f"robomimic:{json.loads(f['data'].attrs['env_args'])['env_name']}"
     action_shape = first[action_key].shape
+    carried = {key: all(key in f["data"][d] for d in demos) for key in ROBOMIMIC_EXTRAS}
 
     def episodes():
         try:
@@ -230,15 +242,18 @@ def read_robomimic(path: Path, obs_key: str | None, action_key: str) -> Source:
                     raise D2BCError(f"{path}/data/{demo}: unreadable ({' '.join(str(exc).split())}"
                                     "); the file is damaged") from None  # fmt: skip
                 frames = raw_frames(images, f"{path}/data/{demo}/obs/{obs_key}")
+                extras = {name: np.asarray(group[key][:], np.float32).reshape(len(images))
+                          for key, name in ROBOMIMIC_EXTRAS.items() if carried[key]}  # fmt: skip
                 yield frames, _actions(actions, f"{path}/data/{demo}/{action_key}",
-                                       len(frames.values))  # fmt: skip
+                                       len(frames.values)), extras  # fmt: skip
         finally:
             f.close()
 
     return Source(env_id, tuple(first["obs"][obs_key].shape[1:]),
                   int(action_shape[1]) if len(action_shape) > 1 else 1, None, episodes(),
                   {"format": "robomimic", "source": str(path), "obs_key": obs_key,
-                   "action_key": action_key, "demos": len(demos)})  # fmt: skip
+                   "action_key": action_key, "demos": len(demos)},
+                  {name: () for key, name in ROBOMIMIC_EXTRAS.items() if carried[key]})  # fmt: skip
 
 
 # ------------------------------------------------------------------------------- Minari
@@ -258,6 +273,9 @@ def _minari_dataset(source: str):
     except Exception as exc:  # minari raises several types for an unknown id
         raise D2BCError(f"{source}: neither a Minari dataset folder (with data/metadata.json) "
                         f"nor a local dataset id ({exc})") from exc  # fmt: skip
+
+
+MINARI_EXTRAS = {"rewards": "reward", "terminations": "terminated", "truncations": "truncated"}
 
 
 def read_minari(source: str, obs_key: str | None, action_key: str) -> Source:
@@ -290,12 +308,17 @@ def read_minari(source: str, obs_key: str | None, action_key: str) -> Source:
             obs = episode.observations[obs_key] if obs_key else episode.observations
             steps = len(episode.actions)
             frames = raw_frames(np.asarray(obs)[:steps], f"{where} episode {episode.id}")
+            extras = {name: np.asarray(getattr(episode, field), np.float32).reshape(steps)
+                      for field, name in MINARI_EXTRAS.items()}  # fmt: skip
             yield frames, _actions(np.asarray(episode.actions).reshape(steps, -1),
-                                   f"{where} episode {episode.id}", steps)  # fmt: skip
+                                   f"{where} episode {episode.id}", steps), extras  # fmt: skip
 
+    described = {"format": "minari", "source": where, "obs_key": obs_key,
+                 "dataset_id": dataset.spec.dataset_id}  # fmt: skip
+    if dataset.spec.env_spec is not None:  # written back by an export
+        described["env_spec"] = dataset.spec.env_spec.to_json()
     return Source(env_id, tuple(frame_space.shape), int(np.prod(actions.shape)), bounds,
-                  episodes(), {"format": "minari", "source": where, "obs_key": obs_key,
-                               "dataset_id": dataset.spec.dataset_id})  # fmt: skip
+                  episodes(), described, {name: () for name in MINARI_EXTRAS.values()})  # fmt: skip
 
 
 READERS = {"diffusion-policy": read_diffusion_policy, "robomimic": read_robomimic,
@@ -322,20 +345,24 @@ def import_store(
         action_key = "actions"  # robomimic's name
     found = READERS[fmt](Path(source) if fmt != "minari" else source, obs_key, action_key)
     raw = list(found.episodes)  # checked whole before the store exists
-    empty = [r.where for r, a in raw if len(a) == 0]
+    empty = [r.where for r, a, _ in raw if len(a) == 0]
     if empty:
         raise D2BCError(f"{empty[0]}: an episode with no steps; expected at least one")
     episodes = uint8_frames(raw)
     if not episodes:
         raise D2BCError(f"{source}: no episodes")
-    for frames, actions in episodes:
+    for frames, actions, extras in episodes:
+        shapes = {k: tuple(v.shape[1:]) for k, v in extras.items()}
+        if shapes != found.extras or any(len(v) != len(actions) for v in extras.values()):
+            raise D2BCError(f"{source}: an episode with per-step arrays {shapes}, unlike the "
+                            f"dataset's {found.extras}")  # fmt: skip
         if tuple(frames.shape[1:]) != found.frame_shape or actions.shape[1] != found.action_dim:
             raise D2BCError(f"{source}: an episode of frames {frames.shape[1:]} and actions "
                             f"{actions.shape[1]}, unlike the first's {found.frame_shape} and "
                             f"{found.action_dim}")  # fmt: skip
         if not np.isfinite(actions).all():
             raise D2BCError(f"{source}: non-finite actions; expected finite values")
-    all_actions = np.concatenate([a for _, a in episodes])
+    all_actions = np.concatenate([a for _, a, _ in episodes])
     if found.bounds is not None:
         low, high = (np.asarray(b, np.float64) for b in found.bounds)
     else:
@@ -352,16 +379,18 @@ def import_store(
         action_low=tuple(float(v) for v in low),
         action_high=tuple(float(v) for v in high),
         control_hz=control_hz,
+        extras=dict(found.extras),
     )
     store = EpisodeStore.create(out, spec, {"imported_from": found.described})
-    batch: list[tuple[np.ndarray, np.ndarray]] = []
+    batch: list[tuple] = []
     for item in [*episodes, None]:
         if item is not None:
             batch.append(item)
-        if batch and (item is None or sum(len(a) for _, a in batch) >= BATCH_STEPS):
-            frames = np.concatenate([f.reshape(len(f), *frame_shape) for f, _ in batch])
-            store.append_episodes([len(a) for _, a in batch], frames,
-                                  np.concatenate([a for _, a in batch]))  # fmt: skip
+        if batch and (item is None or sum(len(a) for _, a, _ in batch) >= BATCH_STEPS):
+            frames = np.concatenate([f.reshape(len(f), *frame_shape) for f, _, _ in batch])
+            extras = {k: np.concatenate([e[k] for _, _, e in batch]) for k in found.extras}
+            store.append_episodes([len(a) for _, a, _ in batch], frames,
+                                  np.concatenate([a for _, a, _ in batch]), extras)  # fmt: skip
             batch = []
     return store
 
@@ -390,14 +419,36 @@ def export_diffusion_policy(store: EpisodeStore, out: Path, zarr_format: int = 2
     root.create_array("data/action", data=action, chunks=(max(1, min(len(action), 65536)),
                                                           action.shape[1]))  # fmt: skip
     root.create_array("meta/episode_ends", data=store.episode_ends.astype(np.int64))
+    for name in store.spec.extras:  # per-step arrays the store holds (state, reward, ...)
+        values = store.read(name)
+        root.create_array(f"data/{name}", data=values,
+                          chunks=(max(1, min(len(values), 65536)), *values.shape[1:]))  # fmt: skip
     root.attrs["env_id"] = store.spec.env_id
     return out
 
 
+def export_cannot_carry(store: EpisodeStore, fmt: str) -> list[str]:
+    """What an export to `fmt` leaves behind of what the store holds (printed in one line)."""
+    lost = []
+    if fmt == "minari":
+        lost.append("the observation after each episode's last action (a store holds none: "
+                    "the last frame is repeated)")  # fmt: skip
+        other = sorted(set(store.spec.extras) - set(MINARI_EXTRAS.values()))
+        if other:
+            lost.append(f"the per-step arrays {other} (Minari's episodes hold rewards, "
+                        "terminations and truncations)")  # fmt: skip
+    meta = sorted(set(store.metadata) - {"created", "imported_from"})
+    if meta:
+        lost.append(f"the store's metadata {meta}")
+    return lost
+
+
 def export_minari(store: EpisodeStore, out: Path, dataset_id: str) -> Path:
-    """A Minari dataset `dataset_id` under the datasets root `out` (MINARI_DATASETS_PATH).
-    Minari holds T + 1 observations per episode: the last frame is repeated as the one after
-    the last action (an import drops it again)."""
+    """A Minari dataset `dataset_id` under the datasets root `out` (MINARI_DATASETS_PATH),
+    with the store's rewards, terminations and truncations where it holds them (imported
+    from Minari or robomimic) and the environment spec an import recorded. Minari holds
+    T + 1 observations per episode: the last frame is repeated as the one after the last
+    action (an import drops it again)."""
     import gymnasium as gym
 
     try:
@@ -421,24 +472,39 @@ def export_minari(store: EpisodeStore, out: Path, dataset_id: str) -> Path:
     observation_space = gym.spaces.Box(0, 255, frame_shape, np.uint8)
     action_space = gym.spaces.Box(np.asarray(spec.action_low, np.float32),
                                   np.asarray(spec.action_high, np.float32), dtype=np.float32)  # fmt: skip
+    held = {name: store.read(name) for name in MINARI_EXTRAS.values() if name in spec.extras}
+    starts = np.concatenate([[0], store.episode_ends[:-1]])
     buffers = []
     for i, (frames, actions) in enumerate(_store_episodes(store)):
-        steps = len(actions)
-        terminal = np.zeros(steps, bool)
-        truncated = np.zeros(steps, bool)
-        truncated[-1] = True
+        steps, lo = len(actions), int(starts[i])
+        terminal = (
+            held["terminated"][lo : lo + steps] > 0.5
+            if "terminated" in held
+            else np.zeros(steps, bool)
+        )
+        if "truncated" in held:
+            truncated = held["truncated"][lo : lo + steps] > 0.5
+        else:  # the store does not say how its episodes ended: each ends truncated
+            truncated = np.zeros(steps, bool)
+            truncated[-1] = not terminal[-1]
+        rewards = (
+            held["reward"][lo : lo + steps] if "reward" in held else np.zeros(steps, np.float32)
+        )
         buffers.append(EpisodeBuffer(
             id=i, observations=np.concatenate([frames, frames[-1:]]), actions=actions,
-            rewards=np.zeros(steps, np.float32), terminations=terminal, truncations=truncated,
+            rewards=rewards.astype(np.float32), terminations=terminal, truncations=truncated,
             infos={},
         ))  # fmt: skip
+    env_spec = (store.metadata.get("imported_from") or {}).get("env_spec")
+    env = gym.envs.registration.EnvSpec.from_json(env_spec) if env_spec else None
     previous = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(out)
     made = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
         minari.create_dataset_from_buffers(
-            dataset_id, buffers, observation_space=observation_space, action_space=action_space,
+            dataset_id, buffers, env=env, observation_space=observation_space,
+            action_space=action_space,
             algorithm_name="d2bc export", description=f"exported by d2bc from {store.path}",
             author="d2bc", author_email="-", code_permalink="-", jpeg_encoding=False,
         )  # fmt: skip
