@@ -4,6 +4,7 @@ plan), and the agent's controls must equal the embedded rollout's actions step f
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import replace
@@ -202,3 +203,24 @@ def test_ground_truth_pose_only_behind_the_explicit_switch(tmp_path, monkeypatch
         conf = tmp_path / f"agent-{privileged}.json"
         conf.write_text(json.dumps({"policy": str(path), "privileged_pose": privileged}))
         assert D2BCAgent(str(conf)).localise(readings) == pytest.approx(expected, abs=1e-6)
+
+
+def test_the_agents_brake_free_control_coasts_as_carla_does():
+    """The agent's control is VehicleControl(throttle, steer, brake=0): with the throttle
+    released the car coasts (CARLA: engine braking and resistance, no brake), slowing gently
+    and never backwards; the embedded model does the same with brake 0, and a brake would
+    stop it far sooner."""
+    from d2bc.agents.leaderboard import _control
+    from d2bc.envs.driving.vehicle import VehicleState, step_vehicle
+
+    control = _control(0.0, 0.0)
+    assert (control.throttle, control.brake) == (0.0, 0.0)
+    state = braked = VehicleState(0.0, 0.0, 0.0, 6.0)
+    speeds = []
+    for _ in range(20):  # 2 s
+        state = step_vehicle(state, 0.0, control.throttle, control.brake)
+        braked = step_vehicle(braked, 0.0, 0.0, 1.0)
+        speeds.append(state.speed)
+    assert all(a > b for a, b in itertools.pairwise(speeds))  # slows every step
+    assert 2.0 < speeds[-1] < 6.0  # ... gently: about 1.4 m/s^2 (engine braking + resistance)
+    assert braked.speed < 0.5 * speeds[-1]
