@@ -102,9 +102,10 @@ def drive(
     # The expert drives the paper's input (192 px, 4 gray frames) for the GIF.
     spec, model, precision = EXPERT_VIEW, None, None
     if policy != "expert":
-        from d2bc.runs import resolve_policy_dir
+        from d2bc.runs import RunDir
 
-        policy = str(resolve_policy_dir(Path(policy))[1])  # a run folder: its final policy
+        if RunDir(Path(policy)).finished:  # a finished run folder: its final policy
+            policy = str(RunDir(Path(policy)).policy_dir)
         spec = read_observation_spec(policy)
         if not str(spec.env_id or "d2bc/BEVDriving").startswith("d2bc/BEVDriving"):
             raise D2BCError(f"{policy}: trained on {spec.env_id!r}, not on the driving BEV")
