@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -482,3 +483,30 @@ def test_a_full_disk_before_any_state_names_what_works(tmp_path, store_path):
     last = result.stderr.strip().splitlines()[-1]
     assert "epoch_0001" in last and "run the same command again" in last, last
     assert "continue with `d2bc train --resume" not in last
+
+
+def test_random_shift_trains_seeded_and_changes_the_batches(tmp_path, store_path):
+    """data.random_shift: two runs with the same seed give the same weights, and they are
+    not the unshifted run's (the augmentation reached the batches)."""
+    import dataclasses
+
+    from d2bc.data.store import EpisodeStore, StoreSpec
+
+    spec = StoreSpec(env_id="test-v0", obs_shape=(16, 16), action_names=("a0",),
+                     action_low=(-1.0,), action_high=(1.0,))  # fmt: skip
+    textured = EpisodeStore.create(tmp_path / "textured.zarr", spec)
+    rng = np.random.default_rng(0)  # frames with texture: a shift of a flat frame is itself
+    textured.append_episodes([10, 12], rng.integers(0, 256, (22, 16, 16), dtype=np.uint8),
+                             rng.uniform(-1, 1, (22, 1)).astype(np.float32))  # fmt: skip
+
+    def run(name, shift):
+        config = tiny_run(textured.path, kind="mse_bc", epochs=2)
+        config = dataclasses.replace(
+            config, data=dataclasses.replace(config.data, random_shift=shift)
+        )
+        train(config, tmp_path / name, progress=False)
+        return weights(tmp_path / name)
+
+    a, b, plain = run("a", 2), run("b", 2), run("plain", 0)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], plain[k]) for k in a)

@@ -42,6 +42,9 @@ class DataConfig:
     fraction: float = 1.0  # seeded subset of episodes (Claw's 90% runs)
     val_fraction: float = 0.0
     normalize: str = "bounds"  # actions to [-1, 1] from the store's bounds, or the data's min/max
+    # Random shift of the training batch's images by up to this many pixels (pad and crop,
+    # `data.augment`; DrQ used 4 at 84 px); 0: off, as in every preset (runs saved before: off).
+    random_shift: int = field(default=0, metadata={"absent": 0})
 
     def input_shape(self, height: int, width: int, colours: int = 3) -> tuple[int, int, int]:
         """The policy's input (channels, H, W) for frames of this size: `frame_stack` frames of
@@ -56,6 +59,8 @@ class DataConfig:
         )  # fmt: skip
         _check(0 < self.fraction <= 1, "data.fraction", self.fraction, "0 < fraction <= 1")
         _check(0 <= self.val_fraction < 1, "data.val_fraction", self.val_fraction, "in [0, 1)")
+        _check(self.random_shift >= 0, "data.random_shift", self.random_shift,
+               "pixels >= 0 (0: off)")  # fmt: skip
         _check(
             self.normalize in NORMALIZE_MODES,
             "data.normalize",

@@ -27,6 +27,7 @@ import torch
 import d2bc
 from d2bc import hardware
 from d2bc.config import RunConfig
+from d2bc.data.augment import random_shift
 from d2bc.data.dataset import StackedFrameDataset, action_range, choose_episodes, split_episodes
 from d2bc.data.store import EpisodeStore
 from d2bc.errors import D2BCError
@@ -387,7 +388,11 @@ class Trainer:
         if self.device.type == "cuda":
             batches = _to_device(batches, self.device)
         last = self._steps_per_epoch() - 1
+        shift = self.config.data.random_shift
+        shifts = torch.Generator().manual_seed(seed + 104_729 + world.rank)  # augmentation only
         for step, batch in enumerate(batches):
+            if shift:
+                batch = {**batch, "obs": random_shift(batch["obs"], shift, shifts)}
             with self._autocast():
                 terms = self.loss_fn(batch, self._alpha(epoch, step))
             loss = terms["loss"]
