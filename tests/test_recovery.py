@@ -8,6 +8,12 @@ import numpy as np
 import pytest
 
 from conftest import find_driving_data
+from d2bc.envs.driving.demonstrations import (
+    Recovery,
+    collect_driving,
+    demonstration_config,
+    training_route,
+)
 from d2bc.envs.driving.noiser import INFRACTION_MARGIN_STEPS, ActionNoiser
 from d2bc.errors import D2BCError
 
@@ -61,24 +67,24 @@ def test_an_unknown_noise_is_refused_by_name():
 
 
 # ------------------------------------------------------------------ collection
+def _route_zero():
+    """Leaderboard Town01 route 0 (the recovery presets') and its 32 px recording env."""
+    from d2bc.envs.driving.env import load_town
+
+    town, _ = load_town("Town01", DATA)
+    return training_route(town, DATA, 0), demonstration_config("Town01", 32, True, DATA)
+
+
 @needs_maps
 def test_labels_are_the_clean_expert_at_the_executed_state(tmp_path):
     """Replaying the executed actions from the start reproduces every stored state, and a
     fresh expert fed those states gives back every stored label exactly; the executed action
     is the label plus the noiser's pulse (clipped), and the same seed gives the same store."""
     from d2bc.data.store import EpisodeStore
-    from d2bc.envs.driving.demonstrations import (
-        Recovery,
-        collect_driving,
-        demonstration_config,
-        training_route,
-    )
-    from d2bc.envs.driving.env import DrivingEnv, load_town
+    from d2bc.envs.driving.env import DrivingEnv
     from d2bc.envs.driving.expert import PIDExpert
 
-    town, _ = load_town("Town01", DATA)
-    route = training_route(town, DATA, 0)
-    config = demonstration_config("Town01", 32, True, DATA)
+    route, config = _route_zero()
     recovery = Recovery("d2bc", 1)
     store = collect_driving(tmp_path / "a.zarr", [route], config, 300, {}, False, recovery, 5)
     assert store.num_episodes == 2 and store.metadata["routes"][1].endswith("+d2bc-1")
@@ -117,17 +123,8 @@ def test_a_perturbed_episode_ending_in_an_infraction_is_kept_up_to_a_margin(tmp_
     """A noise far stronger than either setting drives the car off the road: the episode is
     kept up to INFRACTION_MARGIN_STEPS before the infraction and the store says so."""
     from d2bc.envs.driving import noiser
-    from d2bc.envs.driving.demonstrations import (
-        Recovery,
-        collect_driving,
-        demonstration_config,
-        training_route,
-    )
-    from d2bc.envs.driving.env import load_town
 
-    town, _ = load_town("Town01", DATA)
-    route = training_route(town, DATA, 0)
-    config = demonstration_config("Town01", 32, True, DATA)
+    route, config = _route_zero()
     strong = (noiser.SquarePulses(offset=(0.9, 1.0), hold_s=(3.0, 3.0), every_s=(2.0, 2.0)),)
     noiser.SETTINGS["d2bc"], kept = strong, noiser.SETTINGS["d2bc"]
     try:
@@ -178,7 +175,6 @@ def test_ended_at_names_the_place_along_the_route():
 
 @needs_maps
 def test_evaluation_routes_can_keep_their_start_clear_of_junctions():
-    from d2bc.envs.driving.demonstrations import training_route
     from d2bc.envs.driving.env import load_town
     from d2bc.experiments.driving import evaluation_routes, start_clearance
 
@@ -215,7 +211,6 @@ def test_the_paper_rule_recorded_under_the_authors_rule_is_the_paper_rollout():
     would have ended it; driving the same policy under the paper's rule ends it there."""
     from d2bc.envs.driving import DrivingConfig
     from d2bc.envs.driving.bev import BEVConfig
-    from d2bc.envs.driving.demonstrations import training_route
     from d2bc.envs.driving.env import load_town
     from d2bc.evaluate.rollouts import rollout
     from d2bc.policies.observation import ObservationSpec

@@ -424,21 +424,26 @@ sys.exit(main(["train", {store!r}, "--preset", "claw/quick", "--policy", "mse_bc
 """
 
 
-def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_run_resumes(tmp_path, store_path):
-    """A file-size limit (as `ulimit -f`) hit while saving epoch 2's checkpoint: one line
-    naming the file, epoch 1 intact, and --resume finishes the run."""
+def _failing_train(template: str, store_path, run):
+    """Run the `template` script (a training that hits a full disk) in its own process:
+    (the finished process, its last line on stderr), after checking it exited with 2."""
     import subprocess
     import sys
     from pathlib import Path
 
-    run = tmp_path / "run"
-    script = FULL_DISK.format(tests=str(Path(__file__).parent), store=str(store_path),
-                              run=str(run))  # fmt: skip
+    script = template.format(tests=str(Path(__file__).parent), store=str(store_path), run=str(run))
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                             timeout=300)  # fmt: skip
     assert result.returncode == 2, result.stderr[-2000:]
+    return result, result.stderr.strip().splitlines()[-1]
+
+
+def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_run_resumes(tmp_path, store_path):
+    """A file-size limit (as `ulimit -f`) hit while saving epoch 2's checkpoint: one line
+    naming the file, epoch 1 intact, and --resume finishes the run."""
+    run = tmp_path / "run"
+    result, last = _failing_train(FULL_DISK, store_path, run)
     assert "Traceback" not in result.stderr
-    last = result.stderr.strip().splitlines()[-1]
     assert "epoch_0002" in last and "could not be written" in last and "--resume" in last
     assert RunDir(run).checkpoint(1).is_dir() and _epochs(run) == [1]
     assert not any(p.name.startswith(".") for p in run.rglob("*"))  # no torn temporary file
@@ -470,17 +475,7 @@ sys.exit(main(["train", {store!r}, "--preset", "claw/quick", "--policy", "mse_bc
 def test_a_full_disk_before_any_state_names_what_works(tmp_path, store_path):
     """At the first checkpoint no trainer state exists: the line says to run the same
     command again, not --resume (which would find nothing to resume from)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    run = tmp_path / "run"
-    script = FULL_AT_FIRST.format(tests=str(Path(__file__).parent), store=str(store_path),
-                                  run=str(run))  # fmt: skip
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                            timeout=300)  # fmt: skip
-    assert result.returncode == 2, result.stderr[-2000:]
-    last = result.stderr.strip().splitlines()[-1]
+    _, last = _failing_train(FULL_AT_FIRST, store_path, tmp_path / "run")
     assert "epoch_0001" in last and "run the same command again" in last, last
     assert "continue with `d2bc train --resume" not in last
 
