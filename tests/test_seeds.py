@@ -339,3 +339,20 @@ def test_a_page_over_seeds_that_share_a_trained_model_says_so(tmp_path, capsys):
         (dirs[seed] / "runs" / run / "metrics.jsonl").write_text(epochs([0.45, 0.25], 10.0))
     again = write_seeds(Stub(), dirs, tmp_path / "again").read_text()
     assert "share trained models" not in again
+
+
+def test_a_driving_folder_of_an_earlier_version_shares_todays_settings():
+    """Settings added to driving presets later (the recovery options) read as their defaults
+    in a folder written before them: the same preset and seed, so `d2bc seeds` combines them."""
+    import json
+    from dataclasses import asdict
+
+    from d2bc.experiments.carla_free import PRESETS
+    from d2bc.report.seeds import shared_settings
+
+    today = json.loads(json.dumps(asdict(PRESETS["study"])))
+    before = {k: v for k, v in today.items()
+              if k not in ("training_route", "recovery", "eval_start_clear_m", "own_route")}  # fmt: skip
+    assert shared_settings(before) == shared_settings(today)
+    recovery = json.loads(json.dumps(asdict(PRESETS["study-recovery"])))
+    assert shared_settings(before) != shared_settings(recovery)

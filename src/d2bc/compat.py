@@ -52,6 +52,20 @@ def rollout_value(row: dict[str, Any], column: str) -> Any:
     return value
 
 
+# Driving-preset settings added after earlier folders were written -> what their absence
+# meant (`DrivingPreset`'s defaults then): a folder of d2bc 0.3 and one of today's of the
+# same preset and seed are the same settings (`report.seeds.shared_settings`).
+DRIVING_SETTING_DEFAULTS = {"training_route": 7, "recovery": None, "eval_start_clear_m": 0.0,
+                            "own_route": False}  # fmt: skip
+
+
+def with_setting_defaults(settings: dict[str, Any]) -> dict[str, Any]:
+    """A driving experiment's recorded settings with the later fields' defaults filled in."""
+    if "terminations" not in settings:  # not a driving preset
+        return settings
+    return {**DRIVING_SETTING_DEFAULTS, **settings}
+
+
 PAPER_COLUMNS = {"paper_ending": "ending", "paper_completion": "completion",
                  "paper_route_completion": "route_completion", "paper_distance_m": "distance_m",
                  "paper_ended_at": "ended_at"}  # fmt: skip

@@ -170,8 +170,11 @@ def _check_some_variant_in_two_seeds(folders: Sequence[SeedFolder]) -> None:
 
 
 def shared_settings(settings: dict[str, Any], by: str | None = None) -> dict[str, Any]:
-    """The settings every seed must share: all but which variants a preset ran (and `by`)."""
-    return {k: v for k, v in settings.items() if k not in ("variants", by)}
+    """The settings every seed must share: all but which variants a preset ran (and `by`);
+    fields added later read as their defaults in older folders (`compat.with_setting_defaults`)."""
+    from d2bc.compat import with_setting_defaults
+
+    return {k: v for k, v in with_setting_defaults(settings).items() if k not in ("variants", by)}
 
 
 def _variants(settings: dict[str, Any]) -> dict[str, Any]:
