@@ -3,6 +3,7 @@
     python scripts/keep_study.py RUNS/study-q0-s10 [...]     -> docs/results/kept/study-q0-s10/
     python scripts/keep_study.py RUNS/study-q3-s10-mse-bc    -> a part of a seed (one method)
     python scripts/keep_study.py --no-answers RUNS/rq-s10    -> any other finished folder
+    python scripts/keep_study.py --no-answers --as NAME RUNS/x  -> kept as docs/results/kept/NAME
 
 Copies the result tables, pages, experiment.json and each run's metrics.jsonl and config.json
 (no *.safetensors, no *.zarr, no trainer state), adds cpu.json (the CPU that ran it: model
@@ -45,11 +46,11 @@ def cpu() -> dict:
     return info
 
 
-def keep(folder: Path) -> Path:
+def keep(folder: Path, name: str | None = None) -> Path:
     record = json.loads((folder / "experiment.json").read_text())
     if not ((folder / "results.md").is_file() or (folder / "report.md").is_file()):
         raise SystemExit(f"{folder}: not finished (no results.md or report.md); nothing kept")
-    dest = ROOT / "docs" / "results" / "kept" / folder.name
+    dest = ROOT / "docs" / "results" / "kept" / (name or folder.name)
     if dest.resolve() == folder.resolve():
         raise SystemExit(f"{folder}: already the kept copy")
     if dest.exists():
@@ -99,7 +100,14 @@ def refresh_answers() -> Path:
 if __name__ == "__main__":
     args = sys.argv[1:]
     answers = "--no-answers" not in args  # a folder outside the study: keep it, nothing else
-    for arg in (a for a in args if a != "--no-answers"):
-        keep(Path(arg).resolve())
+    args = [a for a in args if a != "--no-answers"]
+    name = None
+    if "--as" in args:  # one folder, kept under another name
+        i = args.index("--as")
+        name, args = args[i + 1], args[:i] + args[i + 2 :]
+        if len(args) != 1:
+            raise SystemExit("--as NAME keeps one folder")
+    for arg in args:
+        keep(Path(arg).resolve(), name)
     if answers:
         refresh_answers()
