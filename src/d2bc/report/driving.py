@@ -29,7 +29,6 @@ from d2bc.report.figures import save_figure
 from d2bc.report.route import (
     ended_table,
     has_paper_columns,
-    ordered_methods,
     own_route_table,
     route_best,
     route_table,
@@ -52,7 +51,15 @@ def _base_method(name: str) -> str:
     return name.split(" (")[0]
 
 
-_ordered = ordered_methods  # the driving tables' one method order (`report.route`)
+def _ordered(names) -> list[str]:
+    """Method names in registration order, each method's variants ("Diffusion-2BC (cosine)")
+    after it, unknown names last."""
+
+    def key(name: str) -> tuple[int, str]:
+        base = _base_method(name)
+        return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), name)
+
+    return sorted(set(names), key=key)
 
 
 def _methods(rows: Sequence[dict]) -> list[str]:

@@ -28,9 +28,7 @@ from d2bc.report.tables import markdown_table
 FINISHED = ("horizon", "route_completed")
 
 
-def ordered_methods(names) -> list[str]:
-    """Method names in registration order, each method's variants ("Diffusion-2BC (cosine)")
-    after it, unknown names last (one order for every driving table)."""
+def _ordered(names) -> list[str]:
     order = method_order()
 
     def key(name: str) -> tuple[int, str]:
@@ -38,9 +36,6 @@ def ordered_methods(names) -> list[str]:
         return (order.index(base) if base in order else len(order), name)
 
     return sorted(set(names), key=key)
-
-
-_ordered = ordered_methods
 
 
 def _sd(values: np.ndarray) -> float:
